@@ -1,0 +1,340 @@
+"""The per-process stepping loop of the rollout engine.
+
+An `EnvSlice` owns env slots (one `MjData` each, with its generator and
+episode counters), keyed by a global env id. Training collections reuse the
+same slots every time, so episodes run on across collections as in SB3 and
+CleanRL and the agent sees whole episodes of length up to H; evaluation
+collections use fresh slots that start with a reset and are dropped after.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+
+from worker.rl.envs import ENV_SPECS, NOMINAL, Physics, Task, body_ids, build_model, reset_data
+from worker.rl.rollout import (
+    NO_ADVERSARY,
+    RANDOM_ADVERSARY,
+    CollectRequest,
+    HerdWeights,
+    Rollout,
+)
+
+_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+class _Torchified:
+    """HerdWeights as torch tensors (zero-copy views of the arrays)."""
+
+    def __init__(self, w: HerdWeights) -> None:
+        self.agent = [(torch.from_numpy(W), torch.from_numpy(b)) for W, b in w.agent]
+        self.herd = [(torch.from_numpy(W), torch.from_numpy(b)) for W, b in w.herd]
+        self.agent_std = np.exp(w.agent_log_std.astype(np.float64)).astype(np.float32)
+        self.herd_std = np.exp(w.herd_log_std.astype(np.float64)).astype(np.float32)
+        self.mean, self.inv_std, self.clip = w.obs_mean, w.obs_inv_std, w.obs_clip
+
+
+def _agent_mean(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
+    for W, b in layers[:-1]:
+        x = torch.tanh(torch.addmm(b, x, W))
+    W, b = layers[-1]
+    return torch.addmm(b, x, W)
+
+
+class _HerdForward:
+    """The herd's mean actions for a slice's envs: one stacked forward per layer.
+
+    Envs are grouped by adversary. When the herd's envs are contiguous groups
+    of one size c, the slice runs one baddbmm per layer on (groups, c, in);
+    otherwise it loops over groups.
+    """
+
+    def __init__(self, weights: _Torchified, adversary: np.ndarray) -> None:
+        self.n_envs = len(adversary)
+        herd_envs = np.flatnonzero(adversary >= 0)
+        members = adversary[herd_envs]
+        self.groups = list(dict.fromkeys(members.tolist()))
+        self.index = [herd_envs[members == g] for g in self.groups]
+        c = len(self.index[0]) if self.groups else 0
+        self.stacked = bool(self.groups) and all(
+            np.array_equal(ix, self.index[0][0] + np.arange(i * c, (i + 1) * c))
+            for i, ix in enumerate(self.index)
+        )
+        sel = torch.as_tensor(self.groups, dtype=torch.long)
+        self.layers = [(W[sel], b[sel]) for W, b in weights.herd] if self.groups else []
+
+    def __call__(self, x: torch.Tensor) -> np.ndarray | None:
+        if not self.groups:
+            return None
+        out_dim = self.layers[-1][0].shape[-1]
+        full = np.zeros((self.n_envs, out_dim), np.float32)
+        if self.stacked:
+            lo, c, g = int(self.index[0][0]), len(self.index[0]), len(self.groups)
+            h = x[lo : lo + c * g].reshape(g, c, -1)
+            for W, b in self.layers[:-1]:
+                h = torch.tanh(torch.baddbmm(b, h, W))
+            W, b = self.layers[-1]
+            full[lo : lo + c * g] = torch.baddbmm(b, h, W).reshape(c * g, -1).numpy()
+            return full
+        for g, ix in enumerate(self.index):
+            h = x[torch.from_numpy(ix)]
+            for W, b in self.layers[:-1]:
+                h = torch.tanh(torch.addmm(b[g, 0], h, W[g]))
+            W, b = self.layers[-1]
+            full[ix] = torch.addmm(b[g, 0], h, W[g]).numpy()
+        return full
+
+
+@dataclass
+class _Slot:
+    """One env: its physics, generator and the episode in progress."""
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    rng: np.random.Generator
+    ep_return: float = 0.0
+    ep_len: int = 0
+
+
+class EnvSlice:
+    """Steps a set of env slots with raw MjData; one per rollout process."""
+
+    def __init__(self, env_id: str, bodies: tuple[str, ...], force_bound: float) -> None:
+        self.spec = ENV_SPECS[env_id]
+        self.bodies = self.spec.resolve_bodies(bodies)
+        self.force_bound = force_bound
+        self.task = Task(self.spec)
+        self.models: dict[Physics, mujoco.MjModel] = {}
+        self.slots: dict[int, _Slot] = {}
+        self.body_ids = body_ids(build_model(env_id), self.bodies)
+
+    def _model(self, physics: Physics) -> mujoco.MjModel:
+        if physics not in self.models:
+            self.models[physics] = build_model(self.spec.env_id, physics)
+        return self.models[physics]
+
+    def _new_slot(self, seed: int, env_id: int, physics: Physics) -> _Slot:
+        model = self._model(physics)
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, env_id])))
+        slot = _Slot(model, mujoco.MjData(model), rng)
+        self.reset(slot)
+        return slot
+
+    def reset(self, slot: _Slot) -> None:
+        qpos, qvel = self.task.reset_state(slot.rng)
+        reset_data(slot.model, slot.data, qpos, qvel)
+        slot.ep_return, slot.ep_len = 0.0, 0
+
+    def _slots(self, req: CollectRequest) -> list[_Slot]:
+        ids = req.ids()
+        physics = req.physics or [NOMINAL] * len(ids)
+        if not req.persistent:
+            return [self._new_slot(req.seed, int(i), p) for i, p in zip(ids, physics, strict=True)]
+        for i, p in zip(ids, physics, strict=True):
+            if int(i) not in self.slots:
+                self.slots[int(i)] = self._new_slot(req.seed, int(i), p)
+        return [self.slots[int(i)] for i in ids]
+
+    def run(self, req: CollectRequest, weights: HerdWeights) -> Rollout:
+        return _SliceRun(self, req, _Torchified(weights), self._slots(req)).loop()
+
+    def state_dict(self) -> dict[int, str]:
+        """Every persistent slot's full integration state, generator and episode counters."""
+        out = {}
+        for env_id, s in self.slots.items():
+            size = mujoco.mj_stateSize(s.model, _STATE_SPEC)
+            state = np.empty(size)
+            mujoco.mj_getState(s.model, s.data, state, _STATE_SPEC)
+            out[env_id] = json.dumps(
+                {
+                    "state": state.tolist(),
+                    "rng": s.rng.bit_generator.state,
+                    "ep_return": s.ep_return,
+                    "ep_len": s.ep_len,
+                }
+            )
+        return out
+
+    def load_state_dict(self, states: dict[int, str]) -> None:
+        for env_id, text in states.items():
+            d = json.loads(text)
+            model = self._model(NOMINAL)
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = d["rng"]
+            slot = _Slot(model, mujoco.MjData(model), rng, d["ep_return"], d["ep_len"])
+            mujoco.mj_setState(model, slot.data, np.array(d["state"]), _STATE_SPEC)
+            mujoco.mj_forward(model, slot.data)
+            self.slots[int(env_id)] = slot
+
+
+class _SliceRun:
+    """One collection on one slice: the per-step loop and its bookkeeping."""
+
+    def __init__(self, owner: EnvSlice, req: CollectRequest, w: _Torchified, slots: list) -> None:
+        self.o, self.req, self.w, self.slots = owner, req, w, slots
+        n = self.n = len(slots)
+        task = owner.task
+        self.ctrl = [s.data.ctrl for s in slots]
+        self.xfrc = [s.data.xfrc_applied for s in slots]
+        self.qpos_views = [s.data.qpos for s in slots]
+        self.qvel_views = [s.data.qvel for s in slots]
+        self.qpos = np.array(self.qpos_views, dtype=np.float64).reshape(n, task.nq)
+        self.qvel = np.array(self.qvel_views, dtype=np.float64).reshape(n, task.nv)
+        self.herd = _HerdForward(w, req.adversary)
+        self.pushed = req.adversary != NO_ADVERSARY
+        self.adv_dim = 2 * len(owner.bodies)
+        self.T = req.n_steps if req.n_steps > 0 else req.horizon * req.n_episodes
+        self.ep_return = np.array([s.ep_return for s in slots])
+        self.ep_len = np.array([s.ep_len for s in slots], dtype=np.int64)
+        self.episodes_left = np.full(n, max(req.n_episodes, 1))
+        self.returns: list[list[float]] = [[] for _ in range(n)]
+        self.lengths: list[list[int]] = [[] for _ in range(n)]
+        self._draw_noise(task.nu)
+
+    def _draw_noise(self, act_dim: int) -> None:
+        """Every random number the steps need, drawn up front from each env's generator."""
+        req, T = self.req, min(self.T, 100_000)
+        self.agent_noise = np.zeros((T, self.n, act_dim), np.float32)
+        self.adv_noise = np.zeros((T, self.n, self.adv_dim), np.float32)
+        self.extra_noise = np.zeros((T, self.n, act_dim))
+        for i, slot in enumerate(self.slots):
+            if not req.deterministic:
+                self.agent_noise[:, i] = slot.rng.standard_normal((T, act_dim), dtype=np.float32)
+            a = req.adversary[i]
+            if a == RANDOM_ADVERSARY:
+                self.adv_noise[:, i] = slot.rng.uniform(-1.0, 1.0, (T, self.adv_dim))
+            elif a >= 0 and not req.adversary_deterministic:
+                std = self.w.herd_std[a]
+                self.adv_noise[:, i] = std * slot.rng.standard_normal((T, self.adv_dim), np.float32)
+            if req.action_noise > 0:
+                self.extra_noise[:, i] = req.action_noise * slot.rng.standard_normal((T, act_dim))
+
+    def _actions(self, t: int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(raw agent sample, env control, raw adversary sample) for step t."""
+        w = self.w
+        x = torch.from_numpy(np.clip((obs - w.mean) * w.inv_std, -w.clip, w.clip))
+        with torch.inference_mode():
+            mean = _agent_mean(w.agent, x).numpy()
+            herd_mean = self.herd(x)
+        sample = mean + w.agent_std * self.agent_noise[t]
+        ctrl = np.clip(sample, -1.0, 1.0).astype(np.float64)
+        if self.req.action_noise > 0:
+            ctrl = np.clip(ctrl + self.extra_noise[t], -1.0, 1.0)
+        if not self.pushed.any():
+            return sample, ctrl, None
+        adv = self.adv_noise[t] if herd_mean is None else herd_mean + self.adv_noise[t]
+        return sample, ctrl, adv
+
+    def _physics(self, active: np.ndarray, ctrl: np.ndarray, adv: np.ndarray | None) -> None:
+        ids, frame_skip = self.o.body_ids, self.o.spec.frame_skip
+        force = None
+        if adv is not None:
+            force = np.clip(adv, -1.0, 1.0).astype(np.float64) * self.o.force_bound
+            force[~self.pushed] = 0.0
+        for i in active:
+            self.ctrl[i][:] = ctrl[i]
+            if force is not None:
+                xf = self.xfrc[i]
+                xf[ids, 0] = force[i, 0::2]
+                xf[ids, 2] = force[i, 1::2]
+            slot = self.slots[i]
+            mujoco.mj_step(slot.model, slot.data, nstep=frame_skip)
+            self.qpos[i] = self.qpos_views[i]
+            self.qvel[i] = self.qvel_views[i]
+
+    def loop(self) -> Rollout:
+        req, task = self.req, self.o.task
+        training = req.n_steps > 0
+        rec = _Recorder(self.T, self.n, task.obs_dim, task.nu, self.adv_dim) if req.record else None
+        active = np.arange(self.n)
+        obs = task.observe(self.qpos, self.qvel).astype(np.float32)
+        steps = 0
+        for t in range(self.T):
+            sample, ctrl, adv = self._actions(t, obs)
+            x_before = self.qpos[:, 0].copy()
+            self._physics(active, ctrl, adv)
+            reward, terminated = task.reward(x_before, self.qpos, self.qvel, ctrl)
+            self.ep_return[active] += reward[active]
+            self.ep_len[active] += 1
+            next_obs = task.observe(self.qpos, self.qvel).astype(np.float32)
+            truncated = (self.ep_len >= req.horizon) & ~terminated
+            if rec is not None:
+                rec.add(t, obs, sample, adv, reward, terminated, truncated, next_obs)
+            ended = np.flatnonzero(terminated | truncated)
+            obs = self._end_episodes(ended if training else np.intersect1d(ended, active), next_obs)
+            steps = t + 1
+            if not training:
+                active = np.flatnonzero(self.episodes_left > 0)
+                if len(active) == 0:
+                    break
+        return self._result(rec, steps)
+
+    def _end_episodes(self, ended: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        for i in ended:
+            self.returns[i].append(float(self.ep_return[i]))
+            self.lengths[i].append(int(self.ep_len[i]))
+            self.episodes_left[i] -= 1
+            if self.req.n_steps > 0 or self.episodes_left[i] > 0:
+                slot = self.slots[i]
+                self.o.reset(slot)
+                self.qpos[i] = self.qpos_views[i]
+                self.qvel[i] = self.qvel_views[i]
+                obs[i] = self.o.task.observe(self.qpos[i : i + 1], self.qvel[i : i + 1])[0]
+            self.ep_return[i], self.ep_len[i] = 0.0, 0
+        return obs
+
+    def _result(self, rec: _Recorder | None, steps: int) -> Rollout:
+        for i, slot in enumerate(self.slots):
+            slot.ep_return, slot.ep_len = float(self.ep_return[i]), int(self.ep_len[i])
+            self.xfrc[i][:] = 0.0
+        out = Rollout(
+            adversary=np.asarray(self.req.adversary),
+            episode_returns=self.returns,
+            episode_lengths=self.lengths,
+            partial_returns=self.ep_return.copy(),
+            partial_lengths=self.ep_len.copy(),
+            norm=(self.w.mean, self.w.inv_std, self.w.clip),
+        )
+        if rec is not None:
+            rec.fill(out, steps)
+        return out
+
+
+class _Recorder:
+    """Preallocated (T, E, ...) trajectory arrays."""
+
+    def __init__(self, T: int, n: int, obs_dim: int, act_dim: int, adv_dim: int) -> None:
+        self.obs = np.zeros((T, n, obs_dim), np.float32)
+        self.actions = np.zeros((T, n, act_dim), np.float32)
+        self.adv = np.zeros((T, n, adv_dim), np.float32)
+        self.rewards = np.zeros((T, n))
+        self.terminated = np.zeros((T, n), bool)
+        self.truncated = np.zeros((T, n), bool)
+        self.final_obs = np.zeros((T, n, obs_dim), np.float32)
+        self.has_adv = False
+
+    def add(self, t, obs, sample, adv, reward, terminated, truncated, next_obs) -> None:  # noqa: PLR0913
+        self.obs[t] = obs
+        self.actions[t] = sample
+        if adv is not None:
+            self.adv[t] = adv
+            self.has_adv = True
+        self.rewards[t] = reward
+        self.terminated[t] = terminated
+        self.truncated[t] = truncated
+        keep = truncated if t < len(self.obs) - 1 else ~terminated
+        self.final_obs[t, keep] = next_obs[keep]
+
+    def fill(self, out: Rollout, steps: int) -> None:
+        out.obs = self.obs[:steps]
+        out.agent_actions = self.actions[:steps]
+        out.adversary_actions = self.adv[:steps] if self.has_adv else None
+        out.rewards = self.rewards[:steps]
+        out.terminated = self.terminated[:steps]
+        out.truncated = self.truncated[:steps]
+        out.final_obs = self.final_obs[:steps]

@@ -1,0 +1,365 @@
+"""The herd loop (Algorithm 1): one trainer for none, rarl, rap, rolah and rolah-all.
+
+Per iteration:
+1. Adversary phase: one batched rollout of the agent against every member of
+   the herd (`adversary_batch_size` steps each) estimates R(theta, phi_i); the
+   adversaries the method selects (`herd.adversaries_to_update`) take a step
+   on -r with those same trajectories (the paper's reuse).
+2. Agent phase: a second batched rollout with the updated herd
+   (`estimation_steps` each, plus the agent alone when tracked) re-estimates
+   all m; the agent learns from the rollouts of the adversaries the method
+   selects (`herd.adversaries_for_agent`): again the estimation rollouts
+   themselves, so the worst-k's k * b_p samples cost no extra collection.
+3. The observation normalizer takes this iteration's observations.
+
+Env slots are fixed per adversary (group g owns env ids g*e .. g*e+e-1, the
+agent alone owns the last group), so each adversary's episodes run on across
+collections and iterations.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from worker.rl.advantages import compute_gae
+from worker.rl.checkpoint import build_policy, load_checkpoint, save_checkpoint
+from worker.rl.config import TrainConfig
+from worker.rl.envs import ENV_SPECS, Task
+from worker.rl.herd import adversaries_for_agent, adversaries_to_update
+from worker.rl.networks import RunningNormalizer, ValueMLP
+from worker.rl.optim import PolicyBatch, UpdateStats, make_optimizer
+from worker.rl.rollout import (
+    NO_ADVERSARY,
+    CollectRequest,
+    HerdWeights,
+    Rollout,
+    RolloutEngine,
+    estimate_return,
+    plan_slices,
+)
+
+
+@dataclass
+class IterationMetrics:
+    """One iteration's record: what the CLI prints, the service stores and the live view plots."""
+
+    iteration: int
+    env_steps: int
+    """Env steps collected so far (all phases, all adversaries)."""
+    agent_steps: int
+    """Env steps the agent has learned from so far."""
+    wall_time_s: float
+    elapsed_s: float
+    undisturbed_return: float | None
+    """R-hat of the agent alone (None when not tracked)."""
+    episode_return: float | None
+    """Mean return of the agent-phase episodes that ended this iteration."""
+    adversary_returns: list[float]
+    """R-hat(theta, phi_i) for each adversary after its update (agent phase)."""
+    adversary_returns_before: list[float]
+    """R-hat(theta, phi_i) before the adversary update (adversary phase)."""
+    worst_k: list[int]
+    worst_k_mean: float | None
+    updated_adversaries: list[int]
+    agent_adversaries: list[int]
+    kl: float
+    entropy: float
+    policy_loss: float
+    value_loss: float
+    surrogate_gain: float
+    adversary_kl: float | None
+    collect_s: float
+    update_s: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def policy_batch(
+    rollout: Rollout,
+    actions: np.ndarray,
+    value_fn: ValueMLP,
+    sign: float,
+    gamma: float,
+    lam: float,
+) -> PolicyBatch:
+    """GAE over a rollout's (T, E) trajectories for the policy that took `actions`.
+
+    sign = +1 for the agent, -1 for an adversary (it is trained on -r).
+    """
+    assert rollout.obs is not None and rollout.rewards is not None
+    assert rollout.terminated is not None and rollout.truncated is not None
+    assert rollout.final_obs is not None
+    T, E = rollout.rewards.shape
+    obs = torch.from_numpy(rollout.normalized(rollout.obs))
+    with torch.no_grad():
+        values = value_fn(obs).numpy().astype(np.float64)
+    next_values = np.zeros_like(values)
+    next_values[:-1] = values[1:]
+    bootstrap = rollout.truncated & ~rollout.terminated
+    bootstrap[-1] = ~rollout.terminated[-1]
+    if bootstrap.any():
+        final = torch.from_numpy(rollout.normalized(rollout.final_obs[bootstrap]))
+        with torch.no_grad():
+            next_values[bootstrap] = value_fn(final).numpy()
+    episode_end = rollout.terminated | rollout.truncated
+    episode_end[-1] = True
+    adv, ret = compute_gae(
+        sign * rollout.rewards, values, next_values, rollout.terminated, episode_end, gamma, lam
+    )
+    return PolicyBatch(
+        obs=obs.reshape(T * E, -1),
+        actions=torch.from_numpy(np.ascontiguousarray(actions, dtype=np.float32)).reshape(
+            T * E, -1
+        ),
+        advantages=torch.from_numpy(np.ascontiguousarray(adv, dtype=np.float32)).reshape(-1),
+        returns=torch.from_numpy(np.ascontiguousarray(ret, dtype=np.float32)).reshape(-1),
+    )
+
+
+def _subsample(batch: PolicyBatch, n: int, rng: np.random.Generator) -> PolicyBatch:
+    if n >= len(batch.obs):
+        return batch
+    idx = torch.from_numpy(np.sort(rng.choice(len(batch.obs), size=n, replace=False)))
+    return PolicyBatch(*(t[idx] for t in batch))
+
+
+def _concat(batches: list[PolicyBatch]) -> PolicyBatch:
+    return PolicyBatch(*(torch.cat(parts) for parts in zip(*batches, strict=True)))
+
+
+class HerdTrainer:
+    """Trains an agent against a herd of adversaries; `run_iteration` is one pass of Algorithm 1."""
+
+    def __init__(self, config: TrainConfig, *, num_procs: int | None = None) -> None:
+        self.config = config.validate()
+        c = config
+        spec = ENV_SPECS[c.env_id]
+        self.bodies = spec.resolve_bodies(c.adversary_bodies)
+        self.task = Task(spec)
+        torch.manual_seed(c.seed)
+        self.agent = build_policy(c)
+        self.agent_value = ValueMLP(self.task.obs_dim, c.hidden_sizes)
+        self.herd = [build_policy(c, adversary=True) for _ in range(c.n_adversaries)]
+        self.herd_values = [ValueMLP(self.task.obs_dim, c.hidden_sizes) for _ in self.herd]
+        self.agent_opt = make_optimizer(c.optimizer, self.agent, self.agent_value, c, c.seed)
+        self.herd_opts = [
+            make_optimizer(c.optimizer, p, v, c, c.seed + 1 + i)
+            for i, (p, v) in enumerate(zip(self.herd, self.herd_values, strict=True))
+        ]
+        self.normalizer = RunningNormalizer(self.task.obs_dim)
+        self.rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([c.seed, 1])))
+        self.iteration = 0
+        self.env_steps = 0
+        self.agent_steps = 0
+        self.elapsed_s = 0.0
+        procs = c.num_procs if num_procs is None else num_procs
+        bound = c.max_force * c.adv_fraction
+        self.engine = RolloutEngine(c.env_id, self.bodies, bound, procs)
+
+    # -- env layout ---------------------------------------------------------
+
+    @property
+    def m(self) -> int:
+        return len(self.herd)
+
+    def group_envs(self, group: int) -> np.ndarray:
+        """Env ids of an adversary's group; group m is the agent alone."""
+        e = self.config.envs_per_adversary
+        return np.arange(group * e, (group + 1) * e)
+
+    def _request(self, groups: list[int], steps_per_group: int) -> CollectRequest:
+        e = self.config.envs_per_adversary
+        ids = np.concatenate([self.group_envs(g) for g in groups])
+        adversary = np.array([NO_ADVERSARY if g == self.m else g for g in groups]).repeat(e)
+        return CollectRequest(
+            adversary=adversary,
+            seed=self.config.seed,
+            n_steps=math.ceil(steps_per_group / e),
+            horizon=self.config.horizon,
+            env_ids=ids,
+        )
+
+    def _agent_phase_groups(self) -> list[int]:
+        groups = list(range(self.m))
+        if self.m == 0 or self.config.track_undisturbed:
+            groups.append(self.m)
+        return groups
+
+    def _layout(self) -> list[np.ndarray]:
+        req = self._request(self._agent_phase_groups(), 1)
+        return [req.ids()[s] for s in plan_slices(req.adversary, self.engine.num_procs)]
+
+    @staticmethod
+    def _columns(req: CollectRequest, group_ids: np.ndarray) -> np.ndarray:
+        return np.flatnonzero(np.isin(req.ids(), group_ids))
+
+    # -- one iteration --------------------------------------------------------
+
+    def run_iteration(self) -> IterationMetrics:
+        start = time.perf_counter()
+        timings = {"collect": 0.0, "update": 0.0}
+        observations: list[np.ndarray] = []
+        before, updated, adv_stats = self._adversary_phase(timings, observations)
+        metrics = self._agent_phase(timings, observations, before, updated, adv_stats)
+        for obs in observations:
+            self.normalizer.update(obs)
+        self.iteration += 1
+        metrics.wall_time_s = time.perf_counter() - start
+        self.elapsed_s += metrics.wall_time_s
+        metrics.elapsed_s = self.elapsed_s
+        return metrics
+
+    def _collect(self, req: CollectRequest, timings: dict[str, float]) -> Rollout:
+        t = time.perf_counter()
+        weights = HerdWeights.pack(self.normalizer, self.agent, self.herd)
+        rollout = self.engine.collect(req, weights)
+        timings["collect"] += time.perf_counter() - t
+        self.env_steps += rollout.n_steps
+        return rollout
+
+    def _adversary_phase(
+        self, timings: dict[str, float], observations: list[np.ndarray]
+    ) -> tuple[list[float], list[int], list[UpdateStats]]:
+        if self.m == 0:
+            return [], [], []
+        c = self.config
+        req = self._request(list(range(self.m)), c.adversary_batch_size)
+        rollout = self._collect(req, timings)
+        assert rollout.obs is not None and rollout.adversary_actions is not None
+        observations.append(rollout.obs.reshape(-1, self.task.obs_dim))
+        cols = [self._columns(req, self.group_envs(g)) for g in range(self.m)]
+        before = [estimate_return(rollout, ix, c.horizon) for ix in cols]
+        updated = adversaries_to_update(c.method, before, c.k)
+        t = time.perf_counter()
+        stats = []
+        for j in updated:
+            part = rollout.select(cols[j])
+            assert part.adversary_actions is not None
+            batch = policy_batch(
+                part, part.adversary_actions, self.herd_values[j], -1.0, c.gamma, c.gae_lambda
+            )
+            stats.append(self.herd_opts[j].update(batch))
+        timings["update"] += time.perf_counter() - t
+        return before, updated, stats
+
+    def _agent_phase(
+        self,
+        timings: dict[str, float],
+        observations: list[np.ndarray],
+        before: list[float],
+        updated: list[int],
+        adv_stats: list[UpdateStats],
+    ) -> IterationMetrics:
+        c = self.config
+        steps = c.batch_size if self.m == 0 else c.estimation_steps
+        req = self._request(self._agent_phase_groups(), steps)
+        rollout = self._collect(req, timings)
+        assert rollout.obs is not None and rollout.agent_actions is not None
+        observations.append(rollout.obs.reshape(-1, self.task.obs_dim))
+        cols = [self._columns(req, self.group_envs(g)) for g in range(self.m + 1)]
+        after = [estimate_return(rollout, cols[g], c.horizon) for g in range(self.m)]
+        chosen = adversaries_for_agent(c.method, after, c.k)
+        train_cols = np.concatenate([cols[g] for g in chosen]) if chosen else cols[self.m]
+        t = time.perf_counter()
+        part = rollout.select(train_cols)
+        assert part.agent_actions is not None
+        batch = policy_batch(part, part.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda)
+        if c.method == "rap":
+            batch = _subsample(batch, c.batch_size, self.rng)
+        stats = self.agent_opt.update(batch)
+        timings["update"] += time.perf_counter() - t
+        self.agent_steps += len(batch.obs)
+        tracked = self.m == 0 or c.track_undisturbed
+        undisturbed = estimate_return(rollout, cols[self.m], c.horizon) if tracked else None
+        ended = rollout.completed_returns(train_cols)
+        worst_k = chosen if c.method in ("rolah", "rolah-all") else []
+        return IterationMetrics(
+            iteration=self.iteration + 1,
+            env_steps=self.env_steps,
+            agent_steps=self.agent_steps,
+            wall_time_s=0.0,
+            elapsed_s=0.0,
+            undisturbed_return=undisturbed,
+            episode_return=float(np.mean(ended)) if ended else None,
+            adversary_returns=after,
+            adversary_returns_before=before,
+            worst_k=worst_k,
+            worst_k_mean=float(np.mean([after[i] for i in worst_k])) if worst_k else None,
+            updated_adversaries=updated,
+            agent_adversaries=chosen,
+            kl=stats.kl,
+            entropy=stats.entropy,
+            policy_loss=stats.policy_loss,
+            value_loss=stats.value_loss,
+            surrogate_gain=stats.surrogate_gain,
+            adversary_kl=float(np.mean([s.kl for s in adv_stats])) if adv_stats else None,
+            collect_s=timings["collect"],
+            update_s=timings["update"],
+        )
+
+    # -- checkpoints ------------------------------------------------------------
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "config": json.dumps(self.config.to_dict()),
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "agent_steps": self.agent_steps,
+            "elapsed_s": self.elapsed_s,
+            "agent": self.agent.state_dict(),
+            "agent_value": self.agent_value.state_dict(),
+            "agent_optimizer": self.agent_opt.state_dict(),
+            "herd": [p.state_dict() for p in self.herd],
+            "herd_values": [v.state_dict() for v in self.herd_values],
+            "herd_optimizers": [o.state_dict() for o in self.herd_opts],
+            "normalizer": self.normalizer.state_dict(),
+            "rng": json.dumps(self.rng.bit_generator.state),
+            "engine": self.engine.state_dict(),
+        }
+
+    def save_checkpoint(self, path: str) -> None:
+        save_checkpoint(path, self.state())
+
+    @classmethod
+    def from_checkpoint(cls, path: str, *, num_procs: int | None = None) -> HerdTrainer:
+        archive = load_checkpoint(path)
+        trainer = cls(archive["config"], num_procs=num_procs)
+        trainer.load_state(archive)
+        return trainer
+
+    def load_state(self, archive: dict[str, Any]) -> None:
+        self.iteration = int(archive["iteration"])
+        self.env_steps = int(archive["env_steps"])
+        self.agent_steps = int(archive["agent_steps"])
+        self.elapsed_s = float(archive["elapsed_s"])
+        self.agent.load_state_dict(archive["agent"])
+        self.agent_value.load_state_dict(archive["agent_value"])
+        self.agent_opt.load_state_dict(archive["agent_optimizer"])
+        for modules, states in (
+            (self.herd, archive["herd"]),
+            (self.herd_values, archive["herd_values"]),
+            (self.herd_opts, archive["herd_optimizers"]),
+        ):
+            for module, state in zip(modules, states, strict=True):
+                module.load_state_dict(state)
+        self.normalizer.load_state_dict(archive["normalizer"])
+        self.rng.bit_generator.state = json.loads(archive["rng"])
+        self.engine.load_state_dict(archive["engine"], self._layout())
+
+    def close(self) -> None:
+        self.engine.close()
+
+    def __enter__(self) -> HerdTrainer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
