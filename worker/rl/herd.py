@@ -14,7 +14,7 @@ import numpy as np
 
 
 def select_worst_k(estimates: Sequence[float], k: int) -> list[int]:
-    """I = every index whose estimate is no greater than the k-th smallest (the paper's I_{theta,Phi,k}).
+    """I: every index whose estimate is no greater than the k-th smallest (I_{theta,Phi,k}).
 
     Ties at the k-th value are all included, so |I| can exceed k.
     """
