@@ -36,9 +36,9 @@ def system_info() -> dict[str, str]:
 
     return {
         "python": platform.python_version(),
-        "torch": torch.__version__,
-        "mujoco": mujoco.__version__,
-        "numpy": np.__version__,
+        "torch": str(torch.__version__),
+        "mujoco": str(mujoco.__version__),
+        "numpy": str(np.__version__),
         "platform": platform.platform(),
     }
 

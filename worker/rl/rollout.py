@@ -8,8 +8,9 @@ is therefore one rollout, not m.
 
 Work is split over processes by envs (`stepping.EnvSlice` does the stepping;
 with one process it runs in the caller). Each env draws its reset noise and
-action noise from its own generator, seeded by (seed, env id), so a
-collection's trajectories do not depend on how the envs are split.
+action noise from its own generator, seeded by (seed, env id): the same envs
+start alike however they are split, and a fixed split is deterministic
+(different splits may round batched products differently).
 
 Training collections are persistent: an env's episode runs on into the next
 collection that names its id (as in SB3 and CleanRL), so the agent trains on

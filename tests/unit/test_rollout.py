@@ -1,0 +1,134 @@
+"""The batched rollout engine: stacked herd forward, determinism across processes, estimates."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
+from worker.rl.rollout import (
+    NO_ADVERSARY,
+    CollectRequest,
+    HerdWeights,
+    Rollout,
+    RolloutEngine,
+    estimate_return,
+    plan_slices,
+)
+
+
+def _weights(m: int = 3, hidden: tuple[int, ...] = (32, 32)) -> tuple:
+    torch.manual_seed(0)
+    agent = GaussianMLPPolicy(11, 3, hidden)
+    herd = [GaussianMLPPolicy(11, 2, hidden, init_log_std=-1.0) for _ in range(m)]
+    for p in herd:  # make the adversaries' outputs large and distinct
+        torch.nn.init.normal_(p.layers[-1].weight, std=0.5)
+    return agent, herd, HerdWeights.pack(RunningNormalizer(11), agent, herd)
+
+
+def test_each_env_reads_its_own_adversary_from_the_stacked_forward() -> None:
+    agent, herd, w = _weights()
+    adversary = np.array([0, 0, 1, 1, 2, 2, NO_ADVERSARY, NO_ADVERSARY])
+    req = CollectRequest(adversary=adversary, seed=0, n_steps=5, adversary_deterministic=True)
+    with RolloutEngine("Hopper-v5", num_procs=1) as engine:
+        r = engine.collect(req, w)
+    assert r.obs is not None and r.adversary_actions is not None
+    obs = torch.from_numpy(r.normalized(r.obs))
+    for env, a in enumerate(adversary):
+        got = r.adversary_actions[:, env]
+        if a == NO_ADVERSARY:
+            continue
+        with torch.no_grad():
+            expected = herd[a].mean(obs[:, env]).numpy()
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(r.adversary_actions[:, 0], r.adversary_actions[:, 2])
+
+
+def _two_collections(procs: int, w: HerdWeights, adversary: np.ndarray) -> tuple:
+    with RolloutEngine("Hopper-v5", num_procs=procs) as engine:
+        first = engine.collect(CollectRequest(adversary=adversary, seed=3, n_steps=40), w)
+        second = engine.collect(CollectRequest(adversary=adversary, seed=3, n_steps=40), w)
+        return first, second, engine.state_dict()
+
+
+def test_collections_are_deterministic_and_split_over_processes_alike() -> None:
+    _, _, w = _weights()
+    adversary = np.repeat(np.array([0, 1, 2, NO_ADVERSARY]), 2)
+    a1, a2, sa = _two_collections(2, w, adversary)
+    b1, b2, sb = _two_collections(2, w, adversary)
+    for x, y in ((a1, b1), (a2, b2)):
+        assert x.obs is not None and y.obs is not None
+        assert np.array_equal(x.obs, y.obs) and np.array_equal(x.rewards, y.rewards)
+    assert sa == sb
+    # One process instead of two: the same envs (seeded per env id), the same
+    # first step; later steps agree up to float rounding of differently
+    # shaped matrix products, which chaotic contacts then amplify.
+    c1, _, _ = _two_collections(1, w, adversary)
+    assert c1.obs is not None and a1.obs is not None
+    assert np.array_equal(c1.obs[0], a1.obs[0])
+    np.testing.assert_allclose(c1.agent_actions[0], a1.agent_actions[0], rtol=1e-4, atol=1e-5)
+
+
+def test_training_episodes_run_on_across_collections() -> None:
+    _, _, w = _weights(m=0)
+    req = CollectRequest(adversary=np.array([NO_ADVERSARY]), seed=1, n_steps=3, horizon=1000)
+    with RolloutEngine("Hopper-v5", num_procs=1) as engine:
+        first = engine.collect(req, w)
+        second = engine.collect(req, w)
+    assert first.final_obs is not None and second.obs is not None
+    if not first.terminated[-1, 0]:
+        # the next collection starts where the last one was cut
+        np.testing.assert_array_equal(second.obs[0, 0], first.final_obs[-1, 0])
+        assert (
+            second.partial_lengths[0] == first.partial_lengths[0] + 3 or second.episode_returns[0]
+        )
+
+
+def test_horizon_truncates_and_evaluation_runs_whole_episodes() -> None:
+    torch.manual_seed(0)
+    agent = GaussianMLPPolicy(17, 6, (16,), init_log_std=-5.0)
+    w = HerdWeights.pack(RunningNormalizer(17), agent, [])
+    adversary = np.full(3, NO_ADVERSARY)
+    with RolloutEngine("Walker2d-v5", num_procs=1) as engine:
+        r = engine.collect(CollectRequest(adversary=adversary, seed=0, n_steps=25, horizon=10), w)
+        ev = engine.collect(
+            CollectRequest(adversary=adversary, seed=0, n_episodes=2, horizon=7, record=False), w
+        )
+    assert r.truncated is not None
+    assert r.truncated[9].all() and r.truncated[19].all() and not r.truncated[24].any()
+    assert [len(x) for x in r.episode_returns] == [2, 2, 2]
+    assert ev.episode_lengths == [[7, 7], [7, 7], [7, 7]]
+
+
+def _toy(rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray) -> Rollout:
+    n = rewards.shape[1]
+    return Rollout(
+        adversary=np.zeros(n, int),
+        episode_returns=[[] for _ in range(n)],
+        episode_lengths=[[] for _ in range(n)],
+        partial_returns=np.zeros(n),
+        partial_lengths=np.zeros(n, int),
+        rewards=rewards,
+        terminated=terminated,
+        truncated=truncated,
+    )
+
+
+def test_estimate_return_is_reward_per_ended_episode() -> None:
+    rewards = np.array([[1.0, 2.0], [1.0, 2.0], [1.0, 2.0], [1.0, 2.0]])
+    terminated = np.zeros((4, 2), bool)
+    terminated[1, 0] = True  # env 0 ends once; env 1 never ends
+    r = _toy(rewards, terminated, np.zeros((4, 2), bool))
+    # 12 reward over 1 ended episode
+    assert estimate_return(r, np.array([0, 1]), horizon=100) == pytest.approx(12.0)
+    # env 1 alone: no episode ended in 4 steps -> reward rate 2.0 times H
+    assert estimate_return(r, np.array([1]), horizon=100) == pytest.approx(200.0)
+
+
+def test_plan_slices_deals_every_adversary_evenly() -> None:
+    adversary = np.array([0, 0, 1, 1, NO_ADVERSARY, NO_ADVERSARY, 2, 2])
+    slices = plan_slices(adversary, 2)
+    for s in slices:
+        assert list(adversary[s]) == [0, 1, 2, NO_ADVERSARY]
+    assert sorted(np.concatenate(slices).tolist()) == list(range(8))

@@ -1,0 +1,130 @@
+"""The herd trainer: learning, exact resume, checkpoint archive, metrics records."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from worker.rl.checkpoint import CheckpointError, load_agent, load_checkpoint, load_herd
+from worker.rl.config import ConfigError, TrainConfig
+from worker.rl.trainer import HerdTrainer
+
+
+def tiny(method: str = "rolah", **kw: object) -> TrainConfig:
+    base = dict(
+        env_id="Hopper-v5",
+        method=method,
+        herd_size=3,
+        worst_k=1,
+        iterations=4,
+        batch_size=300,
+        adversary_batch_size=150,
+        envs_per_adversary=2,
+        hidden_sizes=(16, 16),
+        num_procs=1,
+        seed=5,
+    )
+    base.update(kw)
+    return TrainConfig(**base)  # type: ignore[arg-type]
+
+
+def flat_params(trainer: HerdTrainer) -> torch.Tensor:
+    modules = [trainer.agent, trainer.agent_value, *trainer.herd, *trainer.herd_values]
+    return torch.cat([p.detach().reshape(-1) for m in modules for p in m.parameters()])
+
+
+@pytest.mark.parametrize("method", ["rolah", "rap", "ppo-rarl"])
+def test_stop_and_resume_equals_an_uninterrupted_run(tmp_path: Path, method: str) -> None:
+    optimizer = "ppo" if method.startswith("ppo-") else "trpo"
+    config = tiny(method.removeprefix("ppo-"), optimizer=optimizer, ppo_epochs=2)
+    with HerdTrainer(config) as straight:
+        for _ in range(4):
+            straight.run_iteration()
+        expected = flat_params(straight)
+    with HerdTrainer(config) as first:
+        first.run_iteration()
+        first.run_iteration()
+        first.save_checkpoint(str(tmp_path / "ck.pt"))
+    with HerdTrainer.from_checkpoint(str(tmp_path / "ck.pt")) as resumed:
+        assert resumed.iteration == 2
+        resumed.run_iteration()
+        metrics = resumed.run_iteration()
+        got = flat_params(resumed)
+    assert metrics.iteration == 4
+    assert torch.equal(got, expected)
+
+
+def test_short_hopper_run_improves_the_return() -> None:
+    config = TrainConfig(
+        method="none",
+        iterations=10,
+        batch_size=2000,
+        envs_per_adversary=4,
+        hidden_sizes=(64, 64),
+        num_procs=1,
+        seed=0,
+    )
+    with HerdTrainer(config) as trainer:
+        returns = [trainer.run_iteration().undisturbed_return for _ in range(10)]
+    assert returns[0] is not None and returns[-1] is not None
+    first, last = returns[0], float(np.mean(returns[-2:]))  # type: ignore[arg-type]
+    assert last > 3 * first, returns
+
+
+def test_rolah_metrics_follow_the_worst_k(tmp_path: Path) -> None:
+    with HerdTrainer(tiny("rolah", herd_size=4, worst_k=2)) as trainer:
+        m = trainer.run_iteration()
+    assert len(m.adversary_returns) == 4 and len(m.adversary_returns_before) == 4
+    kth = sorted(m.adversary_returns)[1]
+    assert m.worst_k == [i for i, r in enumerate(m.adversary_returns) if r <= kth]
+    assert m.worst_k_mean == pytest.approx(np.mean([m.adversary_returns[i] for i in m.worst_k]))
+    before_kth = sorted(m.adversary_returns_before)[1]
+    assert m.updated_adversaries == [
+        i for i, r in enumerate(m.adversary_returns_before) if r <= before_kth
+    ]
+    assert m.env_steps == 4 * 150 + 5 * 150
+    json.dumps(m.to_dict())  # a plain record
+
+
+def test_none_has_no_herd_and_rarl_one_adversary() -> None:
+    with HerdTrainer(tiny("none")) as none, HerdTrainer(tiny("rarl")) as rarl:
+        mn, mr = none.run_iteration(), rarl.run_iteration()
+    assert none.m == 0 and mn.adversary_returns == [] and mn.updated_adversaries == []
+    assert rarl.m == 1 and mr.updated_adversaries == [0] and mr.agent_adversaries == [0]
+
+
+def test_checkpoint_is_a_weights_only_archive(tmp_path: Path) -> None:
+    path = tmp_path / "ck.pt"
+    with HerdTrainer(tiny()) as trainer:
+        trainer.run_iteration()
+        trainer.save_checkpoint(str(path))
+        agent_state = {k: v.clone() for k, v in trainer.agent.state_dict().items()}
+    raw = torch.load(path, weights_only=True)
+    assert raw["format"] == "rolah-checkpoint" and raw["version"] == 1
+    assert set(raw) >= {"agent", "herd", "herd_optimizers", "normalizer", "rng", "engine"}
+    assert len(raw["herd"]) == 3 and raw["iteration"] == 1
+    agent = load_agent(path)
+    for k, v in agent.policy.state_dict().items():
+        assert torch.equal(v, agent_state[k])
+    assert len(load_herd(path)) == 3
+    action = agent.act(np.zeros(11))
+    assert action.shape == (3,) and np.all(np.abs(action) <= 1)
+    assert not list(tmp_path.glob(".tmp-*")), "temp file left behind"
+
+
+def test_foreign_and_torn_files_are_refused(tmp_path: Path) -> None:
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    (tmp_path / "torn.pt").write_bytes(b"PK\x03\x04 not a zip")
+    for name in ("other.pt", "torn.pt"):
+        with pytest.raises(CheckpointError):
+            load_checkpoint(tmp_path / name)
+
+
+def test_invalid_config_names_the_field() -> None:
+    with pytest.raises(ConfigError) as err:
+        HerdTrainer(tiny(herd_size=3, worst_k=4))
+    assert err.value.field == "worst_k"
