@@ -70,27 +70,31 @@ def test_collections_are_deterministic_and_split_over_processes_alike() -> None:
     np.testing.assert_allclose(c1.agent_actions[0], a1.agent_actions[0], rtol=1e-4, atol=1e-5)
 
 
+def _cheetah_agent() -> HerdWeights:
+    torch.manual_seed(0)
+    agent = GaussianMLPPolicy(17, 6, (16,), init_log_std=-5.0)
+    return HerdWeights.pack(RunningNormalizer(17), agent, [])
+
+
 def test_training_episodes_run_on_across_collections() -> None:
-    _, _, w = _weights(m=0)
+    w = _cheetah_agent()  # HalfCheetah never terminates
     req = CollectRequest(adversary=np.array([NO_ADVERSARY]), seed=1, n_steps=3, horizon=1000)
-    with RolloutEngine("Hopper-v5", num_procs=1) as engine:
+    with RolloutEngine("HalfCheetah-v5", num_procs=1) as engine:
         first = engine.collect(req, w)
         second = engine.collect(req, w)
     assert first.final_obs is not None and second.obs is not None
-    if not first.terminated[-1, 0]:
-        # the next collection starts where the last one was cut
-        np.testing.assert_array_equal(second.obs[0, 0], first.final_obs[-1, 0])
-        assert (
-            second.partial_lengths[0] == first.partial_lengths[0] + 3 or second.episode_returns[0]
-        )
+    # the next collection starts where the last one was cut, same episode
+    np.testing.assert_array_equal(second.obs[0, 0], first.final_obs[-1, 0])
+    assert first.partial_lengths[0] == 3 and second.partial_lengths[0] == 6
+    assert second.partial_returns[0] == pytest.approx(
+        first.partial_returns[0] + second.rewards[:, 0].sum()
+    )
 
 
 def test_horizon_truncates_and_evaluation_runs_whole_episodes() -> None:
-    torch.manual_seed(0)
-    agent = GaussianMLPPolicy(17, 6, (16,), init_log_std=-5.0)
-    w = HerdWeights.pack(RunningNormalizer(17), agent, [])
+    w = _cheetah_agent()
     adversary = np.full(3, NO_ADVERSARY)
-    with RolloutEngine("Walker2d-v5", num_procs=1) as engine:
+    with RolloutEngine("HalfCheetah-v5", num_procs=1) as engine:
         r = engine.collect(CollectRequest(adversary=adversary, seed=0, n_steps=25, horizon=10), w)
         ev = engine.collect(
             CollectRequest(adversary=adversary, seed=0, n_episodes=2, horizon=7, record=False), w
