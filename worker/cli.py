@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("server.serve", "run the API server and worker processes"),
     "worker": ("worker.runner", "run one worker process that claims and runs jobs"),
     "evaluate": ("worker.rl.cli_evaluate", "evaluate a checkpoint's robustness"),
+    "report": ("worker.rl.cli_report", "put several runs' evaluations side by side"),
 }
 
 
