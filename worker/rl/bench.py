@@ -57,7 +57,9 @@ def bench_physics(env_id: str, threads: int, rollout: Rollout, req: CollectReque
     spec = ENV_SPECS[env_id]
     model = build_model(env_id)
     data = mujoco.MjData(model)
-    T, E = rollout.rewards.shape  # type: ignore[union-attr]
+    assert rollout.rewards is not None and rollout.agent_actions is not None
+    assert rollout.adversary_actions is not None
+    T, E = rollout.rewards.shape
     state_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     states = np.zeros((E, mujoco.mj_stateSize(model, state_spec)))
     rng = np.random.default_rng(0)
@@ -67,10 +69,10 @@ def bench_physics(env_id: str, threads: int, rollout: Rollout, req: CollectReque
     for i in range(E):
         reset_data(model, data, *task.reset_state(rng))
         mujoco.mj_getState(model, data, states[i], state_spec)
-    ctrl = np.clip(rollout.agent_actions, -1, 1).transpose(1, 0, 2)  # type: ignore[union-attr]
+    ctrl = np.clip(rollout.agent_actions, -1, 1).transpose(1, 0, 2)
     xfrc = np.zeros((E, T, model.nbody * 6))
     torso = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "torso")
-    force = np.clip(rollout.adversary_actions, -1, 1).transpose(1, 0, 2) * 1.25  # type: ignore[union-attr]
+    force = np.clip(rollout.adversary_actions, -1, 1).transpose(1, 0, 2) * 1.25
     xfrc[:, :, torso * 6 + 0] = force[..., 0]
     xfrc[:, :, torso * 6 + 2] = force[..., 1]
     control = np.repeat(np.concatenate([ctrl, xfrc], axis=2), spec.frame_skip, axis=1)

@@ -78,13 +78,12 @@ class GaussianMLPPolicy(nn.Module):
 
     def mlp_weights(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(W^T, b) per layer as float32 numpy, W^T of shape (in, out)."""
-        return [
-            (
-                layer.weight.detach().t().contiguous().numpy().astype(np.float32),
-                layer.bias.detach().numpy().astype(np.float32),
-            )
-            for layer in self.layers
-        ]
+        out = []
+        for layer in self.layers:
+            assert isinstance(layer, nn.Linear)
+            W = layer.weight.detach().t().contiguous().numpy().astype(np.float32)
+            out.append((W, layer.bias.detach().numpy().astype(np.float32)))
+        return out
 
 
 def gaussian_log_prob(

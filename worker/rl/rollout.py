@@ -210,7 +210,7 @@ def estimate_return(rollout: Rollout, envs: np.ndarray, horizon: int) -> float:
 
 def concat_rollouts(parts: list[Rollout]) -> Rollout:
     """Join rollouts along the env axis (shorter ones padded with zeros at the end)."""
-    arrays = {}
+    arrays: dict[str, np.ndarray | None] = {}
     for f in _TRAJECTORY_FIELDS:
         items = [getattr(p, f) for p in parts]
         if items[0] is None:
@@ -226,7 +226,7 @@ def concat_rollouts(parts: list[Rollout]) -> Rollout:
         partial_returns=np.concatenate([p.partial_returns for p in parts]),
         partial_lengths=np.concatenate([p.partial_lengths for p in parts]),
         norm=parts[0].norm,
-        **arrays,
+        **arrays,  # type: ignore[arg-type]
     )
 
 
