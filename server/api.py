@@ -1,0 +1,280 @@
+"""REST routes under /api/v1: jobs, their metrics, checkpoints and artifacts, workers."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Depends, Header, HTTPException, Path, Query, Response, status
+from fastapi.responses import FileResponse
+from sqlalchemy import func, select, text
+
+from server import queue
+from server.db import Database
+from server.deps import DataRootDep, DbDep, SettingsDep, require_token
+from server.files import FileMismatch, UnsafePath, verified_file
+from server.models import Artifact, Checkpoint, Job, JobEvent, JobKind, JobStatus, Metric, Worker
+from server.schemas import (
+    ArtifactPublic,
+    CheckpointPublic,
+    EvaluateJobCreate,
+    EventPublic,
+    Health,
+    JobCreate,
+    JobPublic,
+    JobsPublic,
+    MetricPublic,
+    MetricsPublic,
+    Progress,
+    TrainJobCreate,
+    WorkerPublic,
+)
+from server.specs import evaluate_spec, train_spec
+
+API = "/api/v1"
+public = APIRouter(prefix=API)
+router = APIRouter(prefix=API, dependencies=[Depends(require_token)])
+
+MAX_ID = 2**63 - 1  # SQLite INTEGER; larger ids are a 422, not an overflow
+JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="job id")]
+
+
+def job_public(job: Job) -> JobPublic:
+    total = job.total_iterations
+    fraction = round(job.iteration / total, 4) if total else None
+    return JobPublic(
+        id=job.id, kind=job.kind, name=job.name, status=job.status, spec=job.spec,
+        attempt=job.attempt, crash_count=job.crash_count, max_retries=job.max_retries,
+        progress=Progress(iteration=job.iteration, total=total, fraction=fraction),
+        worker_id=job.worker_id, cancel_requested=job.cancel_requested, error=job.error,
+        result=job.result, created_at=job.created_at, updated_at=job.updated_at,
+        started_at=job.started_at, finished_at=job.finished_at,
+        lease_expires_at=job.lease_expires_at,
+    )  # fmt: skip
+
+
+def _get_job(db: Database, job_id: JobId) -> Job:
+    with db.read() as s:
+        job = s.get(Job, job_id)
+    if job is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no job {job_id}")
+    return job
+
+
+@public.get("/health", response_model=Health, tags=["service"])
+def health(db: DbDep) -> Health:
+    """Liveness and database reachability; the only route without auth."""
+    from server import __version__
+
+    with db.read() as s:
+        s.execute(text("SELECT 1"))
+    return Health(status="ok", database="ok", version=__version__)
+
+
+@router.post("/jobs", status_code=status.HTTP_201_CREATED, response_model=JobPublic, tags=["jobs"])
+def submit_job(
+    payload: Annotated[JobCreate, Body()],
+    db: DbDep,
+    settings: SettingsDep,
+    response: Response,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> JobPublic:
+    """Queue a `train` or an `evaluate` job. Same Idempotency-Key and body: the same job."""
+    if isinstance(payload, TrainJobCreate):
+        spec, total = train_spec(payload.config), payload.config.iterations
+    else:
+        spec, total = evaluate_spec(db, payload), None
+    body = json.dumps(payload.model_dump(mode="json"), sort_keys=True)
+    try:
+        job, created = queue.enqueue(
+            db, payload.kind, spec, name=payload.name, total_iterations=total,
+            max_retries=settings.max_retries, idempotency_key=idempotency_key,
+            request_hash=hashlib.sha256(body.encode()).hexdigest(),
+            max_queued=settings.max_queued_jobs,
+        )  # fmt: skip
+    except queue.QueueFull as e:
+        raise HTTPException(429, detail=str(e), headers={"Retry-After": "30"}) from e
+    except queue.IdempotencyConflict as e:
+        raise HTTPException(422, detail=str(e)) from e
+    if not created:
+        response.status_code = status.HTTP_200_OK
+        response.headers["Idempotent-Replayed"] = "true"
+    return job_public(job)
+
+
+@router.get("/jobs", response_model=JobsPublic, tags=["jobs"])
+def list_jobs(
+    db: DbDep,
+    status_: Annotated[JobStatus | None, Query(alias="status")] = None,
+    kind: JobKind | None = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+) -> JobsPublic:
+    """Jobs, newest first, optionally filtered by status and kind."""
+    where = []
+    if status_ is not None:
+        where.append(Job.status == status_)
+    if kind is not None:
+        where.append(Job.kind == kind)
+    with db.read() as s:
+        count = s.scalar(select(func.count()).select_from(Job).where(*where)) or 0
+        jobs = s.scalars(
+            select(Job).where(*where).order_by(Job.id.desc()).limit(limit).offset(offset)
+        ).all()
+    return JobsPublic(items=[job_public(j) for j in jobs], count=count, limit=limit, offset=offset)
+
+
+@router.get("/jobs/{job_id}", response_model=JobPublic, tags=["jobs"])
+def get_job(job_id: JobId, db: DbDep) -> JobPublic:
+    """One job: status, progress, attempt, timings, error, result."""
+    return job_public(_get_job(db, job_id))
+
+
+@router.post("/jobs/{job_id}/cancel", response_model=JobPublic, tags=["jobs"])
+def cancel_job(job_id: JobId, db: DbDep) -> JobPublic:
+    """Cancel: a queued job at once, a running one within an iteration. 409 if finished."""
+    try:
+        return job_public(queue.request_cancel(db, job_id))
+    except queue.JobNotFound as e:
+        raise HTTPException(404, detail=str(e)) from e
+    except queue.JobFinished as e:
+        raise HTTPException(409, detail=str(e)) from e
+
+
+@router.get("/jobs/{job_id}/events", response_model=list[EventPublic], tags=["jobs"])
+def job_events(job_id: JobId, db: DbDep) -> list[EventPublic]:
+    """Every status transition of the job, oldest first."""
+    _get_job(db, job_id)
+    with db.read() as s:
+        rows = s.scalars(select(JobEvent).where(JobEvent.job_id == job_id).order_by(JobEvent.id))
+        return [EventPublic.model_validate(r, from_attributes=True) for r in rows]
+
+
+@router.get("/jobs/{job_id}/metrics", response_model=MetricsPublic, tags=["metrics"])
+def job_metrics(
+    job_id: JobId,
+    db: DbDep,
+    after: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+) -> MetricsPublic:
+    """Per-iteration records with iteration > `after`, oldest first."""
+    _get_job(db, job_id)
+    with db.read() as s:
+        rows = s.scalars(
+            select(Metric)
+            .where(Metric.job_id == job_id, Metric.iteration > after)
+            .order_by(Metric.iteration)
+            .limit(limit)
+        ).all()
+    items = [MetricPublic.model_validate(r, from_attributes=True) for r in rows]
+    return MetricsPublic(items=items, next_after=items[-1].iteration if items else None)
+
+
+def _checkpoint_public(c: Checkpoint) -> CheckpointPublic:
+    return CheckpointPublic(
+        id=c.id, job_id=c.job_id, iteration=c.iteration, attempt=c.attempt, size=c.size,
+        sha256=c.sha256, created_at=c.created_at,
+        download_url=f"{API}/jobs/{c.job_id}/checkpoints/{c.iteration}",
+    )  # fmt: skip
+
+
+@router.get("/jobs/{job_id}/checkpoints", response_model=list[CheckpointPublic], tags=["files"])
+def list_checkpoints(job_id: JobId, db: DbDep) -> list[CheckpointPublic]:
+    """The job's complete checkpoints, by iteration."""
+    _get_job(db, job_id)
+    with db.read() as s:
+        rows = s.scalars(
+            select(Checkpoint).where(Checkpoint.job_id == job_id).order_by(Checkpoint.iteration)
+        ).all()
+    return [_checkpoint_public(c) for c in rows]
+
+
+def _send(root: DataRootDep, path: str, size: int, sha256: str, filename: str) -> FileResponse:
+    try:
+        full = verified_file(root, path, size, sha256)
+    except UnsafePath as e:
+        raise HTTPException(403, detail=f"refusing to serve this file: {e}") from e
+    except FileMismatch as e:
+        raise HTTPException(410, detail=f"file no longer matches its record: {e}") from e
+    return FileResponse(
+        full, filename=filename, media_type="application/octet-stream",
+        headers={"X-Checkpoint-SHA256": sha256, "ETag": f'"{sha256}"'},
+    )  # fmt: skip
+
+
+def _checkpoint_download(root: DataRootDep, c: Checkpoint | None, what: str) -> FileResponse:
+    if c is None:
+        raise HTTPException(404, detail=what)
+    name = f"job-{c.job_id}-iter-{c.iteration:04d}.pt"
+    return _send(root, c.path, c.size, c.sha256, name)
+
+
+@router.get("/jobs/{job_id}/checkpoints/latest", tags=["files"], response_class=FileResponse)
+def download_latest_checkpoint(job_id: JobId, db: DbDep, root: DataRootDep) -> FileResponse:
+    """The newest checkpoint; `curl -OJ` saves it as job-ID-iter-NNNN.pt."""
+    _get_job(db, job_id)
+    c = queue.latest_checkpoint(db, job_id)
+    return _checkpoint_download(root, c, f"job {job_id} has no checkpoint yet")
+
+
+@router.get("/jobs/{job_id}/checkpoints/{iteration}", tags=["files"], response_class=FileResponse)
+def download_checkpoint(
+    job_id: JobId, iteration: Annotated[int, Path(ge=0, le=MAX_ID)], db: DbDep, root: DataRootDep
+) -> FileResponse:
+    """The checkpoint written after `iteration`; sha256 in X-Checkpoint-SHA256."""
+    _get_job(db, job_id)
+    with db.read() as s:
+        c = s.scalars(
+            select(Checkpoint).where(Checkpoint.job_id == job_id, Checkpoint.iteration == iteration)
+        ).first()
+    return _checkpoint_download(root, c, f"job {job_id} has no checkpoint at iteration {iteration}")
+
+
+def _artifact_public(a: Artifact) -> ArtifactPublic:
+    return ArtifactPublic(
+        id=a.id, job_id=a.job_id, name=a.name, content_type=a.content_type, size=a.size,
+        sha256=a.sha256, created_at=a.created_at,
+        download_url=f"{API}/jobs/{a.job_id}/artifacts/{a.id}",
+    )  # fmt: skip
+
+
+@router.get("/jobs/{job_id}/artifacts", response_model=list[ArtifactPublic], tags=["files"])
+def list_artifacts(job_id: JobId, db: DbDep) -> list[ArtifactPublic]:
+    """Output files of the job (evaluation results, plots, videos)."""
+    _get_job(db, job_id)
+    with db.read() as s:
+        rows = s.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.id))
+        return [_artifact_public(a) for a in rows]
+
+
+@router.get("/jobs/{job_id}/artifacts/{artifact_id}", tags=["files"], response_class=FileResponse)
+def download_artifact(
+    job_id: JobId, artifact_id: Annotated[int, Path(ge=1, le=MAX_ID)], db: DbDep, root: DataRootDep
+) -> FileResponse:
+    """One artifact by id (ids of other jobs' artifacts are 404 here)."""
+    _get_job(db, job_id)
+    with db.read() as s:
+        a = s.get(Artifact, artifact_id)
+    if a is None or a.job_id != job_id:
+        raise HTTPException(404, detail=f"job {job_id} has no artifact {artifact_id}")
+    return _send(root, a.path, a.size, a.sha256, f"job-{job_id}-{a.name}")
+
+
+@router.get("/workers", response_model=list[WorkerPublic], tags=["service"])
+def list_workers(db: DbDep, settings: SettingsDep) -> list[WorkerPublic]:
+    """Worker processes and their last heartbeat; `alive` if seen within one lease."""
+    now = time.time()
+    with db.read() as s:
+        rows = s.scalars(select(Worker).order_by(Worker.started_at)).all()
+    return [_worker_public(w, now, settings.lease_s) for w in rows]
+
+
+def _worker_public(w: Worker, now: float, lease_s: float) -> WorkerPublic:
+    alive = w.state != "stopped" and now - w.last_seen_at <= lease_s
+    data: dict[str, Any] = {c: getattr(w, c) for c in WorkerPublic.model_fields if c != "alive"}
+    return WorkerPublic(**data, alive=alive)
+
+
+__all__ = ["public", "router", "EvaluateJobCreate"]

@@ -1,0 +1,131 @@
+"""`create_app(settings)`: the FastAPI app, its middleware, error handlers and reaper."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+from collections.abc import AsyncIterator
+from typing import Any
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
+from starlette.concurrency import run_in_threadpool
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from server import __version__, queue
+from server.api import public, router
+from server.db import Database, upgrade
+from server.settings import Settings, ensure_token
+
+log = logging.getLogger("rolah.server")
+
+
+class BodyLimit:
+    """413 for request bodies over `max_bytes`, declared or streamed (PROMISES.md 14)."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope["headers"]).get(b"content-length")
+        if declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes):
+            await self._too_large(scope, receive, send)
+            return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            seen += len(message.get("body", b""))
+            if seen > self.max_bytes:
+                raise HTTPException(413, detail=self._detail())
+            return message
+
+        await self.app(scope, limited, send)
+
+    def _detail(self) -> str:
+        return f"request body larger than {self.max_bytes} bytes"
+
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
+        response = JSONResponse({"detail": self._detail()}, status_code=413)
+        await response(scope, receive, send)
+
+
+async def _db_busy(request: Request, exc: Exception) -> JSONResponse:
+    text = str(exc).lower()
+    if "locked" in text or "busy" in text:
+        return JSONResponse(
+            {"detail": "database busy; retry shortly"},
+            status_code=503,
+            headers={"Retry-After": "2"},
+        )
+    raise exc
+
+
+def _json_safe(value: Any) -> Any:
+    """Validation errors echo the input: NaN and infinities become strings, not a 500."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+async def _invalid_request(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    errors = _json_safe(jsonable_encoder(exc.errors()))
+    return JSONResponse({"detail": errors}, status_code=422)
+
+
+async def _reaper(db: Database, interval_s: float) -> None:
+    while True:
+        await asyncio.sleep(interval_s)
+        try:
+            for r in await run_in_threadpool(queue.reap, db):
+                log.warning("reaper: job %s attempt %s -> %s", r.job_id, r.attempt, r.new_status)
+        except OperationalError as e:  # busy: try again next round
+            log.warning("reaper: %s", e)
+
+
+def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> FastAPI:
+    """The API app. Migrates the database to head at startup and runs the lease reaper."""
+    settings = settings or Settings()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await run_in_threadpool(upgrade, app.state.db)
+        task = asyncio.create_task(_reaper(db, settings.reaper_interval_s)) if run_reaper else None
+        yield
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        db.dispose()
+
+    app = FastAPI(title="ROLAH job service", version=__version__, lifespan=lifespan)
+    db = Database(settings.resolved_database_url, settings.busy_timeout_ms)
+    app.state.settings, app.state.db = settings, db
+    app.state.data_root = settings.ensure_data_dir()
+    app.state.token = ensure_token(settings)
+    app.include_router(public)
+    app.include_router(router)
+    app.add_exception_handler(OperationalError, _db_busy)
+    app.add_exception_handler(RequestValidationError, _invalid_request)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type", "Idempotency-Key"],
+        )  # fmt: skip
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    return app

@@ -1,0 +1,438 @@
+"""The job queue as plain functions over the database (procrastinate's shape).
+
+enqueue, claim, heartbeat, finish, release, request_cancel, reap, and the
+fenced effects record_metric / record_checkpoint / record_artifact. Every
+write a worker makes is conditional on its `Lease` (job id, attempt, lease
+token) and the job still running: a worker whose lease was taken over gets
+`LeaseLost` and must stop. This module imports no FastAPI, so a worker never
+loads the web stack.
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from dataclasses import dataclass
+from typing import Any, cast
+
+from sqlalchemy import (
+    ColumnElement,
+    CursorResult,
+    Table,
+    bindparam,
+    delete,
+    func,
+    insert,
+    select,
+    update,
+)
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.db import Database
+from server.models import (
+    TERMINAL,
+    Artifact,
+    Checkpoint,
+    Job,
+    JobEvent,
+    JobStatus,
+    Metric,
+    Worker,
+)
+
+
+class QueueError(Exception):
+    """Base of the queue's errors."""
+
+
+class LeaseLost(QueueError):
+    """The job is no longer this worker's (lease expired and reaped, cancelled, finished)."""
+
+
+class QueueFull(QueueError):
+    """Too many queued jobs."""
+
+
+class IdempotencyConflict(QueueError):
+    """An Idempotency-Key reused with another request body."""
+
+
+class JobNotFound(QueueError):
+    pass
+
+
+class JobFinished(QueueError):
+    """The job is already in a terminal state."""
+
+
+@dataclass(frozen=True)
+class Lease:
+    """A worker's claim on one attempt of a job; every worker write carries it."""
+
+    job_id: int
+    attempt: int
+    token: str
+
+
+def _now(now: float | None) -> float:
+    return time.time() if now is None else now
+
+
+JOBS = cast(Table, Job.__table__)  # Core: the ORM costs most of a claim otherwise
+EVENTS = cast(Table, JobEvent.__table__)
+
+
+def _event(
+    s: Session, job_id: int, old: str | None, new: str, attempt: int, at: float, msg: str | None
+) -> None:
+    values = {
+        "job_id": job_id, "from_status": old, "to_status": new, "attempt": attempt, "at": at,
+        "message": msg,
+    }  # fmt: skip
+    s.execute(insert(EVENTS), values)
+
+
+_FENCE: tuple[ColumnElement[bool], ...] = (
+    JOBS.c.id == bindparam("f_id"),
+    JOBS.c.attempt == bindparam("f_attempt"),
+    JOBS.c.lease_token == bindparam("f_token"),
+    JOBS.c.status == JobStatus.running.value,
+)
+
+
+def _touch(s: Session, lease: Lease, now: float, **values: Any) -> bool:
+    """Fenced update of the job row; returns its cancel flag or raises LeaseLost."""
+    stmt = update(JOBS).where(*_FENCE).values(updated_at=now, **values)
+    params = {"f_id": lease.job_id, "f_attempt": lease.attempt, "f_token": lease.token}
+    row = s.execute(stmt.returning(JOBS.c.cancel_requested), params).first()
+    if row is None:
+        raise LeaseLost(f"job {lease.job_id} attempt {lease.attempt}: lease lost")
+    return bool(row[0])
+
+
+# --- submitting -------------------------------------------------------------------------
+
+
+def enqueue(
+    db: Database,
+    kind: str,
+    spec: dict[str, Any],
+    *,
+    name: str | None = None,
+    total_iterations: int | None = None,
+    max_retries: int = 3,
+    idempotency_key: str | None = None,
+    request_hash: str | None = None,
+    max_queued: int | None = None,
+    now: float | None = None,
+) -> tuple[Job, bool]:
+    """Queue a job; returns (job, created). An Idempotency-Key replay returns the first job."""
+    t = _now(now)
+    try:
+        with db.write() as s:
+            if max_queued is not None:
+                queued = s.scalar(select(func.count()).where(Job.status == JobStatus.queued))
+                if (queued or 0) >= max_queued:
+                    raise QueueFull(f"{queued} jobs queued; the limit is {max_queued}")
+            job = Job(
+                kind=kind, spec=spec, name=name, status=JobStatus.queued, attempt=0,
+                crash_count=0, max_retries=max_retries, cancel_requested=False, iteration=0,
+                total_iterations=total_iterations, idempotency_key=idempotency_key,
+                request_hash=request_hash, created_at=t, updated_at=t,
+            )  # fmt: skip
+            s.add(job)
+            s.flush()
+            _event(s, job.id, None, JobStatus.queued, 0, t, "submitted")
+        return job, True
+    except IntegrityError:
+        if idempotency_key is None:
+            raise
+    return _replay(db, idempotency_key, request_hash), False
+
+
+def _replay(db: Database, key: str, request_hash: str | None) -> Job:
+    with db.read() as s:
+        job = s.scalars(select(Job).where(Job.idempotency_key == key)).one()
+    if job.request_hash != request_hash:
+        raise IdempotencyConflict(f"Idempotency-Key {key!r} was used with another request body")
+    return job
+
+
+def request_cancel(db: Database, job_id: int, now: float | None = None) -> Job:
+    """Cancel a queued job at once; flag a running one (its worker stops within an iteration)."""
+    t = _now(now)
+    with db.write() as s:
+        job = s.get(Job, job_id)
+        if job is None:
+            raise JobNotFound(f"no job {job_id}")
+        if job.status in TERMINAL:
+            raise JobFinished(f"job {job_id} already {job.status}")
+        if job.status == JobStatus.queued:
+            job.status, job.finished_at = JobStatus.cancelled, t
+            _event(s, job_id, JobStatus.queued, JobStatus.cancelled, job.attempt, t, "cancelled")
+        elif not job.cancel_requested:
+            _event(s, job_id, job.status, job.status, job.attempt, t, "cancel requested")
+        job.cancel_requested, job.updated_at = True, t
+    return job
+
+
+# --- the worker's side ------------------------------------------------------------------
+
+
+def claim(
+    db: Database, worker_id: str, lease_s: float, now: float | None = None
+) -> tuple[Lease, Job] | None:
+    """Take the oldest queued job: one UPDATE ... RETURNING in a BEGIN IMMEDIATE transaction."""
+    t = _now(now)
+    token = secrets.token_hex(16)
+    oldest = (
+        select(JOBS.c.id)
+        .where(JOBS.c.status == JobStatus.queued.value)
+        .order_by(JOBS.c.id)
+        .limit(1)
+        .with_for_update(skip_locked=True)  # PostgreSQL; SQLite's write lock does this
+        .scalar_subquery()
+    )
+    stmt = (
+        update(JOBS)
+        .where(JOBS.c.id == oldest, JOBS.c.status == JobStatus.queued.value)
+        .values(
+            status=JobStatus.running.value,
+            attempt=JOBS.c.attempt + 1,
+            lease_token=token,
+            lease_expires_at=t + lease_s,
+            worker_id=worker_id,
+            updated_at=t,
+            started_at=func.coalesce(JOBS.c.started_at, t),
+        )  # fmt: skip
+        .returning(*JOBS.c)
+    )
+    with db.write() as s:
+        row = s.execute(stmt).first()
+        if row is None:
+            return None
+        job = Job(**row._asdict())
+        _event(s, job.id, JobStatus.queued, JobStatus.running, job.attempt, t, worker_id)
+    return Lease(job.id, job.attempt, token), job
+
+
+def heartbeat(db: Database, lease: Lease, lease_s: float, now: float | None = None) -> bool:
+    """Extend the lease; returns True when a cancel was requested. Raises LeaseLost."""
+    t = _now(now)
+    with db.write() as s:
+        return _touch(s, lease, t, lease_expires_at=t + lease_s)
+
+
+def finish(
+    db: Database,
+    lease: Lease,
+    status: JobStatus,
+    *,
+    error: str | None = None,
+    result: dict[str, Any] | None = None,
+    now: float | None = None,
+) -> None:
+    """End the attempt as succeeded, failed or cancelled (fenced)."""
+    if status not in TERMINAL:
+        raise ValueError(f"finish needs a terminal status, got {status}")
+    t = _now(now)
+    with db.write() as s:
+        _touch(
+            s, lease, t, status=status, error=error, result=result, finished_at=t,
+            lease_token=None, lease_expires_at=None,
+        )  # fmt: skip
+        _event(s, lease.job_id, JobStatus.running, status, lease.attempt, t, error)
+
+
+def release(db: Database, lease: Lease, reason: str, now: float | None = None) -> None:
+    """Give the job back to the queue without counting a crash (worker shutting down)."""
+    t = _now(now)
+    with db.write() as s:
+        _touch(s, lease, t, status=JobStatus.queued, lease_token=None, lease_expires_at=None)
+        _event(s, lease.job_id, JobStatus.running, JobStatus.queued, lease.attempt, t, reason)
+
+
+def record_metric(
+    db: Database, lease: Lease, iteration: int, data: dict[str, Any], now: float | None = None
+) -> bool:
+    """Store one iteration's metrics; insert-or-ignore on (job, iteration). True if new."""
+    t = _now(now)
+    with db.write() as s:
+        _touch(s, lease, t, iteration=iteration)
+        values = {
+            "job_id": lease.job_id, "iteration": iteration, "attempt": lease.attempt,
+            "data": data, "created_at": t,
+        }  # fmt: skip
+        stmt = _insert_ignore(s, Metric, values, ["job_id", "iteration"])
+        return bool(cast(CursorResult[Any], s.execute(stmt)).rowcount)
+
+
+def _insert_ignore(s: Session, model: type, values: dict[str, Any], keys: list[str]) -> Any:
+    dialect = s.get_bind().dialect.name
+    if dialect == "sqlite":
+        from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+
+        return sqlite_insert(model).values(**values).on_conflict_do_nothing(index_elements=keys)
+    if dialect == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert as pg_insert
+
+        return pg_insert(model).values(**values).on_conflict_do_nothing(index_elements=keys)
+    return insert(model).values(**values)
+
+
+def record_checkpoint(
+    db: Database,
+    lease: Lease,
+    iteration: int,
+    path: str,
+    size: int,
+    sha256: str,
+    now: float | None = None,
+) -> tuple[Checkpoint, str | None]:
+    """Register a complete checkpoint file (after its atomic save); returns (row, replaced path).
+
+    A row for the same iteration from an earlier attempt is replaced: the file
+    it named is the caller's to delete.
+    """
+    t = _now(now)
+    with db.write() as s:
+        _touch(s, lease, t)
+        old = s.scalars(
+            select(Checkpoint).where(
+                Checkpoint.job_id == lease.job_id, Checkpoint.iteration == iteration
+            )
+        ).first()
+        replaced = old.path if old is not None and old.path != path else None
+        if old is not None:
+            s.delete(old)
+            s.flush()
+        row = Checkpoint(
+            job_id=lease.job_id, iteration=iteration, attempt=lease.attempt, path=path,
+            size=size, sha256=sha256, created_at=t,
+        )  # fmt: skip
+        s.add(row)
+    return row, replaced
+
+
+def prune_checkpoints(db: Database, lease: Lease, keep: int) -> list[str]:
+    """Drop all but the newest `keep` checkpoint rows (0 keeps all); returns their paths."""
+    if keep <= 0:
+        return []
+    with db.write() as s:
+        _touch(s, lease, _now(None))
+        old = s.scalars(
+            select(Checkpoint)
+            .where(Checkpoint.job_id == lease.job_id)
+            .order_by(Checkpoint.iteration.desc())
+            .offset(keep)
+        ).all()
+        paths = [c.path for c in old]
+        if old:
+            s.execute(delete(Checkpoint).where(Checkpoint.id.in_([c.id for c in old])))
+    return paths
+
+
+def record_artifact(
+    db: Database,
+    lease: Lease,
+    name: str,
+    path: str,
+    size: int,
+    sha256: str,
+    content_type: str,
+    now: float | None = None,
+) -> Artifact:
+    """Register an output file of the job (fenced; a re-run's file replaces the row)."""
+    t = _now(now)
+    with db.write() as s:
+        _touch(s, lease, t)
+        s.execute(delete(Artifact).where(Artifact.job_id == lease.job_id, Artifact.name == name))
+        row = Artifact(
+            job_id=lease.job_id, name=name, attempt=lease.attempt, path=path, size=size,
+            sha256=sha256, content_type=content_type, created_at=t,
+        )  # fmt: skip
+        s.add(row)
+    return row
+
+
+def latest_checkpoint(db: Database, job_id: int) -> Checkpoint | None:
+    with db.read() as s:
+        return s.scalars(
+            select(Checkpoint)
+            .where(Checkpoint.job_id == job_id)
+            .order_by(Checkpoint.iteration.desc())
+            .limit(1)
+        ).first()
+
+
+# --- the reaper -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Reaped:
+    job_id: int
+    attempt: int
+    new_status: JobStatus
+
+
+def reap(db: Database, now: float | None = None) -> list[Reaped]:
+    """Re-queue running jobs whose lease expired; fail them past their retry cap.
+
+    A job with a cancel request is cancelled, never retried.
+    """
+    t = _now(now)
+    out: list[Reaped] = []
+    with db.write() as s:
+        expired = s.scalars(
+            select(Job).where(Job.status == JobStatus.running, Job.lease_expires_at < t)
+        ).all()
+        for job in expired:
+            out.append(_reap_one(s, job, t))
+        s.execute(
+            update(Worker)
+            .where(Worker.state != "stopped", Worker.last_seen_at < t - 600)
+            .values(state="lost")
+        )
+    return out
+
+
+def _reap_one(s: Session, job: Job, t: float) -> Reaped:
+    crashes = job.crash_count + 1
+    if job.cancel_requested:
+        new, msg = JobStatus.cancelled, "cancelled (worker lost)"
+    elif crashes > job.max_retries:
+        new = JobStatus.failed
+        msg = f"worker lost {crashes} times (lease expired); retry limit {job.max_retries} reached"
+    else:
+        new, msg = JobStatus.queued, f"lease expired (worker {job.worker_id} lost); re-queued"
+    job.status, job.crash_count, job.updated_at = new, crashes, t
+    job.lease_token, job.lease_expires_at = None, None
+    if new != JobStatus.queued:
+        job.finished_at = t
+        job.error = msg if new == JobStatus.failed else job.error
+    _event(s, job.id, JobStatus.running, new, job.attempt, t, msg)
+    return Reaped(job.id, job.attempt, new)
+
+
+# --- workers ----------------------------------------------------------------------------
+
+
+def worker_seen(
+    db: Database,
+    worker_id: str,
+    *,
+    hostname: str,
+    pid: int,
+    state: str,
+    job_id: int | None,
+    now: float | None = None,
+) -> None:
+    """Upsert the worker's heartbeat row."""
+    t = _now(now)
+    with db.write() as s:
+        row = s.get(Worker, worker_id)
+        if row is None:
+            row = Worker(id=worker_id, hostname=hostname, pid=pid, started_at=t)
+            s.add(row)
+        row.state, row.job_id, row.last_seen_at = state, job_id, t

@@ -1,0 +1,231 @@
+"""`rolah serve`: the API (uvicorn) and N worker processes, stopped together.
+
+The parent process migrates the database, creates the token (printed once),
+starts `rolah worker` children, runs uvicorn with the lease reaper in its
+lifespan, restarts a worker that dies, and on SIGINT/SIGTERM stops uvicorn,
+sends SIGTERM to every worker, waits `--grace` seconds, then SIGKILLs the rest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from types import FrameType
+
+from server.settings import Settings, ensure_token, settings_from_args
+
+log = logging.getLogger("rolah.serve")
+
+FLAGS = {
+    "host": "--host",
+    "port": "--port",
+    "data_dir": "--data-dir",
+    "database_url": "--database-url",
+    "lease_s": "--lease-seconds",
+    "reaper_interval_s": "--reaper-interval",
+    "max_retries": "--max-retries",
+    "max_queued_jobs": "--max-queued",
+    "poll_interval_s": "--poll-interval",
+    "cancel_grace_s": "--cancel-grace",
+    "keep_checkpoints": "--keep-checkpoints",
+}
+
+
+def default_workers() -> int:
+    return max(1, (os.cpu_count() or 2) // 2)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rolah serve", description="Run the API and worker processes.")
+    p.add_argument(
+        "--host", dest="host", metavar="HOST", help="bind address (ROLAH_HOST, default 127.0.0.1)"
+    )
+    p.add_argument(
+        "--port",
+        dest="port",
+        metavar="PORT",
+        type=int,
+        help="port (ROLAH_PORT, default 8000; 0 picks one)",
+    )
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: cores/2)")
+    p.add_argument(
+        "--data-dir",
+        dest="data_dir",
+        metavar="DATA_DIR",
+        help="data dir (ROLAH_DATA_DIR, default ./rolah-data)",
+    )
+    p.add_argument(
+        "--database-url",
+        dest="database_url",
+        metavar="DATABASE_URL",
+        help="database URL (ROLAH_DATABASE_URL)",
+    )
+    p.add_argument(
+        "--lease-seconds",
+        dest="lease_s",
+        metavar="LEASE_SECONDS",
+        type=float,
+        help="job lease (ROLAH_LEASE_S)",
+    )
+    p.add_argument(
+        "--reaper-interval",
+        dest="reaper_interval_s",
+        metavar="REAPER_INTERVAL",
+        type=float,
+        help="seconds between lease reaps",
+    )
+    p.add_argument(
+        "--max-retries",
+        dest="max_retries",
+        metavar="MAX_RETRIES",
+        type=int,
+        help="crash retries per job",
+    )
+    p.add_argument(
+        "--max-queued",
+        dest="max_queued_jobs",
+        metavar="MAX_QUEUED",
+        type=int,
+        help="queued jobs before submissions get 429",
+    )
+    p.add_argument(
+        "--poll-interval",
+        dest="poll_interval_s",
+        metavar="POLL_INTERVAL",
+        type=float,
+        help="idle workers' seconds between claims",
+    )
+    p.add_argument(
+        "--cancel-grace",
+        dest="cancel_grace_s",
+        metavar="CANCEL_GRACE",
+        type=float,
+        help="seconds before a cancel is forced",
+    )
+    p.add_argument(
+        "--keep-checkpoints",
+        dest="keep_checkpoints",
+        metavar="KEEP_CHECKPOINTS",
+        type=int,
+        help="checkpoints kept per job (0: all)",
+    )
+    p.add_argument("--grace", type=float, default=10.0, help="seconds workers get to stop")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+class Supervisor:
+    """The worker children: start, restart when one dies, stop (TERM, wait, KILL)."""
+
+    def __init__(self, settings: Settings, count: int, log_level: str) -> None:
+        self.settings, self.count, self.log_level = settings, count, log_level
+        self.children: list[subprocess.Popen[bytes]] = []
+        self.stopping = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="supervisor", daemon=True)
+
+    def _env(self) -> dict[str, str]:
+        env = dict(os.environ)
+        for name, value in self.settings.model_dump(exclude_none=True).items():
+            if isinstance(value, str | int | float) or hasattr(value, "__fspath__"):
+                env[f"ROLAH_{name.upper()}"] = str(value)
+        env["ROLAH_DATA_DIR"] = str(self.settings.data_dir.resolve())
+        env["ROLAH_DATABASE_URL"] = self.settings.resolved_database_url
+        env["ROLAH_PARENT_PID"] = str(os.getpid())
+        env.setdefault("OMP_NUM_THREADS", "1")  # workers share the cores: one torch thread each
+        return env
+
+    def _spawn(self) -> subprocess.Popen[bytes]:
+        cmd = [sys.executable, "-m", "worker.runner", "--log-level", self.log_level]
+        child = subprocess.Popen(cmd, env=self._env(), start_new_session=True)
+        log.info("started worker pid %s", child.pid)
+        return child
+
+    def start(self) -> None:
+        self.children = [self._spawn() for _ in range(self.count)]
+        self._thread.start()
+
+    def _watch(self) -> None:
+        while not self.stopping.wait(1.0):
+            for i, child in enumerate(self.children):
+                if child.poll() is not None and not self.stopping.is_set():
+                    log.warning(
+                        "worker pid %s exited (%s); restarting", child.pid, child.returncode
+                    )
+                    self.children[i] = self._spawn()
+
+    def stop(self, grace: float) -> None:
+        self.stopping.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        for child in self.children:
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for child in self.children:
+            try:
+                child.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("worker pid %s ignored SIGTERM; killing it", child.pid)
+                child.kill()
+                child.wait()
+
+
+def run(settings: Settings, workers: int, grace: float, log_level: str) -> int:
+    import uvicorn
+
+    from server.app import create_app
+    from server.db import Database, upgrade
+
+    db = Database(settings.resolved_database_url, settings.busy_timeout_ms)
+    upgrade(db)
+    db.dispose()
+    ensure_token(settings)
+    app = create_app(settings)
+    supervisor = Supervisor(settings, workers, log_level)
+    supervisor.start()
+    signals: list[int] = []
+
+    def remember(signum: int, _frame: FrameType | None) -> None:
+        signals.append(signum)  # uvicorn re-raises the signal it handled after it stops
+
+    previous = {s: signal.signal(s, remember) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        config = uvicorn.Config(
+            app, host=settings.host, port=settings.port, log_level=log_level.lower()
+        )
+        uvicorn.Server(config).run()
+    finally:
+        supervisor.stop(grace)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    log.info("stopped")
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    p = parser()
+    try:
+        args = p.parse_args(argv)
+        settings = settings_from_args(args, FLAGS)
+    except SystemExit as e:
+        if isinstance(e.code, str):
+            print(f"{p.prog}: {e.code}", file=sys.stderr)
+            return 2
+        return int(e.code or 0)
+    workers = default_workers() if args.workers is None else args.workers
+    if not 0 <= workers <= 256:
+        print(f"{p.prog}: error: --workers: must be between 0 and 256", file=sys.stderr)
+        return 2
+    if args.grace < 0:
+        print(f"{p.prog}: error: --grace: must be at least 0", file=sys.stderr)
+        return 2
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(levelname)s [serve %(process)d] %(message)s"
+    )
+    return run(settings, workers, args.grace, args.log_level)

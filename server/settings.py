@@ -1,0 +1,91 @@
+"""Service settings, read from `ROLAH_*` environment variables (pydantic-settings)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import sys
+from pathlib import Path
+
+from pydantic import Field, ValidationError
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+TOKEN_FILE = "token"
+
+
+class Settings(BaseSettings):
+    """Everything the API, the workers and the reaper read; one instance per process."""
+
+    model_config = SettingsConfigDict(env_prefix="ROLAH_", extra="ignore")
+
+    data_dir: Path = Path("./rolah-data")
+    """Root of everything the service writes: database, checkpoints, artifacts, token."""
+    database_url: str | None = None
+    """SQLAlchemy URL; default: SQLite file `rolah.db` in the data dir."""
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    token: str | None = None
+    """Bearer token; default: generated at first start into `<data_dir>/token`."""
+    lease_s: float = Field(default=30.0, gt=0)
+    """A claimed job's lease; a worker renews it every lease_s / 3."""
+    reaper_interval_s: float = Field(default=5.0, gt=0)
+    """How often the API process re-queues jobs whose lease expired."""
+    max_retries: int = Field(default=3, ge=0)
+    """Crash retries per job (lease expiries); one more crash ends it `failed`."""
+    max_queued_jobs: int = Field(default=1000, ge=1)
+    """Submissions beyond this many queued jobs get 429."""
+    max_body_bytes: int = Field(default=1_000_000, ge=1024)
+    """Request bodies beyond this get 413."""
+    keep_checkpoints: int = Field(default=5, ge=0)
+    """Checkpoints kept per job (the newest); 0 keeps all."""
+    min_free_mb: int = Field(default=200, ge=0)
+    """A checkpoint is not written (the job fails, saying why) with less free disk than this."""
+    cancel_grace_s: float = Field(default=30.0, gt=0)
+    """A running job that ignores its cancel flag this long is stopped by force."""
+    busy_timeout_ms: int = Field(default=5000, ge=0)
+    cors_origins: list[str] = []
+    """Browser origins allowed by CORS; none by default."""
+    poll_interval_s: float = Field(default=1.0, gt=0)
+    """How often an idle worker polls for a job."""
+
+    @property
+    def resolved_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'rolah.db').resolve()}"
+
+    def ensure_data_dir(self) -> Path:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        return self.data_dir.resolve()
+
+
+def ensure_token(settings: Settings, announce: bool = True) -> str:
+    """The bearer token: ROLAH_TOKEN, else `<data_dir>/token`, else a new one (printed once)."""
+    if settings.token:
+        return settings.token
+    path = settings.ensure_data_dir() / TOKEN_FILE
+    if path.exists():
+        return path.read_text().strip()
+    token = secrets.token_urlsafe(32)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:  # another process created it first
+        return path.read_text().strip()
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+    if announce:
+        print(f"rolah: generated API token (stored in {path}):\n{token}", file=sys.stderr)
+    return token
+
+
+def settings_from_args(args: argparse.Namespace, flags: dict[str, str]) -> Settings:
+    """Settings from the environment with the flags given on top; errors name the flag."""
+    overrides = {k: getattr(args, k) for k in flags if getattr(args, k, None) is not None}
+    try:
+        return Settings(**overrides)
+    except ValidationError as e:
+        err = e.errors()[0]
+        name = str(err["loc"][0]) if err["loc"] else "?"
+        where = flags.get(name, f"ROLAH_{name.upper()}")
+        raise SystemExit(f"error: {where}: {err['msg']}") from e

@@ -1,0 +1,61 @@
+"""A real `rolah worker` process on its own data dir: a job that ignores its cancel flag.
+
+The iteration below takes far longer than the cancel grace: the worker must
+interrupt it (half the grace) and end the job cancelled, never retried (PROMISES.md 6).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from server import queue
+from server.db import Database, upgrade
+from server.models import Job
+from tests.acceptance.conftest import wait_for
+from tests.integration.conftest import TINY_TRAIN
+from worker.rl.config import TrainConfig
+
+
+def _job(db: Database, job_id: int) -> Job:
+    with db.read() as s:
+        job = s.get(Job, job_id)
+    assert job is not None
+    return job
+
+
+def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    db = Database(f"sqlite:///{data / 'rolah.db'}")
+    upgrade(db)
+    config = {**TINY_TRAIN, "batch_size": 200_000, "adversary_batch_size": 100_000}
+    config["hidden_sizes"] = tuple(config["hidden_sizes"])
+    spec = TrainConfig(**config).to_dict()
+    spec.pop("num_procs")
+    job_id = queue.enqueue(db, "train", spec)[0].id
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
+    cmd = [
+        sys.executable, "-m", "worker.runner", "--data-dir", str(data), "--once",
+        "--lease-seconds", "3", "--cancel-grace", "4", "--poll-interval", "0.2",
+    ]  # fmt: skip
+    with open(tmp_path / "worker.log", "wb") as log:
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: _job(db, job_id).status == "running", 60, "the claim")
+        time.sleep(3)  # well inside the first (long) iteration
+        queue.request_cancel(db, job_id)
+        asked = time.monotonic()
+        wait_for(lambda: _job(db, job_id).status == "cancelled", 20, "the forced cancel")
+        assert time.monotonic() - asked < 4 + 3  # grace / 2, plus a heartbeat and slack
+        assert proc.wait(timeout=30) == 0  # --once: the queue is empty, the worker exits
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    job = _job(db, job_id)
+    assert job.attempt == 1 and job.iteration == 0
+    assert queue.claim(db, "other", 3.0) is None
+    db.dispose()

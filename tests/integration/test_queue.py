@@ -1,0 +1,190 @@
+"""The queue functions on a real SQLite file, with a fake clock (PROMISES.md 2, 3, 4, 5, 6, 7)."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+from sqlalchemy import func, select
+
+from server import queue
+from server.models import Job, JobEvent, JobStatus, Metric
+
+T0 = 1_000_000.0
+LEASE = 10.0
+
+
+def _enqueue(db, n=1, **kw):
+    return [queue.enqueue(db, "train", {"i": i}, now=T0, **kw)[0].id for i in range(n)]
+
+
+def _job(db, job_id) -> Job:
+    with db.read() as s:
+        job = s.get(Job, job_id)
+    assert job is not None
+    return job
+
+
+def test_claim_takes_the_oldest_and_sets_the_lease(db):
+    first, _second = _enqueue(db, 2)
+    lease, job = queue.claim(db, "w1", LEASE, now=T0 + 1)
+    assert (lease.job_id, lease.attempt, job.status) == (first, 1, "running")
+    assert job.lease_expires_at == T0 + 1 + LEASE and job.worker_id == "w1"
+
+
+def test_claim_on_an_empty_queue_returns_none(db):
+    assert queue.claim(db, "w1", LEASE) is None
+
+
+def test_concurrent_claims_never_share_a_job(db):
+    _enqueue(db, 30)
+    got: list[int] = []
+    lock = threading.Lock()
+
+    def claimer(name: str) -> None:
+        while (c := queue.claim(db, name, LEASE)) is not None:
+            with lock:
+                got.append(c[0].job_id)
+
+    threads = [threading.Thread(target=claimer, args=(f"w{i}",)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(got) == list(range(1, 31))
+
+
+def test_heartbeat_extends_the_lease_and_reports_cancel(db):
+    (job_id,) = _enqueue(db)
+    lease, _ = queue.claim(db, "w1", LEASE, now=T0)
+    assert queue.heartbeat(db, lease, LEASE, now=T0 + 5) is False
+    assert _job(db, job_id).lease_expires_at == T0 + 5 + LEASE
+    assert queue.reap(db, now=T0 + 12) == []  # renewed: not expired
+    queue.request_cancel(db, job_id, now=T0 + 6)
+    assert queue.heartbeat(db, lease, LEASE, now=T0 + 7) is True
+
+
+def test_expired_lease_is_requeued_then_reclaimed_with_attempt_plus_one(db):
+    (job_id,) = _enqueue(db)
+    queue.claim(db, "w1", LEASE, now=T0)
+    reaped = queue.reap(db, now=T0 + LEASE + 0.1)
+    assert reaped == [queue.Reaped(job_id, 1, JobStatus.queued)]
+    lease, job = queue.claim(db, "w2", LEASE, now=T0 + 12)
+    assert (lease.attempt, job.crash_count, job.worker_id) == (2, 1, "w2")
+
+
+def test_retries_are_capped_and_the_job_fails_with_the_reason(db):
+    (job_id,) = _enqueue(db, max_retries=2)
+    t = T0
+    for _ in range(3):
+        assert queue.claim(db, "w", LEASE, now=t) is not None
+        t += LEASE + 1
+        queue.reap(db, now=t)
+    job = _job(db, job_id)
+    assert job.status == "failed" and job.crash_count == 3
+    assert "retry limit 2" in (job.error or "")
+    assert queue.claim(db, "w", LEASE, now=t) is None
+
+
+def test_fenced_out_worker_cannot_write(db, settings):
+    (job_id,) = _enqueue(db)
+    old, _ = queue.claim(db, "w1", LEASE, now=T0)
+    queue.reap(db, now=T0 + LEASE + 1)
+    new, _ = queue.claim(db, "w2", LEASE, now=T0 + LEASE + 2)
+    for write in (
+        lambda: queue.heartbeat(db, old, LEASE),
+        lambda: queue.record_metric(db, old, 1, {"x": 1}),
+        lambda: queue.record_checkpoint(db, old, 1, "jobs/1/x.pt", 1, "0" * 64),
+        lambda: queue.record_artifact(db, old, "a", "jobs/1/a", 1, "0" * 64, "text/plain"),
+        lambda: queue.finish(db, old, JobStatus.succeeded),
+        lambda: queue.release(db, old, "bye"),
+    ):
+        with pytest.raises(queue.LeaseLost):
+            write()
+    assert queue.heartbeat(db, new, LEASE) is False
+    assert _job(db, job_id).status == "running"
+
+
+def test_metrics_are_one_row_per_iteration_across_attempts(db):
+    (job_id,) = _enqueue(db)
+    a1, _ = queue.claim(db, "w1", LEASE, now=T0)
+    assert queue.record_metric(db, a1, 1, {"r": 1.0}, now=T0)
+    assert queue.record_metric(db, a1, 2, {"r": 2.0}, now=T0)
+    queue.reap(db, now=T0 + LEASE + 1)
+    a2, _ = queue.claim(db, "w2", LEASE, now=T0 + LEASE + 2)
+    assert not queue.record_metric(db, a2, 2, {"r": 2.5})  # replayed iteration: ignored
+    assert queue.record_metric(db, a2, 3, {"r": 3.0})
+    with db.read() as s:
+        rows = s.execute(select(Metric.iteration, Metric.attempt).order_by(Metric.iteration)).all()
+    assert [tuple(r) for r in rows] == [(1, 1), (2, 1), (3, 2)]
+    assert _job(db, job_id).iteration == 3
+
+
+def test_cancel_queued_is_immediate_and_never_claimed(db):
+    (job_id,) = _enqueue(db)
+    job = queue.request_cancel(db, job_id)
+    assert job.status == "cancelled" and job.finished_at is not None
+    assert queue.claim(db, "w", LEASE) is None
+
+
+def test_cancel_running_sets_the_flag_and_a_lost_worker_is_never_retried(db):
+    (job_id,) = _enqueue(db)
+    queue.claim(db, "w1", LEASE, now=T0)
+    assert queue.request_cancel(db, job_id, now=T0 + 1).cancel_requested
+    assert queue.reap(db, now=T0 + LEASE + 1)[0].new_status == JobStatus.cancelled
+    assert queue.claim(db, "w2", LEASE) is None
+
+
+def test_cancel_finished_or_missing_raises(db):
+    (job_id,) = _enqueue(db)
+    lease, _ = queue.claim(db, "w1", LEASE)
+    queue.finish(db, lease, JobStatus.succeeded)
+    with pytest.raises(queue.JobFinished):
+        queue.request_cancel(db, job_id)
+    with pytest.raises(queue.JobNotFound):
+        queue.request_cancel(db, 999)
+
+
+def test_release_requeues_without_counting_a_crash(db):
+    (job_id,) = _enqueue(db)
+    lease, _ = queue.claim(db, "w1", LEASE)
+    queue.release(db, lease, "stopping")
+    job = _job(db, job_id)
+    assert (job.status, job.crash_count, job.lease_token) == ("queued", 0, None)
+
+
+def test_every_transition_is_an_event(db):
+    (job_id,) = _enqueue(db)
+    lease, _ = queue.claim(db, "w1", LEASE)
+    queue.finish(db, lease, JobStatus.failed, error="boom")
+    with db.read() as s:
+        events = s.scalars(select(JobEvent).where(JobEvent.job_id == job_id).order_by(JobEvent.id))
+        steps = [(e.from_status, e.to_status) for e in events]
+    assert steps == [(None, "queued"), ("queued", "running"), ("running", "failed")]
+
+
+def test_queue_cap(db):
+    _enqueue(db, 3, max_queued=3)
+    with pytest.raises(queue.QueueFull):
+        queue.enqueue(db, "train", {}, max_queued=3)
+
+
+def test_fifty_concurrent_identical_submissions_create_one_job(db):
+    results: list[int] = []
+    barrier = threading.Barrier(50)
+
+    def submit() -> None:
+        barrier.wait()
+        job, _ = queue.enqueue(db, "train", {"a": 1}, idempotency_key="k1", request_hash="h")
+        results.append(job.id)
+
+    threads = [threading.Thread(target=submit) for _ in range(50)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    with db.read() as s:
+        assert s.scalar(select(func.count()).select_from(Job)) == 1
+    assert len(set(results)) == 1 and len(results) == 50
+    with pytest.raises(queue.IdempotencyConflict):
+        queue.enqueue(db, "train", {"a": 2}, idempotency_key="k1", request_hash="other")

@@ -1,0 +1,283 @@
+"""`rolah worker`: a process that claims one job at a time, runs it and finishes it.
+
+Loop: claim (lease) -> run through the RL core with a heartbeat thread
+renewing the lease -> finish (succeeded / failed with the error / cancelled).
+A cancel is seen within one iteration; a job that ignores it past
+cancel_grace_s is marked cancelled and this process kills itself (`rolah
+serve` starts a new worker). SIGTERM or SIGINT aborts the running iteration,
+gives the job back to the queue (no crash counted) and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+import traceback
+from types import FrameType
+from typing import Any
+
+from sqlalchemy.exc import OperationalError
+
+from server import queue
+from server.db import Database
+from server.models import JobStatus
+from server.settings import Settings, settings_from_args
+from worker.jobs import Cancelled, JobContext, Stopping, durable, run_job
+
+log = logging.getLogger("rolah.worker")
+
+
+class Interrupted(Exception):
+    """Raised in the main thread by a stop signal during an interruptible stretch."""
+
+
+class Runner:
+    """One worker process: the claim loop plus its heartbeat thread."""
+
+    def __init__(self, settings: Settings, worker_id: str | None = None) -> None:
+        self.settings = settings
+        self.root = settings.ensure_data_dir()
+        self.db = Database(settings.resolved_database_url, settings.busy_timeout_ms)
+        self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}"
+        self.stopping = threading.Event()
+        self.current: JobContext | None = None
+        self.jobs_done = 0
+        self.owns_signals = False
+        """True once this runner handles the process's signals (it may then signal itself)."""
+
+    # --- the main loop ------------------------------------------------------------------
+
+    def run(self, *, once: bool = False, max_jobs: int | None = None) -> int:
+        """Claim and run jobs until stopped; `once`: return when the queue is empty."""
+        self._seen("idle")
+        beat = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
+        beat.start()
+        try:
+            while not self.stopping.is_set():
+                claimed = self._claim()
+                if claimed is None:
+                    if once:
+                        break
+                    self.stopping.wait(self.settings.poll_interval_s)
+                    continue
+                self.execute(*claimed)
+                self.jobs_done += 1
+                if max_jobs is not None and self.jobs_done >= max_jobs:
+                    break
+        finally:
+            self.stopping.set()
+            beat.join(timeout=5)
+            self._seen("stopped")
+            self.db.dispose()
+        return 0
+
+    def _claim(self) -> tuple[queue.Lease, Any] | None:
+        try:
+            return queue.claim(self.db, self.id, self.settings.lease_s)
+        except OperationalError as e:  # database busy past busy_timeout: try again later
+            log.warning("claim: %s", e)
+            return None
+
+    def execute(self, lease: queue.Lease, job: Any) -> None:
+        """Run one claimed job to a final state (or give it back when stopping)."""
+        ctx = JobContext(self.db, self.settings, self.root, lease, job)
+        self.current = ctx
+        self._seen("busy", job.id)
+        log.info("job %s attempt %s: started", job.id, lease.attempt)
+        try:
+            self._finish(ctx, JobStatus.succeeded, result=run_job(ctx))
+        except Cancelled:
+            self._finish(ctx, JobStatus.cancelled, error="cancelled by request")
+        except (Stopping, Interrupted):
+            if ctx.cancel.is_set():
+                self._finish(ctx, JobStatus.cancelled, error="cancelled by request")
+            else:
+                self._give_back(ctx)
+        except queue.LeaseLost as e:
+            log.warning("job %s: %s; stopping it without further writes", job.id, e)
+        except Exception as e:  # the job failed: record why, never retry a deterministic error
+            log.error("job %s failed:\n%s", job.id, traceback.format_exc())
+            self._finish(ctx, JobStatus.failed, error=f"{type(e).__name__}: {e}")
+        finally:
+            self.current = None
+            self._seen("idle")
+
+    def _finish(self, ctx: JobContext, status: JobStatus, **kw: Any) -> None:
+        try:
+            durable(queue.finish, self.db, ctx.lease, status, **kw)
+            log.info("job %s: %s", ctx.lease.job_id, status)
+        except queue.LeaseLost as e:
+            log.warning("job %s: cannot finish as %s: %s", ctx.lease.job_id, status, e)
+
+    def _give_back(self, ctx: JobContext) -> None:
+        with contextlib.suppress(queue.LeaseLost):
+            durable(queue.release, self.db, ctx.lease, f"worker {self.id} stopping")
+
+    # --- heartbeat thread ---------------------------------------------------------------
+
+    def _heartbeat_loop(self) -> None:
+        period = self.settings.lease_s / 3
+        cancel_seen: float | None = None
+        while not self.stopping.wait(period):
+            self._check_parent()
+            ctx = self.current
+            self._seen("busy" if ctx else "idle", ctx.job.id if ctx else None)
+            if ctx is None:
+                cancel_seen = None
+                continue
+            self._renew(ctx)
+            if ctx.cancel.is_set():
+                cancel_seen = cancel_seen or time.monotonic()
+                self._enforce_cancel(ctx, time.monotonic() - cancel_seen)
+
+    def _check_parent(self) -> None:
+        """Under `rolah serve` (ROLAH_PARENT_PID): stop when the parent is gone."""
+        parent = os.environ.get("ROLAH_PARENT_PID")
+        if parent and parent.isdigit() and os.getppid() != int(parent):
+            log.warning("worker %s: parent %s gone; stopping", self.id, parent)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    def _renew(self, ctx: JobContext) -> None:
+        try:
+            if queue.heartbeat(self.db, ctx.lease, self.settings.lease_s):
+                ctx.cancel.set()
+        except queue.LeaseLost:
+            ctx.lost.set()
+        except OperationalError as e:
+            log.warning("heartbeat: %s", e)
+
+    def _enforce_cancel(self, ctx: JobContext, waited: float) -> None:
+        """The job ignores its cancel flag: interrupt it, then kill this process."""
+        if waited >= self.settings.cancel_grace_s:
+            log.error("job %s ignored its cancel for %.0f s: stopping it", ctx.job.id, waited)
+            self._finish(ctx, JobStatus.cancelled, error="cancelled by request (forced stop)")
+            ctx.lost.set()  # any later write of the job is refused anyway
+            if self.owns_signals:
+                os.kill(os.getpid(), signal.SIGKILL)
+        elif waited >= self.settings.cancel_grace_s / 2 and ctx.interruptible and self.owns_signals:
+            os.kill(os.getpid(), signal.SIGUSR1)
+
+    def _seen(self, state: str, job_id: int | None = None) -> None:
+        try:
+            queue.worker_seen(
+                self.db, self.id, hostname=socket.gethostname(), pid=os.getpid(),
+                state=state, job_id=job_id,
+            )  # fmt: skip
+        except OperationalError as e:
+            log.warning("worker heartbeat: %s", e)
+
+    # --- signals ------------------------------------------------------------------------
+
+    def install_signal_handlers(self) -> None:
+        self.owns_signals = True
+        signal.signal(signal.SIGTERM, self._on_stop_signal)
+        signal.signal(signal.SIGINT, self._on_stop_signal)
+        signal.signal(signal.SIGUSR1, self._on_interrupt_signal)
+
+    def _on_stop_signal(self, signum: int, _frame: FrameType | None) -> None:
+        log.info("worker %s: signal %s, stopping", self.id, signum)
+        self.stopping.set()
+        ctx = self.current
+        if ctx is not None:
+            ctx.stop.set()
+            if ctx.interruptible:
+                ctx.interruptible = False
+                raise Interrupted()
+
+    def _on_interrupt_signal(self, _signum: int, _frame: FrameType | None) -> None:
+        ctx = self.current
+        if ctx is not None and ctx.interruptible:
+            ctx.interruptible = False
+            raise Interrupted()
+
+
+# --- command line -----------------------------------------------------------------------
+
+FLAGS = {
+    "data_dir": "--data-dir",
+    "database_url": "--database-url",
+    "lease_s": "--lease-seconds",
+    "poll_interval_s": "--poll-interval",
+    "cancel_grace_s": "--cancel-grace",
+    "keep_checkpoints": "--keep-checkpoints",
+}
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rolah worker", description="Claim and run queued jobs, one at a time."
+    )
+    p.add_argument(
+        "--data-dir", dest="data_dir", metavar="DATA_DIR", help="data dir (ROLAH_DATA_DIR)"
+    )
+    p.add_argument(
+        "--database-url",
+        dest="database_url",
+        metavar="DATABASE_URL",
+        help="database URL (ROLAH_DATABASE_URL)",
+    )
+    p.add_argument(
+        "--lease-seconds",
+        dest="lease_s",
+        metavar="LEASE_SECONDS",
+        type=float,
+        help="job lease, renewed every third of it",
+    )
+    p.add_argument(
+        "--poll-interval",
+        dest="poll_interval_s",
+        metavar="POLL_INTERVAL",
+        type=float,
+        help="seconds between claims when idle",
+    )
+    p.add_argument(
+        "--cancel-grace",
+        dest="cancel_grace_s",
+        metavar="CANCEL_GRACE",
+        type=float,
+        help="seconds before a cancel is forced",
+    )
+    p.add_argument(
+        "--keep-checkpoints",
+        dest="keep_checkpoints",
+        metavar="KEEP_CHECKPOINTS",
+        type=int,
+        help="checkpoints kept per job (0: all)",
+    )
+    p.add_argument("--worker-id", help="name of this worker (default HOST-PID)")
+    p.add_argument("--once", action="store_true", help="exit when the queue is empty")
+    p.add_argument("--max-jobs", type=int, help="exit after this many jobs")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def main(argv: list[str]) -> int:
+    p = parser()
+    try:
+        args = p.parse_args(argv)
+        settings = settings_from_args(args, FLAGS)
+    except SystemExit as e:
+        if isinstance(e.code, str):
+            print(f"{p.prog}: {e.code}", file=sys.stderr)
+            return 2
+        return int(e.code or 0)
+    if args.max_jobs is not None and args.max_jobs < 1:
+        print(f"{p.prog}: error: --max-jobs: must be at least 1", file=sys.stderr)
+        return 2
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(levelname)s [worker %(process)d] %(message)s"
+    )
+    runner = Runner(settings, args.worker_id)
+    runner.install_signal_handlers()
+    return runner.run(once=args.once, max_jobs=args.max_jobs)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
