@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(curl libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6)
+APT_PACKAGES=(curl libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 chromium)
 
 missing=()
 for pkg in "${APT_PACKAGES[@]}"; do
