@@ -105,7 +105,9 @@ class CollectRequest:
     record: bool = True
     """Keep the trajectories; False keeps only episode returns."""
     env_ids: np.ndarray | None = None
-    """(E,) global id of each env; None: 0..E-1."""
+    """(E,) global id of each env; None: 0..E-1. Evaluation requests (n_episodes > 0)
+    may repeat ids: an id only seeds the env's generator (the evaluation suite gives
+    episode j of every grid cell the id j)."""
 
     @property
     def persistent(self) -> bool:

@@ -1,0 +1,148 @@
+"""Figures of the evaluation suite: grid heatmaps (Figure 3) and histograms (Figure 4).
+
+Matplotlib runs on the Agg backend (no display). A heatmap puts the mass
+coefficient on x and the friction coefficient on y, red for high normalized
+return and blue for low, as the paper's Figure 3; the histogram counts the
+grid's cells by normalized return, as Figure 4.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+CMAP = "coolwarm"
+DPI = 80
+
+
+def grid_values(grid: dict[str, Any]) -> np.ndarray:
+    """The normalized grid as floats (NaN where undefined), shape (friction, mass)."""
+    values = [[np.nan if v is None else v for v in row] for row in grid["normalized"]]
+    return np.asarray(values, dtype=np.float64)
+
+
+def _ticks(values: list[float], max_ticks: int = 6) -> tuple[np.ndarray, list[str]]:
+    stride = max(1, int(np.ceil(len(values) / max_ticks)))
+    idx = np.arange(0, len(values), stride)
+    return idx, [f"{values[i]:g}" for i in idx]
+
+
+def draw_heatmap(
+    ax: Axes,
+    values: np.ndarray,
+    mass: list[float],
+    friction: list[float],
+    vmin: float,
+    vmax: float,
+    annotate: bool = False,
+):
+    image = ax.imshow(
+        values,
+        origin="lower",
+        cmap=CMAP,
+        vmin=vmin,
+        vmax=vmax,
+        aspect="auto",
+        interpolation="nearest",
+    )
+    xi, xl = _ticks(mass)
+    yi, yl = _ticks(friction)
+    ax.set_xticks(xi, xl)
+    ax.set_yticks(yi, yl)
+    ax.set_xlabel("mass coefficient")
+    ax.set_ylabel("friction coefficient")
+    if annotate:
+        size = 7
+        for (i, j), v in np.ndenumerate(values):
+            if np.isfinite(v):
+                ax.text(j, i, f"{v:.2g}", ha="center", va="center", fontsize=size)
+    return image
+
+
+def draw_histogram(ax: Axes, values: np.ndarray, low: float, high: float, color: str = "C0"):
+    finite = values[np.isfinite(values)]
+    high = high if high > low else low + 1.0
+    ax.hist(finite, bins=20, range=(low, high), color=color, edgecolor="white")
+    ax.xaxis.set_major_locator(MaxNLocator(5))
+    ax.yaxis.set_major_locator(MaxNLocator(5, integer=True))
+    ax.set_xlabel("normalized return")
+    ax.set_ylabel("cells")
+
+
+def _limits(arrays: list[np.ndarray]) -> tuple[float, float]:
+    finite = np.concatenate([a[np.isfinite(a)].ravel() for a in arrays] + [np.zeros(0)])
+    if finite.size == 0:
+        return 0.0, 1.0
+    low, high = float(finite.min()), float(finite.max())
+    return (low, high) if high > low else (low - 0.5, high + 0.5)
+
+
+def _label(grid: dict[str, Any]) -> str:
+    body = grid.get("mass_body")
+    norm = f"{grid['normalization']}, ref {grid['reference']:.1f}"
+    return f"normalized return ({norm})" + (f", mass of {body}" if body else "")
+
+
+def grid_heatmap(grid: dict[str, Any], path: str, title: str) -> None:
+    values = grid_values(grid)
+    vmin, vmax = _limits([values])
+    fig, ax = plt.subplots(figsize=(5.0, 4.0))
+    small = values.size <= 36
+    image = draw_heatmap(ax, values, grid["mass"], grid["friction"], vmin, vmax, small)
+    fig.colorbar(image, ax=ax, label=_label(grid))
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def grid_histogram(grid: dict[str, Any], path: str, title: str) -> None:
+    values = grid_values(grid)
+    low, high = _limits([values])
+    fig, ax = plt.subplots(figsize=(5.0, 3.2))
+    draw_histogram(ax, values, min(low, 0.0), high)
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel(_label(grid))
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def figure_rows(
+    rows: list[tuple[str, list[tuple[str, dict[str, Any]]]]], path: str, kind: str
+) -> None:
+    """One row per env, one panel per method (Figures 3 and 4); kind: heatmap or histogram.
+
+    rows: [(env_id, [(method label, mean grid dict), ...]), ...]; a row shares its color
+    scale (heatmaps) or its x range (histograms).
+    """
+    n_cols = max(len(panels) for _, panels in rows)
+    size = (3.2 * n_cols + (0.8 if kind == "heatmap" else 0.0), 2.7 * len(rows))
+    fig, axes = plt.subplots(len(rows), n_cols, figsize=size, squeeze=False, layout="constrained")
+    for r, (env_id, panels) in enumerate(rows):
+        arrays = [grid_values(g) for _, g in panels]
+        low, high = _limits(arrays)
+        image = None
+        for c, ((label, grid), values) in enumerate(zip(panels, arrays, strict=True)):
+            ax = axes[r][c]
+            if kind == "heatmap":
+                image = draw_heatmap(ax, values, grid["mass"], grid["friction"], low, high)
+            else:
+                draw_histogram(ax, values, min(low, 0.0), high, color=f"C{c}")
+            ax.set_title(f"{env_id}: {label}", fontsize=8)
+            if c > 0:
+                ax.set_ylabel("")
+        for c in range(len(panels), n_cols):
+            axes[r][c].axis("off")
+        if image is not None:
+            fig.colorbar(image, ax=list(axes[r][: len(panels)]), label="normalized return")
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)

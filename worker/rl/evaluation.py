@@ -1,0 +1,388 @@
+"""The robustness evaluation suite (Section 4 of the paper): grid, disturbances, cross-validation.
+
+`evaluate_checkpoint(path, spec, out_dir, progress)` loads a trained agent and
+runs, each as batched rollouts of the engine with the agent's mean action:
+
+- none: the agent undisturbed, nominal physics;
+- action_noise: Gaussian noise of std `noise` added to the agent's actions;
+- random_adversary: forces drawn uniformly in [-bound, bound] each step;
+- worst_adversary: fresh adversaries trained against the frozen agent
+  (`worst_adversary.py`), one per seed, all seeds in one collection;
+- cross_herd: every member of another run's herd; the worst one counts;
+- grid: mass x friction coefficients, all cells x episodes in one collection.
+
+Every env of an evaluation draws its reset noise from (seed, episode index):
+episode j of every cell and disturbance starts from the same state (common
+random numbers), so a cell with coefficients 1.0 repeats the undisturbed
+evaluation exactly. Every result records its normalization and reference.
+docs/evaluation.md defines each number.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from worker.rl.checkpoint import Agent, load_agent, load_checkpoint, load_herd
+from worker.rl.envs import ENV_SPECS, Physics
+from worker.rl.eval_spec import REFERENCE_SOURCE, EvalSpec, Grid, SpecError, reference_score
+from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
+from worker.rl.rollout import (
+    NO_ADVERSARY,
+    RANDOM_ADVERSARY,
+    CollectRequest,
+    HerdWeights,
+    RolloutEngine,
+)
+
+ProgressFn = Callable[[float, str], None]
+FORMAT = "rolah-evaluation"
+VERSION = 1
+DISTURBANCES = ("none", "action_noise", "random_adversary", "worst_adversary", "cross_herd")
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """normalized return = return / reference."""
+
+    kind: str
+    """"reference": a per-env expert score; "nominal": the agent's undisturbed mean return."""
+    reference: float
+    source: str
+
+    def apply(self, value: float) -> float | None:
+        """None where the reference is not positive (the ratio would mislead)."""
+        return float(value / self.reference) if self.reference > 0 else None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"normalization": self.kind, "reference": self.reference, "source": self.source}
+
+
+def summarize(returns: Sequence[float] | np.ndarray, norm: Normalization) -> dict[str, Any]:
+    """Mean and std (population, ddof=0) of returns, raw and normalized, with the definition."""
+    r = np.asarray(returns, dtype=np.float64)
+    mean, std = float(r.mean()), float(r.std())
+    n_std = norm.apply(std)
+    return {
+        "returns": r.tolist(),
+        "mean": mean,
+        "std": std,
+        "normalized_mean": norm.apply(mean),
+        "normalized_std": None if n_std is None else abs(n_std),
+        **norm.to_dict(),
+    }
+
+
+class Progress:
+    """Turns units of work done into progress(fraction, message) calls."""
+
+    def __init__(self, total: float, fn: ProgressFn | None) -> None:
+        self.total, self.done, self.fn = max(total, 1e-9), 0.0, fn
+
+    def report(self, message: str, units: float = 0.0) -> None:
+        self.done = min(self.total, self.done + units)
+        if self.fn is not None:
+            self.fn(self.done / self.total, message)
+
+
+class Evaluator:
+    """One agent, one spec, one engine: runs the batched evaluations."""
+
+    def __init__(self, agent: Agent, spec: EvalSpec) -> None:
+        c = agent.config
+        self.agent, self.spec, self.config = agent, spec, c
+        self.horizon = spec.horizon or c.horizon
+        self.bodies = ENV_SPECS[c.env_id].resolve_bodies(c.adversary_bodies)
+        self.force_bound = spec.force_bound or c.max_force * c.adv_fraction
+        self.engine = RolloutEngine(c.env_id, self.bodies, self.force_bound, spec.num_procs)
+        self.weights = HerdWeights.pack(agent.normalizer, agent.policy, [])
+
+    def episodes(
+        self,
+        adversary: np.ndarray,
+        *,
+        physics: list[Physics] | None = None,
+        action_noise: float = 0.0,
+        weights: HerdWeights | None = None,
+        engine: RolloutEngine | None = None,
+    ) -> np.ndarray:
+        """One whole episode per env, in one collection; env i starts as episode i % episodes."""
+        n = len(adversary)
+        req = CollectRequest(
+            adversary=np.asarray(adversary, dtype=np.int64),
+            seed=self.spec.seed,
+            n_episodes=1,
+            horizon=self.horizon,
+            deterministic=True,
+            adversary_deterministic=self.spec.adversary_deterministic,
+            action_noise=action_noise,
+            physics=physics,
+            record=False,
+            env_ids=np.arange(n) % self.spec.episodes,
+        )
+        rollout = (engine or self.engine).collect(req, weights or self.weights)
+        return np.array([r[0] for r in rollout.episode_returns])
+
+    def per_group(self, returns: np.ndarray) -> np.ndarray:
+        """(groups, episodes) from returns laid out group after group."""
+        return returns.reshape(-1, self.spec.episodes)
+
+    def close(self) -> None:
+        self.engine.close()
+
+
+def make_normalization(kind: str, env_id: str, undisturbed_mean: float) -> Normalization:
+    if kind == "reference":
+        return Normalization("reference", reference_score(env_id), f"{REFERENCE_SOURCE}, {env_id}")
+    return Normalization("nominal", undisturbed_mean, "the agent's undisturbed mean return")
+
+
+def grid_physics(grid: Grid, episodes: int) -> list[Physics]:
+    """Each cell's Physics, repeated for its episodes, cells row-major over (friction, mass)."""
+    cells = [
+        Physics(mass_coef=m, mass_body=grid.mass_body, friction_coef=f) for m, f in grid.cells()
+    ]
+    return [p for p in cells for _ in range(episodes)]
+
+
+def run_grid(ev: Evaluator, grid: Grid, norm: Normalization) -> dict[str, Any]:
+    """All cells x episodes as one collection (n_episodes=1 per env)."""
+    physics = grid_physics(grid, ev.spec.episodes)
+    returns = ev.per_group(ev.episodes(np.full(len(physics), NO_ADVERSARY), physics=physics))
+    mean = returns.mean(axis=1).reshape(grid.shape)
+    normalized = [[norm.apply(v) for v in row] for row in mean.tolist()]
+    return {
+        **grid.to_dict(),
+        "episodes": ev.spec.episodes,
+        "layout": "returns[i][j]: friction[i] (rows, y), mass[j] (columns, x)",
+        "returns": mean.tolist(),
+        "std": returns.std(axis=1).reshape(grid.shape).tolist(),
+        "normalized": normalized,
+        "episode_returns": returns.reshape(*grid.shape, -1).tolist(),
+        **norm.to_dict(),
+    }
+
+
+def renormalized(
+    policy: GaussianMLPPolicy, src: RunningNormalizer, dst: RunningNormalizer
+) -> GaussianMLPPolicy:
+    """A copy of `policy` (trained on src-normalized inputs) that reads dst-normalized inputs.
+
+    x_src = (obs - m_src) * s_src = x_dst * (s_src / s_dst) + (m_dst - m_src) * s_src, folded
+    into the first layer; exact wherever neither normalizer clips.
+    """
+    import copy
+
+    import torch
+
+    out = copy.deepcopy(policy)
+    (m_src, s_src), (m_dst, s_dst) = src.scale(), dst.scale()
+    scale = torch.from_numpy((s_src / s_dst).astype(np.float32))
+    shift = torch.from_numpy(((m_dst - m_src) * s_src).astype(np.float32))
+    layer = out.layers[0]
+    assert isinstance(layer, torch.nn.Linear)
+    with torch.no_grad():
+        layer.bias.add_(layer.weight @ shift)
+        layer.weight.mul_(scale[None, :])
+    return out
+
+
+def run_cross_herd(ev: Evaluator, path: str, norm: Normalization) -> dict[str, Any]:
+    """The agent against every member of another run's herd; the worst member is the result."""
+    archive = load_checkpoint(path)
+    other = archive["config"]
+    if other.env_id != ev.config.env_id:
+        raise SpecError("cross_herd", f"herd of {other.env_id}, agent of {ev.config.env_id}")
+    herd = load_herd(path)
+    if not herd:
+        raise SpecError("cross_herd", f"{path}: the run ({other.method}) has no herd")
+    src = RunningNormalizer(herd[0].obs_dim)
+    src.load_state_dict(archive["normalizer"])
+    herd = [renormalized(p, src, ev.agent.normalizer) for p in herd]
+    bodies = ENV_SPECS[other.env_id].resolve_bodies(other.adversary_bodies)
+    bound = other.max_force * other.adv_fraction
+    same = bodies == ev.bodies and bound == ev.force_bound
+    engine = ev.engine if same else RolloutEngine(other.env_id, bodies, bound, ev.spec.num_procs)
+    try:
+        weights = HerdWeights.pack(ev.agent.normalizer, ev.agent.policy, herd)
+        adversary = np.arange(len(herd)).repeat(ev.spec.episodes)
+        returns = ev.per_group(ev.episodes(adversary, weights=weights, engine=engine))
+    finally:
+        if not same:
+            engine.close()
+    members = returns.mean(axis=1)
+    worst = int(np.argmin(members))
+    return {
+        **summarize(returns[worst], norm),
+        "source": path,
+        "source_method": other.method,
+        "source_seed": other.seed,
+        "members": members.tolist(),
+        "worst_member": worst,
+        "force_bound": bound,
+        "bodies": list(bodies),
+    }
+
+
+def _plan_units(ev: Evaluator) -> dict[str, float]:
+    """Work per stage in env steps (an episode counts as a full horizon)."""
+    s, per_eval = ev.spec, ev.spec.episodes * ev.horizon
+    batch = s.worst_adversary_batch_size or ev.config.adversary_batch_size
+    units = {"none": per_eval, "action_noise": per_eval if s.noise > 0 else 0.0}
+    units["random_adversary"] = per_eval if s.random_adversary else 0.0
+    n_seeds = s.worst_adversary_seeds
+    units["worst_adversary"] = n_seeds * (s.worst_adversary_iterations * batch + per_eval)
+    units["cross_herd"] = 10 * per_eval if s.cross_herd else 0.0
+    units["grid"] = s.grid.n_cells * per_eval if s.grid is not None else 0.0
+    return units
+
+
+def _noise_stage(ev: Evaluator, norm: Normalization) -> dict[str, Any]:
+    noise = ev.spec.noise
+    returns = ev.episodes(np.full(ev.spec.episodes, NO_ADVERSARY), action_noise=noise)
+    return {**summarize(returns, norm), "noise_std": noise}
+
+
+def _random_stage(ev: Evaluator, norm: Normalization) -> dict[str, Any]:
+    returns = ev.episodes(np.full(ev.spec.episodes, RANDOM_ADVERSARY))
+    return {**summarize(returns, norm), "force_bound": ev.force_bound}
+
+
+def _stages(ev: Evaluator, norm: Normalization, progress: Progress, units: dict[str, float]):
+    from worker.rl.worst_adversary import run_worst_adversary
+
+    s = ev.spec
+    stages: list[tuple[str, Callable[[], dict[str, Any]]]] = []
+    if s.noise > 0:
+        stages.append(("action_noise", lambda: _noise_stage(ev, norm)))
+    if s.random_adversary:
+        stages.append(("random_adversary", lambda: _random_stage(ev, norm)))
+    if s.worst_adversary_seeds > 0:
+        share = units["worst_adversary"]
+        stages.append(("worst_adversary", lambda: run_worst_adversary(ev, norm, progress, share)))
+    if s.cross_herd:
+        stages.append(("cross_herd", lambda: run_cross_herd(ev, str(s.cross_herd), norm)))
+    return stages
+
+
+def run_all(ev: Evaluator, progress: Progress, units: dict[str, float]) -> dict[str, Any]:
+    """Every stage the spec asks for, in order; returns the results dict (without files)."""
+    s, timing = ev.spec, {}
+    t = time.perf_counter()
+    none = ev.episodes(np.full(s.episodes, NO_ADVERSARY))
+    norm = make_normalization(s.normalization, ev.config.env_id, float(none.mean()))
+    disturbances: dict[str, Any] = {"none": summarize(none, norm)}
+    timing["none"] = time.perf_counter() - t
+    progress.report(f"undisturbed return {none.mean():.1f}", units["none"])
+    for name, stage in _stages(ev, norm, progress, units):
+        progress.report(f"{name} ...")
+        t = time.perf_counter()
+        disturbances[name] = stage()
+        timing[name] = time.perf_counter() - t
+        # the worst-adversary stage reports its own units as it trains
+        progress.report(f"{name} done", 0.0 if name == "worst_adversary" else units[name])
+    grid = None
+    if s.grid is not None:
+        progress.report(f"grid: {s.grid.n_cells} cells x {s.episodes} episodes, one batch")
+        t = time.perf_counter()
+        grid = run_grid(ev, s.grid, norm)
+        timing["grid"] = time.perf_counter() - t
+        progress.report("grid done", units["grid"])
+    return {
+        "normalization": norm.to_dict(),
+        "disturbances": disturbances,
+        "grid": grid,
+        "timing_s": timing,
+    }
+
+
+def _header(path: str, agent: Agent, ev: Evaluator) -> dict[str, Any]:
+    c = agent.config
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "checkpoint": os.path.abspath(path),
+        "env_id": c.env_id,
+        "method": c.method,
+        "optimizer": c.optimizer,
+        "train_seed": c.seed,
+        "iteration": agent.iteration,
+        "config": c.to_dict(),
+        "spec": ev.spec.to_dict(),
+        "horizon": ev.horizon,
+        "force_bound": ev.force_bound,
+        "bodies": list(ev.bodies),
+        "agent_action": "mean (deterministic)",
+    }
+
+
+def evaluate_checkpoint(
+    path: str,
+    spec: dict[str, Any],
+    out_dir: str,
+    progress: ProgressFn | None = None,
+) -> dict[str, Any]:
+    """Evaluate a checkpoint's agent as `spec` says; write results.json and the PNGs to out_dir.
+
+    Raises SpecError (a ValueError naming the key) for a bad spec, CheckpointError for a
+    file that is not a checkpoint.
+    """
+    s = EvalSpec.from_dict(spec)
+    if s.cross_herd is not None and not os.path.isfile(s.cross_herd):
+        raise SpecError("cross_herd", f"no such file: {s.cross_herd}")
+    agent = load_agent(path)
+    if s.grid is not None and s.grid.mass_body is not None:
+        names = ENV_SPECS[agent.config.env_id].body_names
+        if s.grid.mass_body not in names:
+            raise SpecError(
+                "grid", f"mass-body: unknown body {s.grid.mass_body!r}; one of {list(names)}"
+            )
+    os.makedirs(out_dir, exist_ok=True)
+    start = time.perf_counter()
+    ev = Evaluator(agent, s)
+    try:
+        units = _plan_units(ev)
+        prog = Progress(sum(units.values()), progress)
+        prog.report(f"evaluating {agent.config.method} on {agent.config.env_id}")
+        body = run_all(ev, prog, units)
+    finally:
+        ev.close()
+    results = {**_header(path, agent, ev), **body, "wall_time_s": time.perf_counter() - start}
+    results["files"] = write_outputs(results, out_dir)
+    prog.report("done", prog.total)
+    return results
+
+
+def write_outputs(results: dict[str, Any], out_dir: str) -> list[str]:
+    """results.json plus heatmap.png and histogram.png (when there is a grid)."""
+    from worker.rl.eval_plots import grid_heatmap, grid_histogram
+
+    files = ["results.json"]
+    if results.get("grid") is not None:
+        title = f"{results['env_id']} {results['method']} (iteration {results['iteration']})"
+        grid_heatmap(results["grid"], os.path.join(out_dir, "heatmap.png"), title)
+        grid_histogram(results["grid"], os.path.join(out_dir, "histogram.png"), title)
+        files += ["heatmap.png", "histogram.png"]
+    results["files"] = files
+    with open(os.path.join(out_dir, "results.json"), "w") as f:
+        json.dump(_json_safe(results), f, indent=1)
+        f.write("\n")
+    return files
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN and infinities as null (strict JSON)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
