@@ -19,9 +19,11 @@ collections and iterations.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -125,6 +127,17 @@ def policy_batch(
     )
 
 
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with n torch threads (restored after)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def _subsample(batch: PolicyBatch, n: int, rng: np.random.Generator) -> PolicyBatch:
     if n >= len(batch.obs):
         return batch
@@ -164,6 +177,8 @@ class HerdTrainer:
         procs = c.num_procs if num_procs is None else num_procs
         bound = c.max_force * c.adv_fraction
         self.engine = RolloutEngine(c.env_id, self.bodies, bound, procs)
+        # The rollout processes idle during updates: the updates may use their cores.
+        self.update_threads = self.engine.num_procs
 
     # -- env layout ---------------------------------------------------------
 
@@ -240,16 +255,18 @@ class HerdTrainer:
         before = [estimate_return(rollout, ix, c.horizon) for ix in cols]
         updated = adversaries_to_update(c.method, before, c.k)
         t = time.perf_counter()
-        stats = []
-        for j in updated:
-            part = rollout.select(cols[j])
-            assert part.adversary_actions is not None
-            batch = policy_batch(
-                part, part.adversary_actions, self.herd_values[j], -1.0, c.gamma, c.gae_lambda
-            )
-            stats.append(self.herd_opts[j].update(batch))
+        with torch_threads(self.update_threads):
+            stats = [self._update_adversary(j, rollout.select(cols[j])) for j in updated]
         timings["update"] += time.perf_counter() - t
         return before, updated, stats
+
+    def _update_adversary(self, j: int, part: Rollout) -> UpdateStats:
+        c = self.config
+        assert part.adversary_actions is not None
+        batch = policy_batch(
+            part, part.adversary_actions, self.herd_values[j], -1.0, c.gamma, c.gae_lambda
+        )
+        return self.herd_opts[j].update(batch)
 
     def _agent_phase(
         self,
@@ -275,7 +292,8 @@ class HerdTrainer:
         batch = policy_batch(part, part.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda)
         if c.method == "rap":
             batch = _subsample(batch, c.batch_size, self.rng)
-        stats = self.agent_opt.update(batch)
+        with torch_threads(self.update_threads):
+            stats = self.agent_opt.update(batch)
         timings["update"] += time.perf_counter() - t
         self.agent_steps += len(batch.obs)
         tracked = self.m == 0 or c.track_undisturbed
