@@ -125,6 +125,7 @@ def main() -> None:
     p.add_argument("--algos", nargs="+", default=["trpo", "ppo", "sb3-ppo"])
     p.add_argument("--procs", type=int, default=2)
     p.add_argument("--out", default="docs/learning")
+    p.add_argument("--merge", action="store_true", help="keep OUT/results.json's other algos")
     args = p.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -132,6 +133,11 @@ def main() -> None:
     with mp.get_context("spawn").Pool(args.procs) as pool:
         done = pool.map(run_job, jobs, chunksize=1)
     results: dict[str, dict[int, dict]] = {}
+    if args.merge and (out / "results.json").exists():
+        old = json.loads((out / "results.json").read_text())["runs"]
+        results = {a: {int(s): r for s, r in runs.items()} for a, runs in old.items()}
+    for algo, seed, _ in done:
+        results.setdefault(algo, {}).pop(seed, None)
     for algo, seed, result in done:
         results.setdefault(algo, {})[seed] = result
     summary = {

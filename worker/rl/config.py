@@ -69,8 +69,9 @@ class TrainConfig:
     """TRPO's KL step size."""
     ppo_clip: float = 0.2
     ppo_epochs: int = 10
-    ppo_minibatch: int = 256
-    ppo_lr: float = 3e-4
+    ppo_minibatch: int = 64
+    ppo_lr: float = 1e-4
+    """PPO's Adam step size; 1e-4 at minibatch 64 suits 3 x 256 (docs/benchmarks.md)."""
     adversary_bodies: tuple[str, ...] = ()
     """Bodies the adversary pushes; () takes the env's default (the torso)."""
     max_force: float = 5.0

@@ -389,9 +389,9 @@ class PPOConfig:
     """Probability-ratio clip range epsilon."""
     epochs: int = 10
     """Epochs over the batch per update (policy, then critic)."""
-    minibatch: int = 256
+    minibatch: int = 64
     """Minibatch size (policy and critic)."""
-    lr: float = 3e-4
+    lr: float = 1e-4
     """Policy Adam learning rate (log_std included)."""
     vf_lr: float = 1e-3
     """Critic Adam learning rate."""
