@@ -18,23 +18,17 @@ import threading
 import time
 from types import FrameType
 
-from server.settings import Settings, ensure_token, settings_from_args
+from server.settings import (
+    SETTING_FLAGS,
+    Settings,
+    add_setting_flags,
+    ensure_token,
+    settings_from_args,
+)
 
 log = logging.getLogger("rolah.serve")
 
-FLAGS = {
-    "host": "--host",
-    "port": "--port",
-    "data_dir": "--data-dir",
-    "database_url": "--database-url",
-    "lease_s": "--lease-seconds",
-    "reaper_interval_s": "--reaper-interval",
-    "max_retries": "--max-retries",
-    "max_queued_jobs": "--max-queued",
-    "poll_interval_s": "--poll-interval",
-    "cancel_grace_s": "--cancel-grace",
-    "keep_checkpoints": "--keep-checkpoints",
-}
+FLAGS: dict[str, str] = {}
 
 
 def default_workers() -> int:
@@ -43,78 +37,8 @@ def default_workers() -> int:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rolah serve", description="Run the API and worker processes.")
-    p.add_argument(
-        "--host", dest="host", metavar="HOST", help="bind address (ROLAH_HOST, default 127.0.0.1)"
-    )
-    p.add_argument(
-        "--port",
-        dest="port",
-        metavar="PORT",
-        type=int,
-        help="port (ROLAH_PORT, default 8000; 0 picks one)",
-    )
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: cores/2)")
-    p.add_argument(
-        "--data-dir",
-        dest="data_dir",
-        metavar="DATA_DIR",
-        help="data dir (ROLAH_DATA_DIR, default ./rolah-data)",
-    )
-    p.add_argument(
-        "--database-url",
-        dest="database_url",
-        metavar="DATABASE_URL",
-        help="database URL (ROLAH_DATABASE_URL)",
-    )
-    p.add_argument(
-        "--lease-seconds",
-        dest="lease_s",
-        metavar="LEASE_SECONDS",
-        type=float,
-        help="job lease (ROLAH_LEASE_S)",
-    )
-    p.add_argument(
-        "--reaper-interval",
-        dest="reaper_interval_s",
-        metavar="REAPER_INTERVAL",
-        type=float,
-        help="seconds between lease reaps",
-    )
-    p.add_argument(
-        "--max-retries",
-        dest="max_retries",
-        metavar="MAX_RETRIES",
-        type=int,
-        help="crash retries per job",
-    )
-    p.add_argument(
-        "--max-queued",
-        dest="max_queued_jobs",
-        metavar="MAX_QUEUED",
-        type=int,
-        help="queued jobs before submissions get 429",
-    )
-    p.add_argument(
-        "--poll-interval",
-        dest="poll_interval_s",
-        metavar="POLL_INTERVAL",
-        type=float,
-        help="idle workers' seconds between claims",
-    )
-    p.add_argument(
-        "--cancel-grace",
-        dest="cancel_grace_s",
-        metavar="CANCEL_GRACE",
-        type=float,
-        help="seconds before a cancel is forced",
-    )
-    p.add_argument(
-        "--keep-checkpoints",
-        dest="keep_checkpoints",
-        metavar="KEEP_CHECKPOINTS",
-        type=int,
-        help="checkpoints kept per job (0: all)",
-    )
+    FLAGS.update(add_setting_flags(p, list(SETTING_FLAGS)))
     p.add_argument("--grace", type=float, default=10.0, help="seconds workers get to stop")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p

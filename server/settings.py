@@ -48,6 +48,12 @@ class Settings(BaseSettings):
     """Browser origins allowed by CORS; none by default."""
     poll_interval_s: float = Field(default=1.0, gt=0)
     """How often an idle worker polls for a job."""
+    live_view: bool = True
+    """Run a viser live view (127.0.0.1, free port) per training job; proxied at /jobs/ID/live/."""
+    live_render_every: int = Field(default=5, ge=1, le=10_000)
+    """Iterations between the live view's rendered rollouts."""
+    live_steps: int = Field(default=150, ge=1, le=10_000)
+    """Env steps per rendered rollout at most."""
 
     @property
     def resolved_database_url(self) -> str:
@@ -77,6 +83,33 @@ def ensure_token(settings: Settings, announce: bool = True) -> str:
     if announce:
         print(f"rolah: generated API token (stored in {path}):\n{token}", file=sys.stderr)
     return token
+
+
+# Settings that `rolah serve` and `rolah worker` take as flags:
+# field -> (flag, type, help). Each command picks the ones it has.
+SETTING_FLAGS: dict[str, tuple[str, type, str]] = {
+    "host": ("--host", str, "bind address (ROLAH_HOST, default 127.0.0.1)"),
+    "port": ("--port", int, "port (ROLAH_PORT, default 8000; 0 picks one)"),
+    "data_dir": ("--data-dir", str, "data dir (ROLAH_DATA_DIR, default ./rolah-data)"),
+    "database_url": ("--database-url", str, "database URL (ROLAH_DATABASE_URL)"),
+    "lease_s": ("--lease-seconds", float, "job lease, renewed every third of it (ROLAH_LEASE_S)"),
+    "reaper_interval_s": ("--reaper-interval", float, "seconds between lease reaps"),
+    "max_retries": ("--max-retries", int, "crash retries per job"),
+    "max_queued_jobs": ("--max-queued", int, "queued jobs before submissions get 429"),
+    "poll_interval_s": ("--poll-interval", float, "idle workers' seconds between claims"),
+    "cancel_grace_s": ("--cancel-grace", float, "seconds before a cancel is forced"),
+    "keep_checkpoints": ("--keep-checkpoints", int, "checkpoints kept per job (0: all)"),
+}
+
+
+def add_setting_flags(p: argparse.ArgumentParser, fields: list[str]) -> dict[str, str]:
+    """Add the flags of `fields` to p; returns field -> flag for settings_from_args."""
+    for name in fields:
+        flag, kind, text = SETTING_FLAGS[name]
+        p.add_argument(
+            flag, dest=name, metavar=flag[2:].upper().replace("-", "_"), type=kind, help=text
+        )
+    return {name: SETTING_FLAGS[name][0] for name in fields}
 
 
 def settings_from_args(args: argparse.Namespace, flags: dict[str, str]) -> Settings:

@@ -28,7 +28,7 @@ from sqlalchemy.exc import OperationalError
 from server import queue
 from server.db import Database
 from server.models import JobStatus
-from server.settings import Settings, settings_from_args
+from server.settings import Settings, add_setting_flags, settings_from_args
 from worker.jobs import Cancelled, JobContext, Stopping, durable, run_job
 
 log = logging.getLogger("rolah.worker")
@@ -200,57 +200,15 @@ class Runner:
 
 # --- command line -----------------------------------------------------------------------
 
-FLAGS = {
-    "data_dir": "--data-dir",
-    "database_url": "--database-url",
-    "lease_s": "--lease-seconds",
-    "poll_interval_s": "--poll-interval",
-    "cancel_grace_s": "--cancel-grace",
-    "keep_checkpoints": "--keep-checkpoints",
-}
+FLAGS: dict[str, str] = {}
 
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rolah worker", description="Claim and run queued jobs, one at a time."
     )
-    p.add_argument(
-        "--data-dir", dest="data_dir", metavar="DATA_DIR", help="data dir (ROLAH_DATA_DIR)"
-    )
-    p.add_argument(
-        "--database-url",
-        dest="database_url",
-        metavar="DATABASE_URL",
-        help="database URL (ROLAH_DATABASE_URL)",
-    )
-    p.add_argument(
-        "--lease-seconds",
-        dest="lease_s",
-        metavar="LEASE_SECONDS",
-        type=float,
-        help="job lease, renewed every third of it",
-    )
-    p.add_argument(
-        "--poll-interval",
-        dest="poll_interval_s",
-        metavar="POLL_INTERVAL",
-        type=float,
-        help="seconds between claims when idle",
-    )
-    p.add_argument(
-        "--cancel-grace",
-        dest="cancel_grace_s",
-        metavar="CANCEL_GRACE",
-        type=float,
-        help="seconds before a cancel is forced",
-    )
-    p.add_argument(
-        "--keep-checkpoints",
-        dest="keep_checkpoints",
-        metavar="KEEP_CHECKPOINTS",
-        type=int,
-        help="checkpoints kept per job (0: all)",
-    )
+    fields = ["data_dir", "database_url", "lease_s", "poll_interval_s", "cancel_grace_s"]
+    FLAGS.update(add_setting_flags(p, [*fields, "keep_checkpoints"]))
     p.add_argument("--worker-id", help="name of this worker (default HOST-PID)")
     p.add_argument("--once", action="store_true", help="exit when the queue is empty")
     p.add_argument("--max-jobs", type=int, help="exit after this many jobs")
