@@ -6,8 +6,9 @@ Figures (env steps/s; one env step = frame_skip physics steps):
   adversary forces (CTRL | XFRC_APPLIED) from the same initial states.
 - engine_steps_per_s: the engine collecting with the agent and a 10-adversary
   herd (3 x 256 policies evaluated every step), 4 envs per adversary.
-- gym_loop_steps_per_s: gymnasium SyncVectorEnv with one batched torch
-  forward of the agent per step, the way common libraries collect.
+- gym_loop_steps_per_s: gymnasium SyncVectorEnv (8 envs) with one batched
+  torch forward of the agent per step and each env's adversary (of a
+  10-member herd) evaluated on its own: how a gym-style RARL/RAP loop collects.
 - rolah_iteration_s: one full ROLAH iteration at paper settings.
 - trpo_update_s: one TRPO update on 4,000 samples (3 x 256).
 """
@@ -86,19 +87,47 @@ def bench_physics(env_id: str, threads: int, rollout: Rollout, req: CollectReque
 
 
 def bench_gym_loop(env_id: str, steps: int, n_envs: int = 8) -> float:
+    """SyncVectorEnv of gymnasium envs, each pushed by its own adversary of a 10-member herd.
+
+    Per vector step: one batched agent forward for all envs, then each env's
+    adversary evaluated on its own observation (how a gym-style RARL/RAP
+    loop runs its adversaries), the force written through a wrapper.
+    """
     import gymnasium as gym
 
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(n_envs)])
-    agent, _ = _policies(env_id, 0)
+    class Pushed(gym.Wrapper):
+        def __init__(self, env: gym.Env) -> None:
+            super().__init__(env)
+            data = env.unwrapped.data  # type: ignore[attr-defined]
+            model = env.unwrapped.model  # type: ignore[attr-defined]
+            self.xfrc = data.xfrc_applied
+            self.torso = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "torso")
+            self.force = np.zeros(2)
+
+        def step(self, action):  # type: ignore[no-untyped-def]
+            self.xfrc[self.torso, [0, 2]] = self.force
+            out = self.env.step(action)
+            self.xfrc[self.torso] = 0.0
+            return out
+
+    torch.set_num_threads(1)  # as each engine process does: small forwards, no thread overhead
+    envs = gym.vector.SyncVectorEnv([lambda: Pushed(gym.make(env_id)) for _ in range(n_envs)])
+    agent, herd = _policies(env_id, 10)
+    pushers = [e for e in envs.envs]
     obs, _ = envs.reset(seed=0)
     t = time.perf_counter()
     for _ in range(steps):
         with torch.no_grad():
-            mean = agent.mean(torch.as_tensor(obs, dtype=torch.float32))
+            x = torch.as_tensor(obs, dtype=torch.float32)
+            mean = agent.mean(x)
             action = mean + torch.exp(agent.log_std) * torch.randn_like(mean)
+            for i, env in enumerate(pushers):
+                push = herd[i % len(herd)].mean(x[i : i + 1])[0].numpy()
+                env.force = np.clip(push, -1.0, 1.0) * 1.25  # type: ignore[attr-defined]
         obs, *_ = envs.step(np.clip(action.numpy(), -1, 1))
     elapsed = time.perf_counter() - t
     envs.close()
+    torch.set_num_threads(len(os.sched_getaffinity(0)))
     return steps * n_envs / elapsed
 
 
