@@ -128,3 +128,20 @@ def test_invalid_config_names_the_field() -> None:
     with pytest.raises(ConfigError) as err:
         HerdTrainer(tiny(herd_size=3, worst_k=4))
     assert err.value.field == "worst_k"
+
+
+@pytest.mark.slow
+def test_resume_is_exact_with_rollout_processes(tmp_path: Path) -> None:
+    config = tiny("rolah", num_procs=2, envs_per_adversary=4)
+    with HerdTrainer(config) as straight:
+        for _ in range(4):
+            straight.run_iteration()
+        expected = flat_params(straight)
+    with HerdTrainer(config) as first:
+        first.run_iteration()
+        first.run_iteration()
+        first.save_checkpoint(str(tmp_path / "ck.pt"))
+    with HerdTrainer.from_checkpoint(str(tmp_path / "ck.pt")) as resumed:
+        resumed.run_iteration()
+        resumed.run_iteration()
+        assert torch.equal(flat_params(resumed), expected)
