@@ -158,11 +158,12 @@ class HerdTrainer:
         spec = ENV_SPECS[c.env_id]
         self.bodies = spec.resolve_bodies(c.adversary_bodies)
         self.task = Task(spec)
-        torch.manual_seed(c.seed)
-        self.agent = build_policy(c)
-        self.agent_value = ValueMLP(self.task.obs_dim, c.hidden_sizes)
-        self.herd = [build_policy(c, adversary=True) for _ in range(c.n_adversaries)]
-        self.herd_values = [ValueMLP(self.task.obs_dim, c.hidden_sizes) for _ in self.herd]
+        with torch.random.fork_rng():  # seeded initial weights, the caller's RNG untouched
+            torch.manual_seed(c.seed)
+            self.agent = build_policy(c)
+            self.agent_value = ValueMLP(self.task.obs_dim, c.hidden_sizes)
+            self.herd = [build_policy(c, adversary=True) for _ in range(c.n_adversaries)]
+            self.herd_values = [ValueMLP(self.task.obs_dim, c.hidden_sizes) for _ in self.herd]
         self.agent_opt = make_optimizer(c.optimizer, self.agent, self.agent_value, c, c.seed)
         self.herd_opts = [
             make_optimizer(c.optimizer, p, v, c, c.seed + 1 + i)
