@@ -143,6 +143,14 @@ def cancel_job(job_id: JobId, db: DbDep) -> JobPublic:
         raise HTTPException(409, detail=str(e)) from e
 
 
+@router.get("/jobs/{job_id}/live", tags=["jobs"])
+def job_live(job_id: JobId, db: DbDep) -> dict[str, Any]:
+    """Whether the job's viser live view is up; `url` is where the API proxies it."""
+    job = _get_job(db, job_id)
+    available = job.status == JobStatus.running and job.live_port is not None
+    return {"available": available, "url": f"/jobs/{job_id}/live/" if available else None}
+
+
 @router.get("/jobs/{job_id}/events", response_model=list[EventPublic], tags=["jobs"])
 def job_events(job_id: JobId, db: DbDep) -> list[EventPublic]:
     """Every status transition of the job, oldest first."""

@@ -7,6 +7,7 @@ import contextlib
 import logging
 import math
 from collections.abc import AsyncIterator
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request
@@ -14,6 +15,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -21,9 +23,11 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from server import __version__, queue
 from server.api import public, router
 from server.db import Database, upgrade
+from server.live_proxy import router as live_router
 from server.settings import Settings, ensure_token
 
 log = logging.getLogger("rolah.server")
+FRONTEND = Path(__file__).resolve().parents[1] / "frontend_static"
 
 
 class BodyLimit:
@@ -120,6 +124,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     app.state.token = ensure_token(settings)
     app.include_router(public)
     app.include_router(router)
+    app.include_router(live_router)
     app.add_exception_handler(OperationalError, _db_busy)
     app.add_exception_handler(RequestValidationError, _invalid_request)
     if settings.cors_origins:
@@ -128,4 +133,6 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
             allow_headers=["Authorization", "Content-Type", "Idempotency-Key"],
         )  # fmt: skip
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    if FRONTEND.is_dir():  # the dashboard, last: every API and live route comes first
+        app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="dashboard")
     return app

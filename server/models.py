@@ -69,6 +69,8 @@ class Job(Base):
     updated_at: Mapped[float] = mapped_column(Float)
     started_at: Mapped[float | None] = mapped_column(Float)
     finished_at: Mapped[float | None] = mapped_column(Float)
+    live_port: Mapped[int | None] = mapped_column(Integer)
+    """Port of the running attempt's viser live view on 127.0.0.1; None when there is none."""
 
 
 class JobEvent(Base):

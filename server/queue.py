@@ -203,6 +203,7 @@ def claim(
             lease_token=token,
             lease_expires_at=t + lease_s,
             worker_id=worker_id,
+            live_port=None,  # a previous attempt's live view is gone
             updated_at=t,
             started_at=func.coalesce(JOBS.c.started_at, t),
         )  # fmt: skip
@@ -407,7 +408,7 @@ def _reap_one(s: Session, job: Job, t: float) -> Reaped:
     else:
         new, msg = JobStatus.queued, f"lease expired (worker {job.worker_id} lost); re-queued"
     job.status, job.crash_count, job.updated_at = new, crashes, t
-    job.lease_token, job.lease_expires_at = None, None
+    job.lease_token, job.lease_expires_at, job.live_port = None, None, None
     if new != JobStatus.queued:
         job.finished_at = t
         job.error = msg if new == JobStatus.failed else job.error

@@ -23,6 +23,7 @@ from typing import Any, ParamSpec, TypeVar
 
 from sqlalchemy.exc import OperationalError
 
+import worker.live  # noqa: F401  (MUJOCO_GL=egl by default, before MuJoCo loads)
 from server import queue
 from server.db import Database
 from server.files import FileMismatch, UnsafePath, sha256_file, verified_file
@@ -134,8 +135,10 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
             trainer = HerdTrainer(config)
         else:
             trainer = HerdTrainer.from_checkpoint(str(path), num_procs=1)
+    from worker.live.job import live_view, save_artifacts
+
     last: dict[str, Any] = {}
-    with trainer:
+    with trainer, live_view(ctx, trainer) as live:
         resumed_from = trainer.iteration
         while trainer.iteration < config.iterations:
             ctx.check()
@@ -144,8 +147,10 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
             last = finite(metrics.to_dict())
             iteration = int(last["iteration"])
             durable(queue.record_metric, ctx.db, ctx.lease, iteration, last)
+            live.on_iteration(last, trainer)
             if iteration % config.checkpoint_interval == 0 or iteration >= config.iterations:
                 save_checkpoint(ctx, trainer.save_checkpoint, iteration)
+        save_artifacts(ctx, live, trainer)
     return {"iterations": trainer.iteration, "resumed_from": resumed_from, "last_metrics": last}
 
 

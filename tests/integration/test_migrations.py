@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
@@ -9,6 +11,8 @@ from sqlalchemy import inspect, text
 from server.db import Database, upgrade
 from server.models import Base
 from server.settings import Settings
+
+MIGRATIONS = Path(__file__).resolve().parents[2] / "migrations" / "versions"
 
 
 def test_migrated_schema_matches_models(tmp_path):
@@ -26,7 +30,8 @@ def test_upgrade_is_idempotent_and_downgrade_empties(tmp_path):
     upgrade(db)
     upgrade(db)
     with db.engine.connect() as conn:
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0001"
+        head = conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
+    assert head == sorted(p.stem[:4] for p in MIGRATIONS.glob("0*.py"))[-1]
     from alembic import command
     from alembic.config import Config
 

@@ -1,0 +1,451 @@
+// ROLAH dashboard: plain JavaScript, no build step. The token is pasted once and kept in
+// localStorage; every API call sends it as a bearer header. Data is inserted as text, never HTML.
+"use strict";
+
+const API = "/api/v1";
+const TOKEN_KEY = "rolah_token";
+const state = { kind: "train", schemas: null, timer: null, jobId: null, metrics: [], after: 0 };
+const $ = (sel) => document.querySelector(sel);
+
+function token() { return localStorage.getItem(TOKEN_KEY) || ""; }
+
+function el(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") node.className = v;
+    else if (k === "text") node.textContent = v;
+    else node.setAttribute(k, v);
+  }
+  for (const c of children) node.append(c);
+  return node;
+}
+
+async function api(path, options = {}) {
+  const headers = { ...(options.headers || {}), Authorization: `Bearer ${token()}` };
+  if (options.body) headers["Content-Type"] = "application/json";
+  const r = await fetch(API + path, { ...options, headers });
+  if (r.status === 401) banner("The API refused the token: paste a valid one above.");
+  return r;
+}
+
+async function apiJson(path) {
+  const r = await api(path);
+  if (!r.ok) throw new Error(`${path}: HTTP ${r.status}`);
+  return r.json();
+}
+
+function banner(text) {
+  const b = $("#banner");
+  b.textContent = text;
+  b.hidden = !text;
+}
+
+function fmtTime(t) { return t ? new Date(t * 1000).toLocaleString() : ""; }
+function fmtNum(v) { return typeof v === "number" ? v.toFixed(2) : "–"; }
+
+// --- the token -----------------------------------------------------------------------------
+
+function setupToken() {
+  const input = $("#token");
+  input.value = token();
+  $("#token-state").textContent = token() ? "saved" : "not set";
+  $("#token-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    localStorage.setItem(TOKEN_KEY, input.value.trim());
+    $("#token-state").textContent = "saved";
+    banner("");
+    route();
+  });
+}
+
+// --- the submit form, built from the server's OpenAPI schema --------------------------------
+
+async function loadSchemas() {
+  if (!state.schemas) {
+    const r = await fetch("/openapi.json");
+    state.schemas = (await r.json()).components.schemas;
+  }
+  return state.schemas;
+}
+
+function fieldSpecs(schemas, kind) {
+  const props = (name, prefix) =>
+    Object.entries(schemas[name].properties).map(([key, s]) => ({ loc: prefix + key, key, s }));
+  if (kind === "train") return props("TrainSpec", "config.");
+  const top = ["checkpoint_id", "cross_herd_checkpoint_id"].map((key) => ({
+    loc: key, key, s: schemas.EvaluateJobCreate.properties[key],
+    required: key === "checkpoint_id",
+  }));
+  return top.concat(props("EvalTests", "tests."));
+}
+
+function baseType(s) {
+  if (s.anyOf) {
+    const t = s.anyOf.find((a) => a.type !== "null");
+    return { ...t, nullable: true, default: s.default };
+  }
+  return s;
+}
+
+function hint(t) {
+  const parts = [];
+  if (t.minimum !== undefined) parts.push(`≥ ${t.minimum}`);
+  if (t.maximum !== undefined && t.maximum < 1e15) parts.push(`≤ ${t.maximum}`);
+  if (t.type === "array") parts.push("comma-separated");
+  if (t.nullable) parts.push("empty: none");
+  return parts.join(", ");
+}
+
+function inputFor(spec) {
+  const t = baseType(spec.s);
+  const id = `f-${spec.loc.replace(/\./g, "-")}`;
+  let input;
+  if (t.enum) {
+    input = el("select", { id });
+    for (const v of t.enum) input.append(el("option", { value: v, text: v }));
+    input.value = t.default ?? t.enum[0];
+  } else if (t.type === "boolean") {
+    input = el("input", { id, type: "checkbox" });
+    input.checked = Boolean(spec.s.default);
+  } else {
+    input = el("input", { id, type: "text", inputmode: t.type === "string" ? "text" : "decimal" });
+    const d = spec.s.default;
+    input.value = d === undefined || d === null ? "" : Array.isArray(d) ? d.join(", ") : String(d);
+    if (spec.required) input.placeholder = "required";
+  }
+  input.dataset.loc = spec.loc;
+  return { input, t, id };
+}
+
+async function buildForm() {
+  const schemas = await loadSchemas();
+  const box = $("#fields");
+  box.replaceChildren();
+  for (const spec of fieldSpecs(schemas, state.kind)) {
+    const { input, t, id } = inputFor(spec);
+    const row = el("div", { class: "field" }, el("label", { for: id, text: spec.key }), input);
+    const h = hint(t);
+    if (h) row.append(el("div", { class: "hint", text: h }));
+    row.append(el("div", { class: "error", "data-error-for": spec.loc }));
+    box.append(row);
+  }
+}
+
+function parseValue(input, t) {
+  const raw = input.value.trim();
+  if (input.type === "checkbox") return input.checked;
+  if (input.tagName === "SELECT") return raw;
+  if (raw === "") return t.nullable ? null : undefined;
+  const num = (x) => (/^-?(\d+\.?\d*|\.\d+)(e[-+]?\d+)?$/i.test(x) ? Number(x) : x);
+  if (t.type === "array") {
+    const items = raw.split(",").map((x) => x.trim()).filter((x) => x !== "");
+    return t.items && t.items.type !== "string" ? items.map(num) : items;
+  }
+  if (t.type === "integer" || t.type === "number") return num(raw);
+  return raw;
+}
+
+function setPath(obj, loc, value) {
+  const parts = loc.split(".");
+  let o = obj;
+  for (const p of parts.slice(0, -1)) o = o[p] = o[p] || {};
+  o[parts[parts.length - 1]] = value;
+}
+
+async function payload() {
+  const schemas = await loadSchemas();
+  const body = { kind: state.kind };
+  const name = $("#f-name").value.trim();
+  if (name) body.name = name;
+  for (const spec of fieldSpecs(schemas, state.kind)) {
+    const input = document.querySelector(`[data-loc="${spec.loc}"]`);
+    const value = parseValue(input, baseType(spec.s));
+    if (value !== undefined) setPath(body, spec.loc, value);
+  }
+  return body;
+}
+
+function clearErrors() {
+  document.querySelectorAll("[data-error-for]").forEach((e) => { e.textContent = ""; });
+  document.querySelectorAll(".field.invalid").forEach((f) => f.classList.remove("invalid"));
+  $("#form-error").textContent = "";
+}
+
+function errorTarget(loc) {
+  const parts = loc.filter((p) => p !== "body" && p !== "train" && p !== "evaluate").map(String);
+  for (let n = parts.length; n > 0; n--) {
+    const key = parts.slice(0, n).join(".");
+    const target = document.querySelector(`[data-error-for="${key}"]`);
+    if (target) return target;
+  }
+  return null;
+}
+
+function showErrors(detail) {
+  if (!Array.isArray(detail)) {
+    $("#form-error").textContent = typeof detail === "string" ? detail : JSON.stringify(detail);
+    return;
+  }
+  for (const err of detail) {
+    const target = errorTarget(err.loc || []);
+    const msg = err.msg || JSON.stringify(err);
+    if (target) {
+      target.textContent = target.textContent ? `${target.textContent}; ${msg}` : msg;
+      target.parentElement.classList.add("invalid");
+    } else {
+      $("#form-error").textContent += `${(err.loc || []).join(".")}: ${msg} `;
+    }
+  }
+}
+
+async function submit(e) {
+  e.preventDefault();
+  clearErrors();
+  $("#submit-state").textContent = "submitting…";
+  const r = await api("/jobs", { method: "POST", body: JSON.stringify(await payload()) });
+  const data = await r.json().catch(() => ({}));
+  if (r.ok) {
+    $("#submit-state").textContent = `job ${data.id} queued`;
+    refreshJobs();
+  } else {
+    $("#submit-state").textContent = `rejected (HTTP ${r.status})`;
+    showErrors(data.detail);
+  }
+}
+
+function setupForm() {
+  document.querySelectorAll(".tab").forEach((tab) =>
+    tab.addEventListener("click", () => {
+      document.querySelectorAll(".tab").forEach((t) => t.classList.toggle("active", t === tab));
+      state.kind = tab.dataset.kind;
+      clearErrors();
+      buildForm();
+    }));
+  $("#submit-form").addEventListener("submit", submit);
+  buildForm();
+}
+
+// --- the job list --------------------------------------------------------------------------
+
+function progressBar(progress) {
+  const bar = el("div", { class: "bar" }, el("div"));
+  bar.firstChild.style.width = `${Math.round(100 * (progress.fraction || 0))}%`;
+  const label = progress.total ? `${progress.iteration}/${progress.total}` : "";
+  return el("span", {}, bar, " ", el("span", { class: "muted", text: label }));
+}
+
+function jobRow(job) {
+  const status = el("span", { class: `status ${job.status}`, text: job.status });
+  const row = el("tr", { "data-job": String(job.id) },
+    el("td", { text: String(job.id) }), el("td", { text: job.name || "" }),
+    el("td", { text: job.kind }), el("td", {}, status),
+    el("td", {}, progressBar(job.progress)), el("td", { text: fmtTime(job.created_at) }));
+  row.addEventListener("click", () => { location.hash = `#/jobs/${job.id}`; });
+  return row;
+}
+
+async function refreshJobs() {
+  if (!token()) { banner("Paste the API token (printed by `rolah serve`, in DATA_DIR/token)."); return; }
+  try {
+    const jobs = await apiJson("/jobs?limit=100");
+    $("#jobs tbody").replaceChildren(...jobs.items.map(jobRow));
+    $("#jobs-empty").hidden = jobs.items.length > 0;
+  } catch (err) { banner(String(err)); }
+}
+
+// --- the job page --------------------------------------------------------------------------
+
+const COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22"];
+
+function seriesOf(metrics) {
+  const m = Math.max(0, ...metrics.map((r) => (r.data.adversary_returns || []).length));
+  const series = [
+    { label: "undisturbed", color: "#000", width: 2.5, get: (d) => d.undisturbed_return },
+    { label: "worst-k mean", color: "#d62728", width: 2.5, get: (d) => d.worst_k_mean },
+  ];
+  for (let i = 0; i < m; i++) {
+    series.push({ label: `adversary ${i}`, color: COLORS[i % COLORS.length], width: 1,
+      get: (d) => (d.adversary_returns || [])[i] });
+  }
+  return series;
+}
+
+function drawCurves(metrics) {
+  const canvas = $("#curves");
+  const ctx = canvas.getContext("2d");
+  const W = canvas.width, H = canvas.height, pad = 40;
+  ctx.clearRect(0, 0, W, H);
+  const series = seriesOf(metrics);
+  const xs = metrics.map((r) => r.iteration);
+  const ys = metrics.flatMap((r) => series.map((s) => s.get(r.data))).filter((v) => typeof v === "number");
+  $("#legend").replaceChildren(...series.map((s) => {
+    const swatch = el("i"); swatch.style.background = s.color;
+    return el("span", {}, swatch, s.label);
+  }));
+  if (!xs.length || !ys.length) { ctx.fillStyle = "#6b7280"; ctx.fillText("no metrics yet", pad, H / 2); return; }
+  const [x0, x1] = [Math.min(...xs), Math.max(...xs, Math.min(...xs) + 1)];
+  let [y0, y1] = [Math.min(...ys), Math.max(...ys)];
+  if (y1 - y0 < 1e-9) { y0 -= 1; y1 += 1; }
+  const px = (x) => pad + ((x - x0) / (x1 - x0)) * (W - 2 * pad);
+  const py = (y) => H - pad - ((y - y0) / (y1 - y0)) * (H - 2 * pad);
+  ctx.strokeStyle = "#ccc"; ctx.strokeRect(pad, pad, W - 2 * pad, H - 2 * pad);
+  ctx.fillStyle = "#6b7280";
+  ctx.fillText(y1.toFixed(1), 2, pad + 4); ctx.fillText(y0.toFixed(1), 2, H - pad);
+  ctx.fillText(`iteration ${x0}`, pad, H - pad + 16); ctx.fillText(String(x1), W - pad - 10, H - pad + 16);
+  for (const s of [...series].reverse()) {
+    ctx.strokeStyle = s.color; ctx.lineWidth = s.width; ctx.beginPath();
+    let pen = false;
+    for (const r of metrics) {
+      const v = s.get(r.data);
+      if (typeof v !== "number") { pen = false; continue; }
+      if (pen) ctx.lineTo(px(r.iteration), py(v)); else ctx.moveTo(px(r.iteration), py(v));
+      pen = true;
+    }
+    ctx.stroke();
+  }
+}
+
+function drawRanking(metrics) {
+  const last = metrics.length ? metrics[metrics.length - 1].data : {};
+  const returns = last.adversary_returns || [];
+  const worst = new Set(last.worst_k || []);
+  const order = returns.map((_, i) => i).sort((a, b) => (returns[a] ?? Infinity) - (returns[b] ?? Infinity));
+  $("#ranking tbody").replaceChildren(...order.map((i, rank) => el("tr", { class: worst.has(i) ? "worst" : "" },
+    el("td", { text: String(rank + 1) }), el("td", { text: `adversary ${i}` }),
+    el("td", { text: fmtNum(returns[i]) }), el("td", { text: worst.has(i) ? "★" : "" }))));
+  const recent = metrics.slice(-15).reverse();
+  $("#worst-history tbody").replaceChildren(...recent.map((r) => el("tr", {},
+    el("td", { text: String(r.iteration) }), el("td", { text: (r.data.worst_k || []).join(", ") }),
+    el("td", { text: fmtNum(r.data.worst_k_mean) }))));
+}
+
+async function blobUrl(url) {
+  const r = await fetch(url, { headers: { Authorization: `Bearer ${token()}` } });
+  if (!r.ok) throw new Error(`${url}: HTTP ${r.status}`);
+  return URL.createObjectURL(await r.blob());
+}
+
+function downloadLink(label, url, filename) {
+  const a = el("a", { href: "#", text: label });
+  a.addEventListener("click", async (e) => {
+    e.preventDefault();
+    const link = el("a", { href: await blobUrl(url), download: filename });
+    document.body.append(link); link.click(); link.remove();
+  });
+  return a;
+}
+
+function kvTable(obj, depth = 0) {
+  const table = el("table", { class: "grid kv" });
+  for (const [k, v] of Object.entries(obj || {})) {
+    let cell;
+    if (v && typeof v === "object" && !Array.isArray(v) && depth < 2) cell = kvTable(v, depth + 1);
+    else if (Array.isArray(v) && v.length > 12) cell = document.createTextNode(`[${v.length} values]`);
+    else cell = document.createTextNode(typeof v === "number" ? String(Math.round(v * 1000) / 1000) : JSON.stringify(v));
+    table.append(el("tr", {}, el("td", { text: k }), el("td", {}, cell)));
+  }
+  return table;
+}
+
+async function showFiles(job) {
+  const [checkpoints, artifacts] = await Promise.all([
+    apiJson(`/jobs/${job.id}/checkpoints`), apiJson(`/jobs/${job.id}/artifacts`)]);
+  $("#checkpoints").replaceChildren(...checkpoints.map((c) => el("li", {},
+    downloadLink(`iteration ${c.iteration}`, c.download_url, `job-${job.id}-iter-${c.iteration}.pt`),
+    el("span", { class: "muted", text: ` id ${c.id}, ${(c.size / 1024).toFixed(0)} KiB` }))));
+  $("#artifacts").replaceChildren(...artifacts.map((a) => el("li", {},
+    downloadLink(a.name, a.download_url, `job-${job.id}-${a.name}`),
+    el("span", { class: "muted", text: ` ${a.content_type}` }))));
+  const replay = $("#job-replay");
+  replay.hidden = !artifacts.some((a) => a.name === "rollout.viser");
+  replay.href = `/jobs/${job.id}/replay/?token=${encodeURIComponent(token())}`;
+  const key = artifacts.map((a) => a.id).join(",");
+  if ($("#media").dataset.key === key) return;
+  $("#media").dataset.key = key;
+  $("#media").replaceChildren();
+  for (const a of artifacts) {
+    if (a.content_type === "video/mp4") {
+      const v = el("video", { controls: "", loop: "", muted: "", src: await blobUrl(a.download_url) });
+      $("#media").append(el("p", { class: "muted", text: a.name }), v);
+    } else if (a.content_type === "image/png") {
+      $("#media").append(el("p", { class: "muted", text: a.name }), el("img", { alt: a.name, src: await blobUrl(a.download_url) }));
+    }
+  }
+}
+
+function showHead(job) {
+  $("#job-title").textContent = `Job ${job.id}${job.name ? `: ${job.name}` : ""} (${job.kind})`;
+  const status = $("#job-status");
+  status.textContent = job.cancel_requested && job.status === "running" ? "cancelling" : job.status;
+  status.className = `status ${job.status}`;
+  $("#job-bar").style.width = `${Math.round(100 * (job.progress.fraction || 0))}%`;
+  $("#job-progress").textContent = job.progress.total
+    ? `iteration ${job.progress.iteration} of ${job.progress.total}` : "";
+  const active = job.status === "queued" || job.status === "running";
+  $("#job-cancel").hidden = !active || job.cancel_requested;
+  showLiveLink(job);
+  $("#job-error").textContent = job.error || "";
+  $("#result").replaceChildren(job.result ? kvTable(job.result) : "");
+  const events = apiJson(`/jobs/${job.id}/events`);
+  events.then((rows) => $("#events").replaceChildren(...rows.map((e) =>
+    el("li", { text: `${fmtTime(e.at)}: ${e.from_status || "–"} → ${e.to_status}${e.message ? ` (${e.message})` : ""}` }))));
+}
+
+async function showLiveLink(job) {
+  const live = $("#job-live");
+  if (!(job.kind === "train" && job.status === "running")) { live.hidden = true; return; }
+  const info = await apiJson(`/jobs/${job.id}/live`);
+  live.hidden = !info.available;
+  if (info.available) live.href = `${info.url}?token=${encodeURIComponent(token())}`;
+}
+
+async function refreshJob() {
+  const id = state.jobId;
+  try {
+    const job = await apiJson(`/jobs/${id}`);
+    if (id !== state.jobId) return;
+    showHead(job);
+    for (;;) {
+      const page = await apiJson(`/jobs/${id}/metrics?after=${state.after}&limit=1000`);
+      state.metrics.push(...page.items);
+      if (page.next_after === null) break;
+      state.after = page.next_after;
+      if (page.items.length < 1000) break;
+    }
+    drawCurves(state.metrics);
+    drawRanking(state.metrics);
+    await showFiles(job);
+  } catch (err) { banner(String(err)); }
+}
+
+async function cancelJob() {
+  const r = await api(`/jobs/${state.jobId}/cancel`, { method: "POST" });
+  if (!r.ok) banner(`cancel: HTTP ${r.status}`);
+  refreshJob();
+}
+
+// --- routing -------------------------------------------------------------------------------
+
+function route() {
+  clearInterval(state.timer);
+  const match = location.hash.match(/^#\/jobs\/(\d+)/);
+  $("#page-list").hidden = Boolean(match);
+  $("#page-job").hidden = !match;
+  if (match) {
+    state.jobId = Number(match[1]);
+    state.metrics = []; state.after = 0;
+    $("#media").dataset.key = "";
+    refreshJob();
+    state.timer = setInterval(refreshJob, 2000);
+  } else {
+    state.jobId = null;
+    refreshJobs();
+    state.timer = setInterval(refreshJobs, 2000);
+  }
+}
+
+setupToken();
+setupForm();
+$("#job-cancel").addEventListener("click", cancelJob);
+window.addEventListener("hashchange", route);
+route();

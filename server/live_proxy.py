@@ -1,0 +1,224 @@
+"""Each running job's viser live view, proxied at /jobs/{id}/live/ behind the API token.
+
+The viser server of a job listens on 127.0.0.1 at the port stored on its row
+(`jobs.live_port`); the browser only ever talks to the API's port. A browser
+cannot put an Authorization header on a websocket, so the token is accepted
+as a bearer header, as the `rolah_token` cookie, or once as `?token=` (which
+sets the cookie, HttpOnly and SameSite=Strict, and redirects to the same
+address without it). Every comparison is `secrets.compare_digest`; websockets
+from another origin are refused (PROMISES.md 12).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import secrets
+from pathlib import Path
+from typing import Annotated
+from urllib.parse import urlencode, urlsplit
+
+import httpx
+import websockets
+from fastapi import APIRouter, HTTPException, Request, WebSocket
+from fastapi import Path as PathParam
+from fastapi.responses import FileResponse, RedirectResponse, Response
+from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import HTTPConnection
+from starlette.websockets import WebSocketDisconnect
+
+from server.db import Database
+from server.files import FileMismatch, UnsafePath, verified_file
+from server.models import Artifact, Job, JobStatus
+
+COOKIE = "rolah_token"
+RECORDING = "rollout.viser"
+MAX_MESSAGE = 50 * 2**20
+"""viser's own websocket message limit."""
+POLICY_VIOLATION = 1008
+JobId = Annotated[int, PathParam(ge=1, le=2**63 - 1)]
+
+router = APIRouter(tags=["live view"])
+
+
+def presented_token(conn: HTTPConnection) -> str | None:
+    """The token a request carries: bearer header, else cookie, else ?token=."""
+    scheme, _, value = conn.headers.get("authorization", "").partition(" ")
+    if scheme.lower() == "bearer" and value.strip():
+        return value.strip()
+    return conn.cookies.get(COOKIE) or conn.query_params.get("token") or None
+
+
+def authorized(conn: HTTPConnection) -> bool:
+    given, expected = presented_token(conn), conn.app.state.token
+    return given is not None and secrets.compare_digest(given.encode(), expected.encode())
+
+
+def same_origin(conn: HTTPConnection) -> bool:
+    """No Origin header (not a browser), or one naming this host."""
+    origin = conn.headers.get("origin")
+    return origin is None or urlsplit(origin).netloc == conn.headers.get("host")
+
+
+def live_port(db: Database, job_id: int) -> int:
+    """The port of the job's live view; 404 when the job has none running."""
+    with db.read() as s:
+        job = s.get(Job, job_id)
+    if job is None:
+        raise HTTPException(404, detail=f"no job {job_id}")
+    if job.status != JobStatus.running or job.live_port is None:
+        raise HTTPException(404, detail=f"job {job_id} has no live view (status {job.status})")
+    return int(job.live_port)
+
+
+def _unauthorized() -> HTTPException:
+    detail = "the live view needs the API token (Authorization header, cookie or ?token=)"
+    return HTTPException(401, detail=detail, headers={"WWW-Authenticate": "Bearer"})
+
+
+def _strip_token(request: Request, job_id: int) -> RedirectResponse:
+    """Set the token cookie and redirect to the same address without ?token=."""
+    rest = [(k, v) for k, v in request.query_params.multi_items() if k != "token"]
+    url = request.url.path + (f"?{urlencode(rest)}" if rest else "")
+    response = RedirectResponse(url, status_code=303)
+    response.set_cookie(
+        COOKIE, request.query_params["token"], httponly=True, samesite="strict",
+        path=f"/jobs/{job_id}",
+    )  # fmt: skip
+    return response
+
+
+@router.get("/jobs/{job_id}/live", include_in_schema=False)
+def live_root(job_id: JobId, request: Request) -> RedirectResponse:
+    query = f"?{request.url.query}" if request.url.query else ""
+    return RedirectResponse(f"/jobs/{job_id}/live/{query}", status_code=307)
+
+
+@router.get("/jobs/{job_id}/live/{path:path}", summary="A running job's viser page")
+async def live_page(job_id: JobId, path: str, request: Request) -> Response:
+    """The job's viser page and its files (token as header, cookie or ?token=)."""
+    if not authorized(request):
+        raise _unauthorized()
+    if "token" in request.query_params:
+        return _strip_token(request, job_id)
+    port = await run_in_threadpool(live_port, request.app.state.db, job_id)
+    upstream = f"http://127.0.0.1:{port}/{path}"
+    try:
+        async with httpx.AsyncClient(timeout=10) as client:
+            r = await client.get(upstream, headers={"Accept-Encoding": "identity"})
+    except httpx.HTTPError as e:
+        raise HTTPException(502, detail=f"job {job_id}: live view unreachable ({e})") from e
+    headers = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff"}
+    kind = r.headers.get("content-type", "application/octet-stream")
+    return Response(r.content, status_code=r.status_code, media_type=kind, headers=headers)
+
+
+@router.websocket("/jobs/{job_id}/live")
+@router.websocket("/jobs/{job_id}/live/{path:path}")
+async def live_socket(websocket: WebSocket, job_id: JobId, path: str = "") -> None:
+    """Relay the job's viser websocket, both ways, after the same token check."""
+    if not authorized(websocket) or not same_origin(websocket):
+        await websocket.close(code=POLICY_VIOLATION)
+        return
+    try:
+        port = await run_in_threadpool(live_port, websocket.app.state.db, job_id)
+    except HTTPException:
+        await websocket.close(code=POLICY_VIOLATION, reason="no live view")
+        return
+    protocols = websocket.scope.get("subprotocols") or []
+    try:
+        upstream = await websockets.connect(
+            f"ws://127.0.0.1:{port}/", subprotocols=protocols, max_size=MAX_MESSAGE,
+            compression=None, open_timeout=10,
+        )  # fmt: skip
+    except (OSError, TimeoutError, websockets.InvalidHandshake):
+        await websocket.close(code=1011, reason="live view unreachable")
+        return
+    async with upstream:
+        await websocket.accept(subprotocol=upstream.subprotocol)
+        await _relay(websocket, upstream)
+
+
+async def _to_upstream(websocket: WebSocket, upstream: websockets.ClientConnection) -> None:
+    while True:
+        message = await websocket.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+        data = message.get("bytes")
+        await upstream.send(data if data is not None else message.get("text") or "")
+
+
+async def _to_browser(websocket: WebSocket, upstream: websockets.ClientConnection) -> None:
+    async for data in upstream:
+        if isinstance(data, bytes):
+            await websocket.send_bytes(data)
+        else:
+            await websocket.send_text(data)
+
+
+async def _relay(websocket: WebSocket, upstream: websockets.ClientConnection) -> None:
+    tasks = [
+        asyncio.create_task(_to_upstream(websocket, upstream)),
+        asyncio.create_task(_to_browser(websocket, upstream)),
+    ]
+    try:
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(
+                asyncio.CancelledError,
+                WebSocketDisconnect,
+                websockets.ConnectionClosed,
+                RuntimeError,
+            ):
+                await task
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect):
+            await websocket.close()
+
+
+# --- a finished job: its .viser recording in the stock viser client ----------------------
+
+
+def viser_client_page() -> Path:
+    import viser
+
+    return Path(viser.__file__).parent / "client" / "build" / "index.html"
+
+
+def recording_artifact(db: Database, job_id: int) -> Artifact:
+    with db.read() as s:
+        row = s.scalars(
+            select(Artifact).where(Artifact.job_id == job_id, Artifact.name == RECORDING)
+        ).first()
+    if row is None:
+        raise HTTPException(404, detail=f"job {job_id} has no {RECORDING} recording")
+    return row
+
+
+@router.get("/jobs/{job_id}/replay/", summary="A job's last rollout, replayed by viser")
+def replay_page(job_id: JobId, request: Request) -> Response:
+    """The stock viser client, playing the job's rollout.viser (same token rules)."""
+    if not authorized(request):
+        raise _unauthorized()
+    if "token" in request.query_params:
+        return _strip_token(request, job_id)
+    recording_artifact(request.app.state.db, job_id)
+    if "playbackPath" not in request.query_params:
+        target = f"/jobs/{job_id}/replay/?playbackPath=/jobs/{job_id}/replay/{RECORDING}"
+        return RedirectResponse(target, status_code=303)
+    return FileResponse(viser_client_page(), media_type="text/html")
+
+
+@router.get(f"/jobs/{{job_id}}/replay/{RECORDING}", include_in_schema=False)
+def replay_recording(job_id: JobId, request: Request) -> FileResponse:
+    if not authorized(request):
+        raise _unauthorized()
+    row = recording_artifact(request.app.state.db, job_id)
+    try:
+        path = verified_file(request.app.state.data_root, row.path, row.size, row.sha256)
+    except (UnsafePath, FileMismatch) as e:
+        raise HTTPException(410, detail=f"recording unavailable: {e}") from e
+    return FileResponse(path, media_type="application/octet-stream")

@@ -1,0 +1,103 @@
+"""A real `rolah serve` (API + 1 worker) and headless Debian Chromium driven by Playwright.
+
+Skips, saying why, without /usr/bin/chromium or the playwright package
+(scripts/setup.sh installs both). Chromium renders WebGL through SwiftShader
+with the flags of DESIGN.md ("Live view and rendering"); `--use-gl=swiftshader`
+would break it.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.acceptance.conftest import Service, free_port, stop_service, wait_for
+
+CHROMIUM = Path("/usr/bin/chromium")
+SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "img"
+LIVE_ENV = {"ROLAH_LIVE_RENDER_EVERY": "2", "ROLAH_LIVE_STEPS": "60"}
+
+
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]  # fmt: skip
+"""--user-data-dir=FRESH is Playwright's `user_data_dir` (it refuses the flag itself)."""
+
+
+def start(data_dir: Path, log_path: Path) -> Service:
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
+    env |= {"ROLAH_DATA_DIR": str(data_dir), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env |= LIVE_ENV
+    cmd = [
+        sys.executable, "-m", "worker.cli", "serve", "--workers", "1", "--port", str(port),
+        "--lease-seconds", "10", "--poll-interval", "0.3", "--grace", "10",
+    ]  # fmt: skip
+    with open(log_path, "ab") as log:
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+    service = Service(proc, port, data_dir, log_path)
+
+    def healthy() -> bool:
+        if proc.poll() is not None:
+            raise AssertionError(f"rolah serve exited {proc.returncode}:\n{service.log()}")
+        try:
+            return httpx.get(f"{service.base}/api/v1/health", timeout=2).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    wait_for(healthy, 60, "the API to answer /health")
+    service.token = (data_dir / "token").read_text().strip()
+    with service.client() as c:
+        wait_for(lambda: service.workers(c), 60, "the worker to register")
+    return service
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} not found: the browser tests need Debian's chromium")
+    pytest.importorskip("playwright", reason="the browser tests need playwright (pip)")
+    base = tmp_path_factory.mktemp("e2e")
+    svc = start(base / "data", base / "serve.log")
+    try:
+        yield svc
+    finally:
+        stop_service(svc)
+
+
+def launch(p: Any, profile: Path) -> Any:
+    """A Chromium context on a fresh profile directory."""
+    return p.chromium.launch_persistent_context(
+        str(profile), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
+        viewport={"width": 1400, "height": 1000},
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def browser(service: Service, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
+    """A persistent Chromium context (its fresh profile is the --user-data-dir)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        context = launch(p, tmp_path_factory.mktemp("chromium-profile"))
+        try:
+            yield context
+        finally:
+            context.close()
+
+
+@pytest.fixture
+def page(browser: Any) -> Iterator[Any]:
+    pg = browser.new_page()
+    try:
+        yield pg
+    finally:
+        pg.close()

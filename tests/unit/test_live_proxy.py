@@ -1,0 +1,140 @@
+"""The live-view proxy: refuses requests and websockets without the token, relays with it."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import update
+from starlette.websockets import WebSocketDisconnect
+
+from server import queue
+from server.app import create_app
+from server.db import Database
+from server.models import Job
+from server.settings import Settings
+
+TOKEN = "live-proxy-token-0123456789"
+
+
+@pytest.fixture(scope="module")
+def viser_port() -> Iterator[int]:
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server.gui.add_markdown("hello from the live view")
+    yield int(server.get_port())
+    server.stop()
+
+
+@pytest.fixture
+def app_client(tmp_path: Path) -> Iterator[tuple[TestClient, Database]]:
+    settings = Settings(data_dir=tmp_path / "data", token=TOKEN, live_view=False)
+    app = create_app(settings, run_reaper=False)
+    with TestClient(app) as c:
+        yield c, app.state.db
+
+
+def running_job(db: Database, port: int | None) -> int:
+    job, _ = queue.enqueue(db, "train", {"iterations": 1})
+    claimed = queue.claim(db, "test", 60.0)
+    assert claimed is not None
+    with db.write() as s:
+        s.execute(update(Job).where(Job.id == job.id).values(live_port=port))
+    return job.id
+
+
+def bearer(token: str = TOKEN) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def ws_protocols() -> list[str]:
+    import viser
+
+    return [f"viser-v{viser.__version__}"]
+
+
+def test_page_without_or_with_a_wrong_token_is_refused(app_client: Any, viser_port: int) -> None:
+    client, db = app_client
+    job = running_job(db, viser_port)
+    assert client.get(f"/jobs/{job}/live/").status_code == 401
+    assert client.get(f"/jobs/{job}/live/", headers=bearer("wrong")).status_code == 401
+    assert client.get(f"/jobs/{job}/live/", headers={"Authorization": "Bearer "}).status_code == 401
+    client.cookies.set("rolah_token", "wrong")
+    assert client.get(f"/jobs/{job}/live/?token=nope").status_code == 401
+
+
+def test_websocket_without_the_token_is_refused(app_client: Any, viser_port: int) -> None:
+    client, db = app_client
+    job = running_job(db, viser_port)
+    url = f"/jobs/{job}/live/"
+    with pytest.raises(WebSocketDisconnect) as refused, client.websocket_connect(url):
+        pass
+    assert refused.value.code == 1008
+
+
+def test_websocket_from_another_origin_is_refused(app_client: Any, viser_port: int) -> None:
+    client, db = app_client
+    job = running_job(db, viser_port)
+    headers = {**bearer(), "Origin": "http://evil.example"}
+    url = f"/jobs/{job}/live/"
+    with pytest.raises(WebSocketDisconnect), client.websocket_connect(url, headers=headers):
+        pass
+
+
+def test_page_is_proxied_with_the_token(app_client: Any, viser_port: int) -> None:
+    client, db = app_client
+    job = running_job(db, viser_port)
+    r = client.get(f"/jobs/{job}/live/", headers=bearer())
+    assert r.status_code == 200 and "<title>Viser</title>" in r.text
+    assert r.headers["cache-control"] == "no-store"
+
+
+def test_query_token_sets_a_cookie_and_redirects_without_it(
+    app_client: Any, viser_port: int
+) -> None:
+    client, db = app_client
+    job = running_job(db, viser_port)
+    r = client.get(f"/jobs/{job}/live/?token={TOKEN}", follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"] == f"/jobs/{job}/live/"
+    cookie = r.headers["set-cookie"]
+    assert "HttpOnly" in cookie and "SameSite=strict" in cookie and f"Path=/jobs/{job}" in cookie
+    assert client.get(f"/jobs/{job}/live/").status_code == 200  # the cookie now
+
+
+def test_websocket_is_relayed_with_the_cookie(app_client: Any, viser_port: int) -> None:
+    client, db = app_client
+    job = running_job(db, viser_port)
+    client.cookies.set("rolah_token", TOKEN)
+    with client.websocket_connect(f"/jobs/{job}/live/", subprotocols=ws_protocols()) as ws:
+        assert ws.accepted_subprotocol == ws_protocols()[0]
+        first = ws.receive()
+    assert first.get("bytes")  # viser's msgpack state
+
+
+def test_no_live_view_unless_running_with_a_port(app_client: Any, viser_port: int) -> None:
+    client, db = app_client
+    job = running_job(db, None)
+    assert client.get(f"/jobs/{job}/live/", headers=bearer()).status_code == 404
+    assert client.get("/jobs/999/live/", headers=bearer()).status_code == 404
+    queued, _ = queue.enqueue(db, "train", {})
+    assert client.get(f"/jobs/{queued.id}/live/", headers=bearer()).status_code == 404
+
+
+def test_dashboard_is_served_at_the_root(app_client: Any) -> None:
+    client, _ = app_client
+    r = client.get("/")
+    assert r.status_code == 200 and "ROLAH" in r.text
+
+
+def test_the_api_says_whether_a_live_view_is_up(app_client: Any, viser_port: int) -> None:
+    client, db = app_client
+    up, down = running_job(db, viser_port), running_job(db, None)
+    assert client.get(f"/api/v1/jobs/{up}/live").status_code == 401
+    r = client.get(f"/api/v1/jobs/{up}/live", headers=bearer()).json()
+    assert r == {"available": True, "url": f"/jobs/{up}/live/"}
+    r = client.get(f"/api/v1/jobs/{down}/live", headers=bearer()).json()
+    assert r == {"available": False, "url": None}

@@ -1,0 +1,114 @@
+"""The worker's side: a live view around a training job's loop, its port on the job row.
+
+`live_view(ctx, trainer)` starts the live view's child process; once it has
+reported its viser port, the port goes on the job row with a write fenced
+like every other (job id, attempt, lease token, running); it is cleared at
+the end. `save_artifacts` registers the last rollout's MP4 and
+.viser recording as the job's artifacts. Neither may fail the job: a live view
+that cannot start (no OpenGL, say) is logged and replaced by `NoLiveView`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import update
+from sqlalchemy.exc import OperationalError
+
+from server import queue
+from server.models import Job, JobStatus
+from worker.jobs import JobContext, register_artifacts
+
+log = logging.getLogger("rolah.live")
+
+
+class NoLiveView:
+    """Stands in when the live view is off or could not start."""
+
+    port: int | None = None
+
+    def on_iteration(self, metrics: dict[str, Any], trainer: Any) -> None:
+        return None
+
+    def finish(self, out_dir: Path, trainer: Any | None = None) -> list[Path]:
+        return []
+
+
+def store_port(ctx: JobContext, port: int | None) -> None:
+    """Fenced write of jobs.live_port; raises LeaseLost when the job is no longer ours."""
+    lease = ctx.lease
+    stmt = (
+        update(Job)
+        .where(Job.id == lease.job_id, Job.attempt == lease.attempt)
+        .where(Job.lease_token == lease.token, Job.status == JobStatus.running.value)
+        .values(live_port=port, updated_at=time.time())
+    )
+    with ctx.db.write() as s:
+        if s.execute(stmt).rowcount != 1:  # type: ignore[attr-defined]
+            raise queue.LeaseLost(f"job {lease.job_id} attempt {lease.attempt}: lease lost")
+
+
+class JobLiveView:
+    """A LiveProcess whose port is stored on the job row as soon as it is known."""
+
+    def __init__(self, ctx: JobContext, view: Any) -> None:
+        self.ctx, self.view, self.stored = ctx, view, False
+
+    def on_iteration(self, metrics: dict[str, Any], trainer: Any) -> None:
+        self.view.on_iteration(metrics, trainer)
+        if not self.stored and self.view.poll_port() is not None:
+            store_port(self.ctx, self.view.port)
+            self.stored = True
+            log.info("job %s: live view on 127.0.0.1:%s", self.ctx.job.id, self.view.port)
+
+    def finish(self, out_dir: Path, trainer: Any | None = None) -> list[Path]:
+        files: list[Path] = self.view.finish(out_dir, trainer)
+        return files
+
+
+def _start(ctx: JobContext, trainer: Any) -> Any:
+    from worker.live.process import LiveProcess
+    from worker.live.view import LiveOptions
+
+    s = ctx.settings
+    options = LiveOptions(render_every=s.live_render_every, steps=s.live_steps)
+    title = f"job {ctx.job.id}" + (f": {ctx.job.name}" if ctx.job.name else "")
+    return LiveProcess(trainer.config.env_id, trainer.m, title, options)
+
+
+@contextlib.contextmanager
+def live_view(ctx: JobContext, trainer: Any) -> Iterator[Any]:
+    """The job's live view (or a NoLiveView), port stored while it runs."""
+    if not ctx.settings.live_view:
+        yield NoLiveView()
+        return
+    try:
+        view = _start(ctx, trainer)
+    except Exception as e:  # never fail a training job for its live view
+        log.warning("job %s: no live view: %s", ctx.job.id, e)
+        yield NoLiveView()
+        return
+    live = JobLiveView(ctx, view)
+    try:
+        yield live
+    finally:
+        if live.stored:
+            with contextlib.suppress(queue.LeaseLost, OperationalError):
+                store_port(ctx, None)
+        view.close()
+
+
+def save_artifacts(ctx: JobContext, view: Any, trainer: Any) -> int:
+    """The last rollout as rollout.mp4 and rollout.viser, registered as artifacts."""
+    out_dir = ctx.job_dir("artifacts", f"attempt-{ctx.lease.attempt}")
+    try:
+        written = view.finish(out_dir, trainer)
+    except Exception as e:
+        log.warning("job %s: live-view artifacts not written: %s", ctx.job.id, e)
+        return 0
+    return register_artifacts(ctx, out_dir) if written else 0
