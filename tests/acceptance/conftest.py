@@ -71,14 +71,25 @@ def alive(pid: int) -> bool:
         return False
 
 
-def start_service(data_dir: Path, log_path: Path, workers: int = 2) -> Service:
+FAST_LEASES = ["--lease-seconds", "3", "--reaper-interval", "1", "--grace", "15"]
+
+
+def start_service(
+    data_dir: Path,
+    log_path: Path,
+    workers: int = 2,
+    flags: list[str] | None = None,
+    extra_env: dict[str, str] | None = None,
+) -> Service:
+    """`rolah serve` as a subprocess on a free port; returns once its workers registered."""
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
     env |= {"ROLAH_DATA_DIR": str(data_dir), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env |= extra_env or {}
     cmd = [
         sys.executable, "-m", "worker.cli", "serve", "--workers", str(workers),
-        "--port", str(port), "--lease-seconds", "3", "--reaper-interval", "1",
-        "--poll-interval", "0.3", "--grace", "15", "--log-level", "INFO",
+        "--port", str(port), "--poll-interval", "0.3", "--log-level", "INFO",
+        *(FAST_LEASES if flags is None else flags),
     ]  # fmt: skip
     with open(log_path, "ab") as log:
         proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)

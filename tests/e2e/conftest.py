@@ -8,17 +8,13 @@ would break it.
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
 
-from tests.acceptance.conftest import Service, free_port, stop_service, wait_for
+from tests.acceptance.conftest import Service, start_service, stop_service
 
 CHROMIUM = Path("/usr/bin/chromium")
 SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "img"
@@ -33,31 +29,8 @@ CHROMIUM_ARGS = [
 
 
 def start(data_dir: Path, log_path: Path) -> Service:
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
-    env |= {"ROLAH_DATA_DIR": str(data_dir), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    env |= LIVE_ENV
-    cmd = [
-        sys.executable, "-m", "worker.cli", "serve", "--workers", "1", "--port", str(port),
-        "--lease-seconds", "10", "--poll-interval", "0.3", "--grace", "10",
-    ]  # fmt: skip
-    with open(log_path, "ab") as log:
-        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
-    service = Service(proc, port, data_dir, log_path)
-
-    def healthy() -> bool:
-        if proc.poll() is not None:
-            raise AssertionError(f"rolah serve exited {proc.returncode}:\n{service.log()}")
-        try:
-            return httpx.get(f"{service.base}/api/v1/health", timeout=2).status_code == 200
-        except httpx.HTTPError:
-            return False
-
-    wait_for(healthy, 60, "the API to answer /health")
-    service.token = (data_dir / "token").read_text().strip()
-    with service.client() as c:
-        wait_for(lambda: service.workers(c), 60, "the worker to register")
-    return service
+    flags = ["--lease-seconds", "10", "--grace", "10"]
+    return start_service(data_dir, log_path, workers=1, flags=flags, extra_env=LIVE_ENV)
 
 
 @pytest.fixture(scope="module")
