@@ -23,7 +23,7 @@ from server.settings import (
     Settings,
     add_setting_flags,
     ensure_token,
-    settings_from_args,
+    parse_command,
 )
 
 log = logging.getLogger("rolah.serve")
@@ -134,14 +134,10 @@ def run(settings: Settings, workers: int, grace: float, log_level: str) -> int:
 
 def main(argv: list[str]) -> int:
     p = parser()
-    try:
-        args = p.parse_args(argv)
-        settings = settings_from_args(args, FLAGS)
-    except SystemExit as e:
-        if isinstance(e.code, str):
-            print(f"{p.prog}: {e.code}", file=sys.stderr)
-            return 2
-        return int(e.code or 0)
+    parsed = parse_command(p, argv, FLAGS)
+    if isinstance(parsed, int):
+        return parsed
+    args, settings = parsed
     workers = default_workers() if args.workers is None else args.workers
     if not 0 <= workers <= 256:
         print(f"{p.prog}: error: --workers: must be between 0 and 256", file=sys.stderr)

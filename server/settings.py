@@ -122,3 +122,17 @@ def settings_from_args(args: argparse.Namespace, flags: dict[str, str]) -> Setti
         name = str(err["loc"][0]) if err["loc"] else "?"
         where = flags.get(name, f"ROLAH_{name.upper()}")
         raise SystemExit(f"error: {where}: {err['msg']}") from e
+
+
+def parse_command(
+    p: argparse.ArgumentParser, argv: list[str], flags: dict[str, str]
+) -> tuple[argparse.Namespace, Settings] | int:
+    """Parse a command's flags into (args, settings), or the exit code to return."""
+    try:
+        args = p.parse_args(argv)
+        return args, settings_from_args(args, flags)
+    except SystemExit as e:
+        if isinstance(e.code, str):
+            print(f"{p.prog}: {e.code}", file=sys.stderr)
+            return 2
+        return int(e.code or 0)

@@ -28,7 +28,7 @@ from sqlalchemy.exc import OperationalError
 from server import queue
 from server.db import Database
 from server.models import JobStatus
-from server.settings import Settings, add_setting_flags, settings_from_args
+from server.settings import Settings, add_setting_flags, parse_command
 from worker.jobs import Cancelled, JobContext, Stopping, durable, run_job
 
 log = logging.getLogger("rolah.worker")
@@ -218,14 +218,10 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     p = parser()
-    try:
-        args = p.parse_args(argv)
-        settings = settings_from_args(args, FLAGS)
-    except SystemExit as e:
-        if isinstance(e.code, str):
-            print(f"{p.prog}: {e.code}", file=sys.stderr)
-            return 2
-        return int(e.code or 0)
+    parsed = parse_command(p, argv, FLAGS)
+    if isinstance(parsed, int):
+        return parsed
+    args, settings = parsed
     if args.max_jobs is not None and args.max_jobs < 1:
         print(f"{p.prog}: error: --max-jobs: must be at least 1", file=sys.stderr)
         return 2
