@@ -37,10 +37,26 @@ def flat_params(trainer: HerdTrainer) -> torch.Tensor:
     return torch.cat([p.detach().reshape(-1) for m in modules for p in m.parameters()])
 
 
-@pytest.mark.parametrize("method", ["rolah", "rap", "ppo-rarl"])
-def test_stop_and_resume_equals_an_uninterrupted_run(tmp_path: Path, method: str) -> None:
+@pytest.mark.parametrize(
+    ("method", "procs"),
+    [
+        ("rolah", 1),
+        ("rap", 1),
+        ("ppo-rarl", 1),
+        pytest.param("rolah", 2, marks=pytest.mark.slow, id="rolah-2-processes"),
+    ],
+)
+def test_stop_and_resume_equals_an_uninterrupted_run(
+    tmp_path: Path, method: str, procs: int
+) -> None:
     optimizer = "ppo" if method.startswith("ppo-") else "trpo"
-    config = tiny(method.removeprefix("ppo-"), optimizer=optimizer, ppo_epochs=2)
+    config = tiny(
+        method.removeprefix("ppo-"),
+        optimizer=optimizer,
+        ppo_epochs=2,
+        num_procs=procs,
+        envs_per_adversary=2 * procs,
+    )
     with HerdTrainer(config) as straight:
         for _ in range(4):
             straight.run_iteration()
@@ -128,20 +144,3 @@ def test_invalid_config_names_the_field() -> None:
     with pytest.raises(ConfigError) as err:
         HerdTrainer(tiny(herd_size=3, worst_k=4))
     assert err.value.field == "worst_k"
-
-
-@pytest.mark.slow
-def test_resume_is_exact_with_rollout_processes(tmp_path: Path) -> None:
-    config = tiny("rolah", num_procs=2, envs_per_adversary=4)
-    with HerdTrainer(config) as straight:
-        for _ in range(4):
-            straight.run_iteration()
-        expected = flat_params(straight)
-    with HerdTrainer(config) as first:
-        first.run_iteration()
-        first.run_iteration()
-        first.save_checkpoint(str(tmp_path / "ck.pt"))
-    with HerdTrainer.from_checkpoint(str(tmp_path / "ck.pt")) as resumed:
-        resumed.run_iteration()
-        resumed.run_iteration()
-        assert torch.equal(flat_params(resumed), expected)
