@@ -367,6 +367,14 @@ def latest_checkpoint(db: Database, job_id: int) -> Checkpoint | None:
         ).first()
 
 
+def registered_bytes(db: Database) -> int:
+    """Bytes of every registered checkpoint and artifact, all jobs (the data-dir quota's use)."""
+    with db.read() as s:
+        checkpoints = s.scalar(select(func.coalesce(func.sum(Checkpoint.size), 0)))
+        artifacts = s.scalar(select(func.coalesce(func.sum(Artifact.size), 0)))
+    return int(checkpoints or 0) + int(artifacts or 0)
+
+
 # --- the reaper -------------------------------------------------------------------------
 
 

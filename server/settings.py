@@ -41,11 +41,19 @@ class Settings(BaseSettings):
     """Checkpoints kept per job (the newest); 0 keeps all."""
     min_free_mb: int = Field(default=200, ge=0)
     """A checkpoint is not written (the job fails, saying why) with less free disk than this."""
+    data_quota_mb: int = Field(default=0, ge=0)
+    """Quota on the files the service registers (checkpoints + artifacts of every job);
+    a checkpoint or artifact that would pass it fails its job, saying why. 0: no quota."""
     cancel_grace_s: float = Field(default=30.0, gt=0)
     """A running job that ignores its cancel flag this long is stopped by force."""
     busy_timeout_ms: int = Field(default=5000, ge=0)
     cors_origins: list[str] = []
     """Browser origins allowed by CORS; none by default."""
+    allowed_hosts: list[str] = ["127.0.0.1", "localhost", "::1"]
+    """Host headers the API answers (`host` too, unless a wildcard); "*" allows any.
+
+    A page on another site that rebinds its DNS name to 127.0.0.1 sends its own
+    name as Host, so this refuses it (DNS rebinding; PROMISES.md 12)."""
     poll_interval_s: float = Field(default=1.0, gt=0)
     """How often an idle worker polls for a job."""
     live_view: bool = True
@@ -99,6 +107,7 @@ SETTING_FLAGS: dict[str, tuple[str, type, str]] = {
     "poll_interval_s": ("--poll-interval", float, "idle workers' seconds between claims"),
     "cancel_grace_s": ("--cancel-grace", float, "seconds before a cancel is forced"),
     "keep_checkpoints": ("--keep-checkpoints", int, "checkpoints kept per job (0: all)"),
+    "data_quota_mb": ("--data-quota-mb", int, "MB of checkpoints + artifacts in all (0: none)"),
 }
 
 

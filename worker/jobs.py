@@ -44,7 +44,21 @@ class Stopping(Exception):
 
 
 class DiskFull(RuntimeError):
-    """Too little free disk to write a checkpoint safely."""
+    """Too little free disk to write a checkpoint safely, or the data-dir quota is reached."""
+
+
+def check_quota(ctx: JobContext, incoming: int, what: str) -> None:
+    """Refuse `incoming` new bytes that would take the registered files past the quota."""
+    quota_mb = ctx.settings.data_quota_mb
+    if quota_mb <= 0:
+        return
+    used = durable(queue.registered_bytes, ctx.db)
+    if used + incoming > quota_mb * 2**20:
+        raise DiskFull(
+            f"data-dir quota of {quota_mb} MB (ROLAH_DATA_QUOTA_MB) reached: {used / 2**20:.1f} MB "
+            f"registered, {what} needs {incoming / 2**20:.1f} MB more; "
+            "the last committed checkpoint is intact"
+        )
 
 
 @dataclass
@@ -173,6 +187,11 @@ def save_checkpoint(ctx: JobContext, save: Callable[[str], None], iteration: int
         )
     path = folder / f"iter-{iteration:04d}-attempt-{ctx.lease.attempt}.pt"
     save(str(path))
+    try:  # pruning comes after the commit, so the new file counts on top of the old ones
+        check_quota(ctx, path.stat().st_size, f"the checkpoint of iteration {iteration}")
+    except DiskFull:
+        os.remove(path)
+        raise
     relative = str(path.relative_to(ctx.root))
     size, digest = path.stat().st_size, sha256_file(path)
     row, replaced = durable(
@@ -217,10 +236,14 @@ def _checkpoint_by_id(ctx: JobContext, checkpoint_id: int) -> Path:
 
 def register_artifacts(ctx: JobContext, out_dir: Path) -> int:
     """Register every regular file under out_dir (symlinks skipped) as an artifact."""
+    files = [p for p in sorted(out_dir.rglob("*")) if p.is_file() and not p.is_symlink()]
+    try:
+        check_quota(ctx, sum(p.stat().st_size for p in files), f"{len(files)} artifact files")
+    except DiskFull:
+        shutil.rmtree(out_dir, ignore_errors=True)
+        raise
     count = 0
-    for path in sorted(out_dir.rglob("*")):
-        if path.is_symlink() or not path.is_file():
-            continue
+    for path in files:
         kind = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
         name, relative = path.relative_to(out_dir).as_posix(), str(path.relative_to(ctx.root))
         size, digest = path.stat().st_size, sha256_file(path)

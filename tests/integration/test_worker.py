@@ -158,6 +158,34 @@ def test_a_full_disk_fails_the_job_with_the_reason(db, settings):
     assert _checkpoints(db, job_id) == []
 
 
+def test_the_data_dir_quota_fails_the_job_and_keeps_what_is_stored(db, settings):
+    settings = settings.model_copy(update={"data_quota_mb": 1})
+    other = _enqueue_train(db, iterations=1)
+    _, kept = fake_checkpoint(db, settings, other, 1, b"x" * (2**20 - 2048))  # quota nearly used
+    job_id = _enqueue_train(db, iterations=2)
+    Runner(settings, "w").run(once=True)
+    job = _job(db, job_id)
+    assert job.status == "failed" and "quota of 1 MB" in (job.error or "")
+    assert "ROLAH_DATA_QUOTA_MB" in (job.error or "") and job.attempt == 1
+    assert _checkpoints(db, job_id) == []
+    folder = settings.ensure_data_dir() / "jobs" / str(job_id) / "checkpoints"
+    assert list(folder.iterdir()) == []  # the refused file is removed, not left orphaned
+    assert [c.id for c in _checkpoints(db, other)] == [kept]
+    assert queue.registered_bytes(db) == 2**20 - 2048
+
+
+def test_retention_keeps_a_long_run_under_the_quota(db, settings):
+    settings = settings.model_copy(update={"data_quota_mb": 1, "keep_checkpoints": 1})
+    job_id = _enqueue_train(db, iterations=16)
+    Runner(settings, "w").run(once=True)
+    job = _job(db, job_id)
+    assert job.status == "succeeded", job.error
+    rows = _checkpoints(db, job_id)
+    assert [c.iteration for c in rows] == [16]  # the final checkpoint is the one kept
+    assert 16 * rows[0].size > 2**20  # all 16 would not fit: retention keeps it under
+    assert queue.registered_bytes(db) <= 2**20
+
+
 def test_a_bad_spec_fails_without_retry(db, settings):
     job_id = queue.enqueue(db, "train", {**_train_spec(), "worst_k": 5})[0].id
     Runner(settings, "w").run(once=True)

@@ -22,7 +22,7 @@ from sqlalchemy.exc import OperationalError
 
 from server import queue
 from server.models import Job, JobStatus
-from worker.jobs import JobContext, register_artifacts
+from worker.jobs import DiskFull, JobContext, register_artifacts
 
 log = logging.getLogger("rolah.live")
 
@@ -111,4 +111,10 @@ def save_artifacts(ctx: JobContext, view: Any, trainer: Any) -> int:
     except Exception as e:
         log.warning("job %s: live-view artifacts not written: %s", ctx.job.id, e)
         return 0
-    return register_artifacts(ctx, out_dir) if written else 0
+    if not written:
+        return 0
+    try:
+        return register_artifacts(ctx, out_dir)
+    except DiskFull as e:  # the training itself is done and checkpointed: keep it a success
+        log.warning("job %s: live-view artifacts dropped: %s", ctx.job.id, e)
+        return 0
