@@ -32,26 +32,28 @@ TINY = {
 }  # fmt: skip
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
 
-def _percentile(values: list[float], q: float) -> float:
+def percentile(values: list[float], q: float) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
 
-def _start_api(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
-    port = _free_port()
+def start_api(data_dir: Path, log: Path | None = None) -> tuple[subprocess.Popen[bytes], str]:
+    """`rolah serve --workers 0` on a free 127.0.0.1 port; stderr to `log` (or dropped)."""
+    port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
     env["ROLAH_DATA_DIR"] = str(data_dir)
     cmd = [
         sys.executable, "-m", "worker.cli", "serve", "--workers", "0", "--port", str(port),
         "--max-queued", "1000000", "--log-level", "WARNING",
     ]  # fmt: skip
-    proc = subprocess.Popen(cmd, env=env, stderr=subprocess.DEVNULL)
+    stderr = log.open("wb") if log is not None else subprocess.DEVNULL
+    proc = subprocess.Popen(cmd, env=env, stderr=stderr, stdout=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
@@ -85,7 +87,7 @@ def _client_loop(
 
 def bench_api(clients: int, duration: float) -> None:
     with tempfile.TemporaryDirectory() as tmp:
-        proc, base = _start_api(Path(tmp) / "data")
+        proc, base = start_api(Path(tmp) / "data")
         try:
             token = (Path(tmp) / "data" / "token").read_text().strip()
             submit: list[float] = []
@@ -106,7 +108,7 @@ def bench_api(clients: int, duration: float) -> None:
         if xs:
             print(
                 f"  {name:<24} n={len(xs):>6}  p50={1e3 * statistics.median(xs):7.1f} ms"
-                f"  p99={1e3 * _percentile(xs, 0.99):7.1f} ms  ({len(xs) / duration:.0f}/s)"
+                f"  p99={1e3 * percentile(xs, 0.99):7.1f} ms  ({len(xs) / duration:.0f}/s)"
             )
     print(f"  errors: {len(errors)} {sorted(set(errors))[:5]}")
 

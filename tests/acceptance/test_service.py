@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 from tests.acceptance.conftest import Service, alive, wait_for
 from tests.integration.conftest import TINY_TRAIN
@@ -63,6 +64,7 @@ def _documented_curl() -> str:
     return line
 
 
+@pytest.mark.promise(11, 13)
 def test_train_job_succeeds_and_the_documented_curl_downloads_a_loadable_checkpoint(
     service: Service, tmp_path: Path
 ) -> None:
@@ -83,6 +85,7 @@ def test_train_job_succeeds_and_the_documented_curl_downloads_a_loadable_checkpo
     assert load_checkpoint(saved)["iteration"] == 4
 
 
+@pytest.mark.promise(1, 2, 4, 10)
 def test_a_killed_workers_job_is_requeued_and_resumes_from_its_checkpoint(
     service: Service,
 ) -> None:
@@ -129,6 +132,7 @@ def test_a_killed_workers_job_is_requeued_and_resumes_from_its_checkpoint(
         assert load_checkpoint(file)["iteration"] == row["iteration"]
 
 
+@pytest.mark.promise(3)
 def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None:
     """SIGSTOP a worker past its lease, another claims the job, SIGCONT: its writes are refused."""
     with service.client() as c:
@@ -160,6 +164,7 @@ def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None
     ]
 
 
+@pytest.mark.promise(6)
 def test_cancel_queued_at_once_and_running_within_an_iteration(service: Service) -> None:
     with service.client() as c:
         long_jobs = [_submit(c, iterations=1000, checkpoint_interval=500) for _ in range(2)]
@@ -180,6 +185,7 @@ def test_cancel_queued_at_once_and_running_within_an_iteration(service: Service)
         assert all(_job(c, j["id"])["status"] == "cancelled" for j in long_jobs)  # not retried
 
 
+@pytest.mark.promise(14)
 def test_bad_requests_over_http_are_4xx_and_lose_nothing(service: Service) -> None:
     with service.client() as c:
         before = c.get("/api/v1/jobs").json()["count"]
@@ -204,15 +210,17 @@ def test_bad_requests_over_http_are_4xx_and_lose_nothing(service: Service) -> No
 def _raw_status(port: int, header: str) -> int:
     """A request as bytes on a socket (httpx refuses a header such as 'Bearer ')."""
     with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
-        sock.sendall(f"GET /api/v1/jobs HTTP/1.1\r\nHost: x\r\n{header}\r\n\r\n".encode())
+        sock.sendall(f"GET /api/v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\n{header}\r\n\r\n".encode())
         return int(sock.recv(4096).split()[1])
 
 
+@pytest.mark.promise(12)
 def test_token_generated_and_printed_once(service: Service) -> None:
     assert service.log().count(service.token) == 1
     assert (service.data_dir / "token").stat().st_mode & 0o077 == 0
 
 
+@pytest.mark.promise(1)
 def test_sigterm_stops_the_api_and_every_worker_and_gives_jobs_back(service: Service) -> None:
     with service.client() as c:
         job = _submit(c, iterations=1000, checkpoint_interval=500)

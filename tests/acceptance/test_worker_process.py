@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from server import queue
 from server.db import Database, upgrade
 from server.models import Job
@@ -27,6 +29,7 @@ def _job(db: Database, job_id: int) -> Job:
     return job
 
 
+@pytest.mark.promise(6)
 def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(tmp_path: Path) -> None:
     data = tmp_path / "data"
     db = Database(f"sqlite:///{data / 'rolah.db'}")

@@ -16,6 +16,8 @@ from server.files import sha256_file
 from server.settings import Settings
 
 TOKEN = "test-token-0123456789"
+TEST_HOSTS = [*Settings.model_fields["allowed_hosts"].default, "testserver"]
+"""The production Host allowlist plus the Host that FastAPI's TestClient sends."""
 
 TINY_TRAIN: dict[str, Any] = {
     "env_id": "Hopper-v5",
@@ -37,6 +39,7 @@ def settings(tmp_path: Path) -> Settings:
     return Settings(
         data_dir=tmp_path / "data",
         token=TOKEN,
+        allowed_hosts=TEST_HOSTS,
         lease_s=3.0,
         reaper_interval_s=1.0,
         max_queued_jobs=20,

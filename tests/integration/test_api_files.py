@@ -60,6 +60,7 @@ def test_no_checkpoint_yet_is_404(client):
     assert client.get(f"{JOBS}/{job['id']}/checkpoints/3").status_code == 404
 
 
+@pytest.mark.promise(13)
 def test_another_jobs_checkpoint_is_404(client, job_with_checkpoints):
     other = submit_train(client)
     assert client.get(f"{JOBS}/{other['id']}/checkpoints/10").status_code == 404
@@ -79,6 +80,7 @@ def test_another_jobs_checkpoint_is_404(client, job_with_checkpoints):
         "99999999999999999999999",
     ],
 )
+@pytest.mark.promise(13)
 def test_path_tricks_are_4xx(client, job_with_checkpoints, tail):
     job_id, _ = job_with_checkpoints
     r = client.get(f"{JOBS}/{job_id}/checkpoints/{tail}")
@@ -86,6 +88,7 @@ def test_path_tricks_are_4xx(client, job_with_checkpoints, tail):
     assert b"root:" not in r.content
 
 
+@pytest.mark.promise(13)
 def test_a_symlinked_checkpoint_is_refused(client, db, settings, job_with_checkpoints):
     job_id, _ = job_with_checkpoints
     root = settings.ensure_data_dir()
@@ -96,6 +99,7 @@ def test_a_symlinked_checkpoint_is_refused(client, db, settings, job_with_checkp
     assert r.status_code == 403 and "symlink" in r.json()["detail"]
 
 
+@pytest.mark.promise(13)
 def test_a_row_pointing_outside_the_data_dir_is_refused(client, db, job_with_checkpoints):
     job_id, _ = job_with_checkpoints
     with db.write() as s:
@@ -106,6 +110,7 @@ def test_a_row_pointing_outside_the_data_dir_is_refused(client, db, job_with_che
     assert r.status_code == 403 and "leaves the data dir" in r.json()["detail"]
 
 
+@pytest.mark.promise(11, 13)
 def test_a_changed_or_missing_file_is_410(client, settings, job_with_checkpoints):
     job_id, _ = job_with_checkpoints
     folder = settings.ensure_data_dir() / "jobs" / str(job_id) / "checkpoints"
@@ -117,6 +122,7 @@ def test_a_changed_or_missing_file_is_410(client, settings, job_with_checkpoints
     assert r.status_code == 410 and "missing" in r.json()["detail"]
 
 
+@pytest.mark.promise(9, 13)
 def test_temp_files_being_written_are_not_served(client, settings, job_with_checkpoints):
     job_id, _ = job_with_checkpoints
     folder = settings.ensure_data_dir() / "jobs" / str(job_id) / "checkpoints"

@@ -54,6 +54,7 @@ BAD_NUMBERS = [
 ]
 
 
+@pytest.mark.promise(14)
 @pytest.mark.parametrize(("field", "value"), BAD_NUMBERS)
 def test_bad_numbers_are_422_naming_the_field(client, db, field, value):
     r = client.post(JOBS, json={"kind": "train", "config": {**TINY_TRAIN, field: value}})
@@ -62,6 +63,7 @@ def test_bad_numbers_are_422_naming_the_field(client, db, field, value):
     assert _count_jobs(db) == 0
 
 
+@pytest.mark.promise(14)
 @pytest.mark.parametrize("literal", ["1e309", "NaN", "Infinity", "-1e309"])
 @pytest.mark.parametrize("field", ["max_force", "iterations"])
 def test_non_finite_numbers_are_422(client, db, literal, field):
@@ -73,6 +75,7 @@ def test_non_finite_numbers_are_422(client, db, literal, field):
     assert _count_jobs(db) == 0
 
 
+@pytest.mark.promise(14)
 def test_worst_k_above_herd_size_is_422_naming_worst_k(client, db):
     r = client.post(JOBS, json={"kind": "train", "config": {**TINY_TRAIN, "worst_k": 3}})
     assert r.status_code == 422
@@ -92,6 +95,7 @@ def test_worst_k_above_herd_size_is_422_naming_worst_k(client, db):
         ({"surprise": 1}, "surprise"),
     ],
 )
+@pytest.mark.promise(14)
 def test_bad_bodies_are_422_naming_the_field(client, db, config, field):
     r = client.post(JOBS, json={"kind": "train", "config": {**TINY_TRAIN, **config}})
     assert r.status_code == 422, r.text
@@ -99,6 +103,7 @@ def test_bad_bodies_are_422_naming_the_field(client, db, config, field):
     assert _count_jobs(db) == 0
 
 
+@pytest.mark.promise(14)
 def test_unknown_top_level_field_and_kind_are_422(client):
     r = client.post(JOBS, json={"kind": "train", "extra": 1})
     assert r.status_code == 422 and "extra" in r.text
@@ -106,6 +111,7 @@ def test_unknown_top_level_field_and_kind_are_422(client):
     assert r.status_code == 422 and "kind" in r.text
 
 
+@pytest.mark.promise(14)
 def test_deeply_nested_json_is_a_4xx(client, db):
     body = "[" * 10_000 + "]" * 10_000
     r = client.post(JOBS, content=body, headers={"Content-Type": "application/json"})
@@ -113,6 +119,7 @@ def test_deeply_nested_json_is_a_4xx(client, db):
     assert _count_jobs(db) == 0
 
 
+@pytest.mark.promise(14)
 def test_body_over_the_cap_is_413(client, db):
     big = b'{"kind": "train", "name": "' + b"x" * 200_000 + b'"}'
     r = client.post(JOBS, content=big, headers={"Content-Type": "application/json"})
@@ -129,6 +136,7 @@ def test_body_over_the_cap_is_413(client, db):
     assert _count_jobs(db) == 0
 
 
+@pytest.mark.promise(14)
 def test_queue_cap_is_429(client, settings):
     for _ in range(settings.max_queued_jobs):
         submit_train(client)
@@ -137,6 +145,7 @@ def test_queue_cap_is_429(client, settings):
     assert r.headers["Retry-After"]
 
 
+@pytest.mark.promise(7)
 def test_idempotency_key_replays_and_conflicts(client, db):
     body = {"kind": "train", "config": TINY_TRAIN}
     first = client.post(JOBS, json=body, headers={"Idempotency-Key": "abc"})
@@ -185,6 +194,7 @@ def test_submit_evaluate_of_a_checkpoint(client, db, settings):
         ({"checkpoint_id": 1, "path": "/etc/passwd"}, "path"),
     ],
 )
+@pytest.mark.promise(14)
 def test_bad_evaluate_specs_are_422(client, db, settings, body, field):
     train = submit_train(client)
     fake_checkpoint(db, settings, train["id"], 1)  # checkpoint id 1 exists
@@ -217,12 +227,14 @@ def test_list_filters_and_paginates(client, db):
     assert client.get(JOBS, params={"limit": 10_000}).status_code == 422
 
 
+@pytest.mark.promise(6)
 def test_cancel_queued_job(client):
     job = submit_train(client)
     r = client.post(f"{JOBS}/{job['id']}/cancel")
     assert r.status_code == 200 and r.json()["status"] == "cancelled"
 
 
+@pytest.mark.promise(6)
 def test_cancel_running_job_sets_the_flag(client, db):
     job = submit_train(client)
     queue.claim(db, "w", 60.0)
@@ -307,6 +319,7 @@ BAD_AUTH: dict[str, str | bytes | None] = {
 }
 
 
+@pytest.mark.promise(12)
 @pytest.mark.parametrize(("method", "path"), ROUTES)
 @pytest.mark.parametrize("case", list(BAD_AUTH))
 def test_every_route_needs_the_token(client, db, method, path, case):
@@ -342,6 +355,7 @@ def test_openapi_docs_are_served(client):
     assert "/api/v1/jobs" in schema["paths"]
 
 
+@pytest.mark.promise(8)
 def test_locked_database_is_503_with_retry_after(tmp_path):
     import sqlite3
 

@@ -17,6 +17,7 @@ def sqlite_db(tmp_path):
     db.dispose()
 
 
+@pytest.mark.promise(8)
 def test_pragmas(sqlite_db):
     db, _ = sqlite_db
     with db.read() as s:
@@ -39,6 +40,7 @@ def _try_write(path) -> bool:
         other.close()
 
 
+@pytest.mark.promise(8)
 def test_write_session_takes_the_write_lock_at_begin(sqlite_db):
     db, path = sqlite_db
     with db.write() as s:
@@ -47,6 +49,7 @@ def test_write_session_takes_the_write_lock_at_begin(sqlite_db):
     assert _try_write(path)
 
 
+@pytest.mark.promise(8)
 def test_read_session_does_not_block_writers(sqlite_db):
     db, path = sqlite_db
     with db.read() as s:

@@ -8,6 +8,7 @@ import pytest
 from sqlalchemy import func, select
 
 from server import queue
+from server.db import Database
 from server.models import Job, JobEvent, JobStatus, Metric
 
 T0 = 1_000_000.0
@@ -36,6 +37,7 @@ def test_claim_on_an_empty_queue_returns_none(db):
     assert queue.claim(db, "w1", LEASE) is None
 
 
+@pytest.mark.promise(3, 8)
 def test_concurrent_claims_never_share_a_job(db):
     _enqueue(db, 30)
     got: list[int] = []
@@ -64,6 +66,7 @@ def test_heartbeat_extends_the_lease_and_reports_cancel(db):
     assert queue.heartbeat(db, lease, LEASE, now=T0 + 7) is True
 
 
+@pytest.mark.promise(2)
 def test_expired_lease_is_requeued_then_reclaimed_with_attempt_plus_one(db):
     (job_id,) = _enqueue(db)
     queue.claim(db, "w1", LEASE, now=T0)
@@ -73,6 +76,7 @@ def test_expired_lease_is_requeued_then_reclaimed_with_attempt_plus_one(db):
     assert (lease.attempt, job.crash_count, job.worker_id) == (2, 1, "w2")
 
 
+@pytest.mark.promise(5)
 def test_retries_are_capped_and_the_job_fails_with_the_reason(db):
     (job_id,) = _enqueue(db, max_retries=2)
     t = T0
@@ -86,6 +90,7 @@ def test_retries_are_capped_and_the_job_fails_with_the_reason(db):
     assert queue.claim(db, "w", LEASE, now=t) is None
 
 
+@pytest.mark.promise(3)
 def test_fenced_out_worker_cannot_write(db, settings):
     (job_id,) = _enqueue(db)
     old, _ = queue.claim(db, "w1", LEASE, now=T0)
@@ -105,6 +110,7 @@ def test_fenced_out_worker_cannot_write(db, settings):
     assert _job(db, job_id).status == "running"
 
 
+@pytest.mark.promise(1, 4)
 def test_metrics_are_one_row_per_iteration_across_attempts(db):
     (job_id,) = _enqueue(db)
     a1, _ = queue.claim(db, "w1", LEASE, now=T0)
@@ -120,6 +126,7 @@ def test_metrics_are_one_row_per_iteration_across_attempts(db):
     assert _job(db, job_id).iteration == 3
 
 
+@pytest.mark.promise(6)
 def test_cancel_queued_is_immediate_and_never_claimed(db):
     (job_id,) = _enqueue(db)
     job = queue.request_cancel(db, job_id)
@@ -127,12 +134,54 @@ def test_cancel_queued_is_immediate_and_never_claimed(db):
     assert queue.claim(db, "w", LEASE) is None
 
 
+@pytest.mark.promise(6)
 def test_cancel_running_sets_the_flag_and_a_lost_worker_is_never_retried(db):
     (job_id,) = _enqueue(db)
     queue.claim(db, "w1", LEASE, now=T0)
     assert queue.request_cancel(db, job_id, now=T0 + 1).cancel_requested
     assert queue.reap(db, now=T0 + LEASE + 1)[0].new_status == JobStatus.cancelled
     assert queue.claim(db, "w2", LEASE) is None
+
+
+def _claim_on_cue(url: str, barrier: threading.Barrier, out: list[object]) -> None:
+    other = Database(url)
+    barrier.wait()
+    out.append(queue.claim(other, "racer", LEASE))
+    other.dispose()
+
+
+@pytest.mark.promise(6)
+def test_cancel_racing_a_claim_is_never_lost(db, tmp_path, figures):
+    """Cancel and claim at the same moment, from two connections, many times: either the
+    cancel wins (job cancelled, never claimed) or the claim does (running, the flag set and
+    seen by the worker's next heartbeat); never a claimed job marked cancelled, never a
+    running job that missed its cancel."""
+    url = str(db.engine.url)
+    outcomes = {"cancel first": 0, "claim first": 0}
+    for _ in range(30):
+        (job_id,) = _enqueue(db)
+        barrier = threading.Barrier(2)
+        claimed: list[object] = []
+        thread = threading.Thread(target=_claim_on_cue, args=(url, barrier, claimed))
+        thread.start()
+        barrier.wait()
+        queue.request_cancel(db, job_id)
+        thread.join()
+        with db.read() as s:
+            job = s.get(Job, job_id)
+        assert job is not None and job.cancel_requested
+        if claimed[0] is None:
+            assert job.status == JobStatus.cancelled
+            outcomes["cancel first"] += 1
+        else:
+            lease = claimed[0][0]  # type: ignore[index]
+            assert job.status == JobStatus.running
+            assert queue.heartbeat(db, lease, LEASE) is True  # the worker sees the cancel
+            queue.finish(db, lease, JobStatus.cancelled, error="cancelled by request")
+            outcomes["claim first"] += 1
+    figures.record("races", 30)
+    for name, n in outcomes.items():
+        figures.record(name, n)
 
 
 def test_cancel_finished_or_missing_raises(db):
@@ -145,6 +194,7 @@ def test_cancel_finished_or_missing_raises(db):
         queue.request_cancel(db, 999)
 
 
+@pytest.mark.promise(5)
 def test_release_requeues_without_counting_a_crash(db):
     (job_id,) = _enqueue(db)
     lease, _ = queue.claim(db, "w1", LEASE)
@@ -163,12 +213,14 @@ def test_every_transition_is_an_event(db):
     assert steps == [(None, "queued"), ("queued", "running"), ("running", "failed")]
 
 
+@pytest.mark.promise(14)
 def test_queue_cap(db):
     _enqueue(db, 3, max_queued=3)
     with pytest.raises(queue.QueueFull):
         queue.enqueue(db, "train", {}, max_queued=3)
 
 
+@pytest.mark.promise(7)
 def test_fifty_concurrent_identical_submissions_create_one_job(db):
     results: list[int] = []
     barrier = threading.Barrier(50)

@@ -1,5 +1,7 @@
 """A hypothesis state machine over the queue: submit, claim, heartbeat, expire, reap, cancel,
-record, finish, with a fake clock; the invariants hold after every step."""
+record, finish, with a fake clock; the invariants hold after every step: at most one live
+lease per job, no job lost, no job both cancelled and retried, terminal states final, capped
+retries, one metric row per step (PROMISES.md 1-6)."""
 
 from __future__ import annotations
 
@@ -7,9 +9,16 @@ import contextlib
 import tempfile
 from pathlib import Path
 
+import pytest
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
-from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
+from hypothesis.stateful import (
+    RuleBasedStateMachine,
+    invariant,
+    precondition,
+    rule,
+    run_state_machine_as_test,
+)
 from sqlalchemy import func, select
 
 from server import queue
@@ -29,6 +38,8 @@ class QueueMachine(RuleBasedStateMachine):
         self.now = 1_000.0
         self.leases: list[queue.Lease] = []  # every lease ever handed out
         self.finished: set[int] = set()  # jobs we saw reach a terminal state
+        self.submitted = 0
+        self.cancel_attempt: dict[int, int] = {}  # job -> its attempt when a cancel was seen
 
     def teardown(self) -> None:
         self.db.dispose()
@@ -41,6 +52,7 @@ class QueueMachine(RuleBasedStateMachine):
     @rule()
     def submit(self) -> None:
         queue.enqueue(self.db, "train", {}, max_retries=MAX_RETRIES, now=self.now)
+        self.submitted += 1
 
     @rule()
     def claim(self) -> None:
@@ -111,6 +123,28 @@ class QueueMachine(RuleBasedStateMachine):
                 assert job.cancel_requested
 
     @invariant()
+    def no_job_is_lost(self) -> None:
+        jobs = self._jobs()
+        assert len(jobs) == self.submitted
+        assert all(j.status in (JobStatus.queued, JobStatus.running, *TERMINAL) for j in jobs)
+
+    @invariant()
+    def at_most_one_live_lease_per_job(self) -> None:
+        for job in self._jobs():
+            holders = [lease for lease in self.leases if lease.job_id == job.id]
+            assert sum(self._holds(lease) for lease in holders) <= 1
+
+    @invariant()
+    def a_cancelled_job_is_never_retried(self) -> None:
+        """After a cancel request a job is never queued again nor given a new attempt."""
+        for job in self._jobs():
+            if not job.cancel_requested:
+                continue
+            first = self.cancel_attempt.setdefault(job.id, job.attempt)
+            assert job.status != JobStatus.queued
+            assert job.attempt == first, f"job {job.id} retried after its cancel"
+
+    @invariant()
     def one_metric_row_per_step(self) -> None:
         with self.db.read() as s:
             rows = s.execute(
@@ -121,5 +155,7 @@ class QueueMachine(RuleBasedStateMachine):
         assert all(count == 1 for _, _, count in rows)
 
 
-QueueMachine.TestCase.settings = hsettings(max_examples=15, stateful_step_count=25, deadline=None)
-test_queue_state_machine = QueueMachine.TestCase
+@pytest.mark.promise(1, 2, 3, 4, 5, 6)
+def test_queue_state_machine() -> None:
+    settings = hsettings(max_examples=25, stateful_step_count=30, deadline=None)
+    run_state_machine_as_test(QueueMachine, settings=settings)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import threading
 import time
 
+import pytest
 from sqlalchemy import select
 
 from server import queue
@@ -78,6 +79,7 @@ def test_train_job_runs_to_success_with_metrics_and_checkpoints(db, settings):
     assert load_checkpoint(root / rows[-1].path)["iteration"] == 4
 
 
+@pytest.mark.promise(2, 10)
 def test_requeued_job_resumes_from_its_last_checkpoint(db, settings):
     """Attempt 1 dies after iteration 3's metric, before its checkpoint; attempt 2 resumes at 2."""
     job_id = _enqueue_train(db)
@@ -103,6 +105,7 @@ def test_requeued_job_resumes_from_its_last_checkpoint(db, settings):
     assert latest.iteration == 4 and latest.attempt == 2
 
 
+@pytest.mark.promise(11)
 def test_a_registered_file_that_is_no_checkpoint_fails_the_job(db, settings):
     job_id = _enqueue_train(db)
     fake_checkpoint(db, settings, job_id, 2, b"not a torch archive")
@@ -112,6 +115,7 @@ def test_a_registered_file_that_is_no_checkpoint_fails_the_job(db, settings):
     assert job.status == "failed" and job.error
 
 
+@pytest.mark.promise(11)
 def test_sha_mismatch_fails_the_resume_with_a_clear_error(db, settings):
     job_id = _enqueue_train(db)
     fake_checkpoint(db, settings, job_id, 2, b"good bytes")
@@ -149,6 +153,7 @@ def test_evaluate_job_registers_its_outputs_as_artifacts(db, settings, client):
     assert download.status_code == 200 and download.json()
 
 
+@pytest.mark.promise(14)
 def test_a_full_disk_fails_the_job_with_the_reason(db, settings):
     settings = settings.model_copy(update={"min_free_mb": 10**12})
     job_id = _enqueue_train(db, iterations=1)
@@ -158,6 +163,7 @@ def test_a_full_disk_fails_the_job_with_the_reason(db, settings):
     assert _checkpoints(db, job_id) == []
 
 
+@pytest.mark.promise(14)
 def test_the_data_dir_quota_fails_the_job_and_keeps_what_is_stored(db, settings):
     settings = settings.model_copy(update={"data_quota_mb": 1})
     other = _enqueue_train(db, iterations=1)
@@ -174,6 +180,7 @@ def test_the_data_dir_quota_fails_the_job_and_keeps_what_is_stored(db, settings)
     assert queue.registered_bytes(db) == 2**20 - 2048
 
 
+@pytest.mark.promise(14)
 def test_retention_keeps_a_long_run_under_the_quota(db, settings):
     settings = settings.model_copy(update={"data_quota_mb": 1, "keep_checkpoints": 1})
     job_id = _enqueue_train(db, iterations=16)
@@ -186,6 +193,7 @@ def test_retention_keeps_a_long_run_under_the_quota(db, settings):
     assert queue.registered_bytes(db) <= 2**20
 
 
+@pytest.mark.promise(5)
 def test_a_bad_spec_fails_without_retry(db, settings):
     job_id = queue.enqueue(db, "train", {**_train_spec(), "worst_k": 5})[0].id
     Runner(settings, "w").run(once=True)
@@ -194,6 +202,7 @@ def test_a_bad_spec_fails_without_retry(db, settings):
     assert job.attempt == 1
 
 
+@pytest.mark.promise(6)
 def test_cancel_of_a_running_job_is_seen_within_an_iteration(db, settings):
     settings = settings.model_copy(update={"lease_s": 0.9})
     job_id = _enqueue_train(db, iterations=200, checkpoint_interval=50)
@@ -217,6 +226,7 @@ def test_cancel_of_a_running_job_is_seen_within_an_iteration(db, settings):
     assert queue.claim(db, "w2", 10.0) is None  # never retried
 
 
+@pytest.mark.promise(5)
 def test_stop_gives_the_job_back_without_counting_a_crash(db, settings):
     job_id = _enqueue_train(db, iterations=200, checkpoint_interval=50)
     runner = Runner(settings, "w")
@@ -262,6 +272,7 @@ def test_serve_flags_errors_name_the_flag(capsys, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.promise(8)
 def test_worker_writes_outlast_a_lock_held_past_the_busy_timeout(tmp_path):
     import sqlite3
 

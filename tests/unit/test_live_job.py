@@ -46,6 +46,7 @@ def port_of(ctx: JobContext) -> int | None:
         return job.live_port
 
 
+@pytest.mark.promise(3)
 def test_the_port_write_is_fenced(ctx: JobContext) -> None:
     store_port(ctx, 4321)
     assert port_of(ctx) == 4321

@@ -32,7 +32,9 @@ def viser_port() -> Iterator[int]:
 
 @pytest.fixture
 def app_client(tmp_path: Path) -> Iterator[tuple[TestClient, Database]]:
-    settings = Settings(data_dir=tmp_path / "data", token=TOKEN, live_view=False)
+    settings = Settings(
+        data_dir=tmp_path / "data", token=TOKEN, live_view=False, allowed_hosts=["testserver"]
+    )
     app = create_app(settings, run_reaper=False)
     with TestClient(app) as c:
         yield c, app.state.db
@@ -57,6 +59,7 @@ def ws_protocols() -> list[str]:
     return [f"viser-v{viser.__version__}"]
 
 
+@pytest.mark.promise(12)
 def test_page_without_or_with_a_wrong_token_is_refused(app_client: Any, viser_port: int) -> None:
     client, db = app_client
     job = running_job(db, viser_port)
@@ -67,6 +70,7 @@ def test_page_without_or_with_a_wrong_token_is_refused(app_client: Any, viser_po
     assert client.get(f"/jobs/{job}/live/?token=nope").status_code == 401
 
 
+@pytest.mark.promise(12)
 def test_websocket_without_the_token_is_refused(app_client: Any, viser_port: int) -> None:
     client, db = app_client
     job = running_job(db, viser_port)
@@ -76,6 +80,7 @@ def test_websocket_without_the_token_is_refused(app_client: Any, viser_port: int
     assert refused.value.code == 1008
 
 
+@pytest.mark.promise(12)
 def test_websocket_from_another_origin_is_refused(app_client: Any, viser_port: int) -> None:
     client, db = app_client
     job = running_job(db, viser_port)

@@ -96,6 +96,7 @@ def test_offscreen_frames_render_headless(tmp_path: Path) -> None:
     assert video.stat().st_size > 100
 
 
+@pytest.mark.promise(12)
 def test_live_view_binds_localhost_streams_a_rollout_and_saves_artifacts(
     trainer: HerdTrainer, tmp_path: Path
 ) -> None:

@@ -46,6 +46,7 @@ def flat_params(trainer: HerdTrainer) -> torch.Tensor:
         pytest.param("rolah", 2, marks=pytest.mark.slow, id="rolah-2-processes"),
     ],
 )
+@pytest.mark.promise(10)
 def test_stop_and_resume_equals_an_uninterrupted_run(
     tmp_path: Path, method: str, procs: int
 ) -> None:
@@ -113,6 +114,7 @@ def test_none_has_no_herd_and_rarl_one_adversary() -> None:
     assert rarl.m == 1 and mr.updated_adversaries == [0] and mr.agent_adversaries == [0]
 
 
+@pytest.mark.promise(10, 11)
 def test_checkpoint_is_a_weights_only_archive(tmp_path: Path) -> None:
     path = tmp_path / "ck.pt"
     with HerdTrainer(tiny()) as trainer:
@@ -132,6 +134,7 @@ def test_checkpoint_is_a_weights_only_archive(tmp_path: Path) -> None:
     assert not list(tmp_path.glob(".tmp-*")), "temp file left behind"
 
 
+@pytest.mark.promise(9, 11)
 def test_foreign_and_torn_files_are_refused(tmp_path: Path) -> None:
     torch.save({"format": "something-else"}, tmp_path / "other.pt")
     (tmp_path / "torn.pt").write_bytes(b"PK\x03\x04 not a zip")

@@ -1,0 +1,184 @@
+"""Write docs/promises.md: each promise of PROMISES.md, the tests that check it, their last
+outcome and the figures they measured (faults injected, bad inputs tried, load held).
+
+    .venv/bin/python scripts/promise_table.py            # runs every promise test (slow too)
+    .venv/bin/python scripts/promise_table.py --report runs/promise-report.json
+
+The tests carry `@pytest.mark.promise(n, ...)`; `pytest --promise-report FILE` (see
+tests/conftest.py; scripts/test.sh passes it) records their outcomes and figures. The
+load test's figures come from docs/promises/load.json (benchmarks/load_test.py --json).
+tests/unit/test_promise_table.py fails when a promise has no test or the table misses one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+DOC = ROOT / "docs" / "promises.md"
+LOAD = ROOT / "docs" / "promises" / "load.json"
+DEFAULT_REPORT = ROOT / "runs" / "promise-report.json"
+
+PROMISES = {
+    1: "At-least-once attempts, effects once",
+    2: "A killed worker's job comes back",
+    3: "Fencing: an expired lease can no longer write",
+    4: "No duplicate metrics",
+    5: "Bounded retries",
+    6: "Cancel works",
+    7: "Idempotent submission",
+    8: 'No "database is locked"',
+    9: "Checkpoints complete or absent",
+    10: "Resume continues the run",
+    11: "Safe loading",
+    12: "Nothing open by default",
+    13: "Downloads serve only registered files",
+    14: "Bounded requests, quotas, retention",
+}
+
+
+def _marks(decorators: list[ast.expr]) -> list[int]:
+    """The numbers of a `pytest.mark.promise(...)` decorator."""
+    numbers: list[int] = []
+    for d in decorators:
+        if isinstance(d, ast.Call) and ast.unparse(d.func).endswith("mark.promise"):
+            numbers += [int(ast.literal_eval(a)) for a in d.args]
+    return numbers
+
+
+def marked_tests(root: Path = ROOT) -> dict[str, list[int]]:
+    """test id (file::name) -> promises, read from the test sources (no import, no run)."""
+    found: dict[str, list[int]] = {}
+    for path in sorted((root / "tests").rglob("test_*.py")):
+        tree = ast.parse(path.read_text())
+        rel = path.relative_to(root).as_posix()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                numbers = _marks(node.decorator_list)
+                if numbers:
+                    found[f"{rel}::{node.name}"] = sorted(set(numbers))
+    return found
+
+
+def run_promise_tests(report: Path) -> None:
+    cmd = [sys.executable, "-m", "pytest", "-q", "-m", "promise", "--promise-report", str(report)]
+    print("$", " ".join(cmd), flush=True)
+    subprocess.run(cmd, cwd=ROOT, check=False)
+
+
+def outcomes(report: Path) -> tuple[dict[str, dict[str, Any]], str]:
+    """Per test id (file::function, parameters merged): outcome, duration, figures."""
+    data = json.loads(report.read_text())
+    merged: dict[str, dict[str, Any]] = {}
+    for entry in data["tests"]:
+        file, _, name = entry["nodeid"].partition("::")
+        key = f"{file}::{name.split('[')[0]}"
+        m = merged.setdefault(key, {"outcome": "passed", "duration_s": 0.0, "figures": {}, "n": 0})
+        m["n"] += 1
+        m["duration_s"] += entry["duration_s"]
+        if entry["outcome"] != "passed":
+            m["outcome"] = entry["outcome"]
+        for k, v in entry["figures"].items():
+            label = k if "[" not in entry["nodeid"] else f"{k} [{entry['nodeid'].split('[')[1]}"
+            m["figures"][label] = v
+    return merged, data.get("finished_at", "?")
+
+
+def _test_label(test_id: str, result: dict[str, Any] | None) -> str:
+    label = f"`{test_id.split('::')[1]}` ({test_id.split('/')[1]})"
+    return label + (f", {result['n']} cases" if result and result["n"] > 1 else "")
+
+
+def _figures_text(figures: dict[str, Any]) -> str:
+    return ", ".join(f"{k} = {v}" for k, v in figures.items()) or "-"
+
+
+def _load_lines() -> list[str]:
+    if not LOAD.exists():
+        return ["(no load run stored yet: run benchmarks/load_test.py --json " + str(LOAD) + ")"]
+    f = json.loads(LOAD.read_text())
+    lines = [
+        f"Measured {f['measured_at']} on {f['cpu_count']} cores: {f['duration_s']:.0f} s, "
+        f"{f['clients']} API clients submitting and polling, {f['workers']} worker processes "
+        f"claiming, heartbeating, writing metrics and finishing; "
+        f"{f['jobs_finished']} jobs through the queue, "
+        f"{sum(h['n'] for h in f['http'].values())} HTTP requests, "
+        f'**{f["http_5xx"]} 5xx, {f["database_locked_errors"]} "database is locked"**.',
+        "",
+        "| operation | n | per s | p50 ms | p99 ms |",
+        "|---|---|---|---|---|",
+    ]
+    for op, h in f["http"].items():
+        lines.append(
+            f"| {op} | {h['n']} | {h['per_s']:.1f} | {h['p50_ms']:.1f} | {h['p99_ms']:.1f} |"
+        )
+    ops = ", ".join(f"{k} {v}" for k, v in f["worker_ops"].items())
+    lines += ["", f"Worker writes: {ops} ({f['worker_ops_per_s']:.0f} per s)."]
+    return lines
+
+
+def markdown(tests: dict[str, list[int]], results: dict[str, dict[str, Any]], when: str) -> str:
+    parts = [
+        "# The promises and their tests",
+        "",
+        "Generated by `scripts/promise_table.py` from the test sources (`@pytest.mark.promise`)",
+        f"and the last promise-test report ({when}); do not edit by hand. The promises are",
+        "PROMISES.md's; each row lists every test that checks it, with its last outcome and",
+        "the figures it measured.",
+        "",
+        "| # | promise | tests | last outcome | figures |",
+        "|---|---|---|---|---|",
+    ]
+    for n, title in PROMISES.items():
+        ids = [t for t, ns in tests.items() if n in ns]
+        names = "<br>".join(_test_label(t, results.get(t)) for t in ids) or "NONE"
+        outs = [results.get(t) for t in ids]
+        ran = [o for o in outs if o is not None]
+        passed = sum(o["outcome"] == "passed" for o in ran)
+        outcome = f"{passed}/{len(ids)} passed" + (
+            f", {len(ids) - len(ran)} not in the report" if len(ran) < len(ids) else ""
+        )
+        figs = "<br>".join(
+            _figures_text(results[t]["figures"])
+            for t in ids
+            if t in results and results[t]["figures"]
+        )
+        parts.append(f"| {n} | {title} | {names} | {outcome} | {figs or '-'} |")
+    parts += ["", "## Load held (benchmarks/load_test.py)", "", *_load_lines(), ""]
+    parts += ["## Every promise test", "", "| test | promises | outcome | seconds |"]
+    parts += ["|---|---|---|---|"]
+    for t, ns in sorted(tests.items()):
+        o = results.get(t)
+        state = (o["outcome"], f"{o['duration_s']:.1f}") if o else ("not in the report", "-")
+        parts.append(f"| `{t}` | {', '.join(map(str, ns))} | {state[0]} | {state[1]} |")
+    return "\n".join(parts) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--report", default=None, help="use this promise report instead of running")
+    p.add_argument("--out", default=str(DOC))
+    args = p.parse_args(argv)
+    report = Path(args.report) if args.report else DEFAULT_REPORT
+    if args.report is None:
+        run_promise_tests(report)
+    if not report.exists():
+        p.error(f"--report: no such file: {report}")
+    results, when = outcomes(report)
+    tests = marked_tests()
+    Path(args.out).write_text(markdown(tests, results, when))
+    missing = [n for n in PROMISES if not any(n in ns for ns in tests.values())]
+    failed = [t for t, o in results.items() if o["outcome"] == "failed"]
+    print(f"wrote {args.out}: {len(tests)} promise tests; no test for {missing or 'none'}; "
+          f"failed: {failed or 'none'}")  # fmt: skip
+    return 1 if missing or failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
