@@ -1,0 +1,286 @@
+"""docs/reproduction.md from the stored study results (benchmarks/reproduce.py report).
+
+Every number in the generated page comes from the JSON files in docs/reproduction/<env>/
+(written by `reproduce.py run`) or, for the paper's column, from PAPER below (Table 1 and
+the appendix's ablation table, typed from the paper). The hand-written reading is
+docs/reproduction/reading.md, included as is.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worker.rl.report import METHOD_LABELS, ROW_LABELS, mean_grids, table_cell
+
+ENV_NAMES = {"Hopper-v5": "Hopper", "Walker2d-v5": "Walker2d", "HalfCheetah-v5": "Half-Cheetah"}
+ROWS = ("none", "action_noise", "random_adversary", "worst_adversary")
+TABLE1_METHODS = ("none", "rarl", "rap", "rolah")
+PAPER: dict[str, dict[str, dict[str, tuple[float, float]]]] = {
+    # env -> row -> method -> (mean, std): Table 1 and the ablation (ROLAH-all) of the paper.
+    "Hopper-v5": {
+        "none": {"none": (0.78, 0.003), "rarl": (0.79, 0.02), "rap": (0.84, 0.0),
+                 "rolah": (0.95, 0.01), "rolah-all": (0.86, 0.07)},
+        "action_noise": {"none": (0.71, 0.001), "rarl": (0.74, 0.004), "rap": (0.80, 0.0),
+                         "rolah": (0.91, 0.006), "rolah-all": (0.81, 0.01)},
+        "worst_adversary": {"none": (0.42, 0.03), "rarl": (0.54, 0.04), "rap": (0.70, 0.007),
+                            "rolah": (0.84, 0.14), "rolah-all": (0.63, 0.22)},
+    },
+    "HalfCheetah-v5": {
+        "none": {"none": (0.77, 0.05), "rarl": (0.72, 0.03), "rap": (0.76, 0.02),
+                 "rolah": (0.87, 0.05)},
+        "action_noise": {"none": (0.59, 0.2), "rarl": (0.76, 0.04), "rap": (0.67, 0.1),
+                         "rolah": (0.76, 0.16)},
+        "worst_adversary": {"none": (0.16, 0.1), "rarl": (0.19, 0.05), "rap": (0.24, 0.36),
+                            "rolah": (0.52, 0.21)},
+    },
+    "Walker2d-v5": {
+        "none": {"none": (0.85, 0.27), "rarl": (0.84, 0.43), "rap": (0.43, 0.02),
+                 "rolah": (0.84, 0.44)},
+        "action_noise": {"none": (0.78, 0.31), "rarl": (0.80, 0.28), "rap": (0.36, 0.04),
+                         "rolah": (0.83, 0.37)},
+        "worst_adversary": {"none": (0.36, 0.26), "rarl": (0.34, 0.12), "rap": (0.34, 0.22),
+                            "rolah": (0.68, 0.23)},
+    },
+}  # fmt: skip
+
+
+def load_env(env_dir: Path) -> dict[str, Any]:
+    """The stored results of one env: evaluations, cross-validations, training summaries."""
+    evals, crosses, trains = [], [], []
+    for path in sorted(env_dir.glob("*.json")):
+        name = path.name
+        if name == "protocol.json":
+            continue
+        data = json.loads(path.read_text())
+        if name.endswith(".eval.json"):
+            evals.append(data)
+        elif ".cross-" in name:
+            crosses.append(data)
+        elif name.endswith(".train.json"):
+            trains.append(data)
+    protocol = json.loads((env_dir / "protocol.json").read_text())
+    return {"evals": evals, "crosses": crosses, "trains": trains, "protocol": protocol}
+
+
+def cells(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """row -> method -> table cell (mean +- std over seeds of normalized mean return)."""
+    out: dict[str, dict[str, Any]] = {}
+    for row in ROWS:
+        out[row] = {}
+        for m in methods:
+            runs = [r for r in evals if r["method"] == m and row in r["disturbances"]]
+            out[row][m] = table_cell(runs, row) if runs else None
+    return out
+
+
+def fmt(cell: dict[str, Any] | None) -> str:
+    if cell is None:
+        return "-"
+    return f"{cell['mean']:.2f} ± {cell['std']:.2f} (n={cell['n']})"
+
+
+def fmt_paper(env: str, row: str, method: str) -> str:
+    value = PAPER.get(env, {}).get(row, {}).get(method)
+    return "-" if value is None else f"{value[0]:.2f} ± {value[1]:.2f}"
+
+
+def table(env: str, evals: list[dict[str, Any]], methods: tuple[str, ...]) -> list[str]:
+    """Our cell and the paper's side by side, the best of ours in bold."""
+    c = cells(evals, methods)
+    head = "| disturbance | " + " | ".join(f"{METHOD_LABELS[m]}: ours | paper" for m in methods)
+    lines = [head + " |", "|---|" + "---|---|" * len(methods)]
+    for row in ROWS:
+        present = [c[row][m]["mean"] for m in methods if c[row][m] is not None]
+        best = max(present) if present else None
+        parts = []
+        for m in methods:
+            text = fmt(c[row][m])
+            if c[row][m] is not None and c[row][m]["mean"] == best and len(present) > 1:
+                text = f"**{text}**"
+            parts.append(f"{text} | {fmt_paper(env, row, m)}")
+        label = ROW_LABELS[row] + (" (std 0.1)" if row == "action_noise" else "")
+        lines.append(f"| {ENV_NAMES.get(env, env)} ({label}) | " + " | ".join(parts) + " |")
+    return lines
+
+
+def cross_matrix(crosses: list[dict[str, Any]], methods: tuple[str, ...]) -> list[str]:
+    """Rows: the agent's method; columns: whose herd it faces (its worst member)."""
+    sources = [m for m in ("rarl", "rap", "rolah", "rolah-all") if m in methods]
+    lines = [
+        "| agent \\ herd of | " + " | ".join(METHOD_LABELS[s] for s in sources) + " | mean |",
+        "|---|" + "---|" * (len(sources) + 1),
+    ]
+    for m in methods:
+        row, values = [], []
+        for s in sources:
+            runs = [
+                r for r in crosses
+                if r["method"] == m and r["disturbances"]["cross_herd"]["source_method"] == s
+            ]  # fmt: skip
+            cell = table_cell(runs, f"cross_herd:{s}") if runs else None
+            row.append("(own)" if s == m else fmt(cell))
+            if cell is not None:
+                values.append(cell["mean"])
+        mean = f"{np.mean(values):.2f}" if values else "-"
+        lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(row) + f" | {mean} |")
+    return lines
+
+
+def comparisons(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> list[str]:
+    """Computed statements: where ROLAH stands against each baseline, per disturbance."""
+    c = cells(evals, methods)
+    lines = []
+    for row in ROWS:
+        ours = c[row].get("rolah")
+        if ours is None:
+            continue
+        others = [m for m in methods if m != "rolah" and c[row][m] is not None]
+        rank = 1 + sum(c[row][m]["mean"] > ours["mean"] for m in others)
+        diffs = []
+        for m in others:
+            d = ours["mean"] - c[row][m]["mean"]
+            spread = float(np.hypot(ours["std"], c[row][m]["std"]))
+            apart = "beyond" if abs(d) > spread else "within"
+            diffs.append(f"{METHOD_LABELS[m]} {d:+.2f} ({apart} the combined std {spread:.2f})")
+        lines.append(
+            f"- {ROW_LABELS[row]}: ROLAH ranks {rank} of {len(others) + 1}; "
+            f"ROLAH minus " + "; ".join(diffs) + "."
+        )
+    return lines
+
+
+def curves_figure(trains: list[dict[str, Any]], path: Path, env: str) -> None:
+    """Undisturbed return over agent env steps, mean and std band over seeds per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
+    for i, m in enumerate(METHOD_LABELS):
+        runs = [t for t in trains if t["config"]["method"] == m]
+        if not runs:
+            continue
+        n = min(len(t["curve"]) for t in runs)
+        steps = np.array([p["agent_steps"] for p in runs[0]["curve"][:n]])
+        values = np.array(
+            [[p["undisturbed_return"] or np.nan for p in t["curve"][:n]] for t in runs]
+        )
+        mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+        ax.plot(steps, mean, color=f"C{i}", label=f"{METHOD_LABELS[m]} (n={len(runs)})")
+        ax.fill_between(steps, mean - std, mean + std, color=f"C{i}", alpha=0.15)
+    ax.set_xlabel("agent env steps")
+    ax.set_ylabel("return without disturbance (training rollouts)")
+    ax.set_title(f"{env}: learning curves, mean ± std over seeds")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def budget_lines(data: dict[str, Any]) -> list[str]:
+    p, trains = data["protocol"], data["trains"]
+    t, e = p["train"], p["evaluate"]
+    lines = [
+        "| | this study | the paper |",
+        "|---|---|---|",
+        f"| iterations T | {t['iterations']} | 500 |",
+        f"| agent batch (env steps per iteration) | {t['batch_size']} | 4000 |",
+        f"| adversary batch b_a (steps per adversary) | {t['adversary_batch_size']} | "
+        "4000 (rllab's batch; the paper gives one batch size) |",
+        f"| herd m, worst-k | {t['herd_size']}, {t['worst_k']} | 10, 3 |",
+        f"| networks | {t['hidden_sizes']} | 256,256,256 |",
+        f"| adversary force bound per axis | {t['max_force'] * t['adv_fraction']:g} N "
+        "on the torso | RARL's (not stated in the paper) |",
+        f"| seeds | {len({x['config']['seed'] for x in trains})} | 10 |",
+        f"| worst adversary | {e['worst_adversary_seeds']} seeds x "
+        f"{e['worst_adversary_iterations']} iterations x {e['worst_adversary_batch_size']} steps "
+        "| 10 seeds |",
+        f"| grid | {e['grid']}, {e['episodes']} episodes per cell | 11 x 11 (ranges not stated) |",
+    ]
+    wall: dict[str, list[float]] = {}
+    for x in trains:
+        wall.setdefault(x["config"]["method"], []).append(x["train_wall_time_s"])
+    costs = [
+        f"{METHOD_LABELS[m]} {np.mean(v) / 60:.1f} min"
+        for m, v in sorted(wall.items(), key=lambda kv: list(METHOD_LABELS).index(kv[0]))
+    ]
+    steps = {x["config"]["method"]: x["env_steps"] for x in trains}
+    lines += [
+        "",
+        "Training wall time per run (one core each, mean over seeds): " + ", ".join(costs) + ".",
+        "Env steps per run (the herd's estimation rollouts included): "
+        + ", ".join(f"{METHOD_LABELS[m]} {n / 1e6:.2f} M" for m, n in steps.items())
+        + f"; every method trains its agent on the same {trains[0]['agent_steps'] / 1e3:.0f}k "
+        "agent steps."
+        if trains
+        else "",
+        f"Evaluation wall time: {sum(x['wall_time_s'] for x in data['evals']) / 60:.0f} min in all "
+        f"({len(data['evals'])} checkpoints), cross-validation "
+        f"{sum(x['wall_time_s'] for x in data['crosses']) / 60:.0f} min ({len(data['crosses'])}).",
+    ]
+    return lines
+
+
+def env_section(env: str, data: dict[str, Any], doc_dir: Path, rel: str) -> list[str]:
+    name = ENV_NAMES.get(env, env)
+    slug = name.lower()
+    evals, methods = data["evals"], tuple(m for m in METHOD_LABELS if any(
+        r["method"] == m for r in data["evals"]))  # fmt: skip
+    out = [f"## {name} ({env})", "", "### Budget", "", *budget_lines(data), ""]
+    out += ["### Table 1: normalized return under disturbances", ""]
+    out += table(env, evals, tuple(m for m in TABLE1_METHODS if m in methods)) + [""]
+    out += ["Computed from the cells above:", "", *comparisons(evals, methods), ""]
+    if "rolah-all" in methods:
+        out += ["### The ablation: ROLAH (worst-k updated) against ROLAH-all", ""]
+        out += table(env, evals, tuple(m for m in ("rolah-all", "rolah") if m in methods)) + [""]
+    if data["crosses"]:
+        out += ["### Cross-validation: each agent against the other methods' herds", ""]
+        out += ["Normalized return against the worst member of the herd of the same seed's run "
+                "of another method (mean ± std over seeds).", ""]  # fmt: skip
+        out += cross_matrix(data["crosses"], methods) + [""]
+    grids = mean_grids(evals)
+    if grids:
+        from worker.rl.eval_plots import figure_rows
+
+        figure_rows(grids, str(doc_dir / f"{slug}-heatmaps.png"), "heatmap")
+        figure_rows(grids, str(doc_dir / f"{slug}-histograms.png"), "histogram")
+        out += ["### Figure 3: normalized return over mass (x) and friction (y)", ""]
+        out += [f"![heatmaps]({rel}/{slug}-heatmaps.png)", ""]
+        out += ["### Figure 4: distribution of the grid cells' normalized returns", ""]
+        out += [f"![histograms]({rel}/{slug}-histograms.png)", ""]
+    if data["trains"]:
+        curves_figure(data["trains"], doc_dir / f"{slug}-curves.png", env)
+        out += ["### Learning curves", "", f"![curves]({rel}/{slug}-curves.png)", ""]
+    return out
+
+
+def write_report(results_dir: Path, doc: Path) -> None:
+    envs = [d for d in sorted(results_dir.iterdir()) if (d / "protocol.json").exists()]
+    rel = results_dir.resolve().relative_to(doc.parent.resolve()).as_posix()
+    parts = [
+        "# Reproducing the paper's claims",
+        "",
+        "Generated by `python benchmarks/reproduce.py report` from the JSON results in "
+        f"`{rel}/` (raw, committed); do not edit by hand. The paper's numbers are its Table 1 "
+        "and its appendix's ablation table. Normalized return = mean return / D4RL's expert "
+        "reference (Hopper 3234.3, Walker2d 4592.3, HalfCheetah 12135.0; docs/evaluation.md). "
+        "Cells: mean ± std over training seeds (n) of each run's normalized mean return.",
+        "",
+        "Commands (resumable; `--jobs` defaults to one per core):",
+        "",
+        "```",
+        "python benchmarks/reproduce.py run --env Hopper-v5 --seeds 0 1 2",
+        "python benchmarks/reproduce.py report",
+        "```",
+        "",
+    ]
+    for env_dir in envs:
+        parts += env_section(env_dir.name, load_env(env_dir), results_dir, rel)
+    reading = results_dir / "reading.md"
+    if reading.exists():
+        parts += [reading.read_text().strip(), ""]
+    doc.write_text("\n".join(parts))
