@@ -367,6 +367,12 @@ def latest_checkpoint(db: Database, job_id: int) -> Checkpoint | None:
         ).first()
 
 
+def checkpoint_paths(db: Database, job_id: int) -> set[str]:
+    """The data-root-relative paths of a job's registered checkpoints."""
+    with db.read() as s:
+        return set(s.scalars(select(Checkpoint.path).where(Checkpoint.job_id == job_id)))
+
+
 def registered_bytes(db: Database) -> int:
     """Bytes of every registered checkpoint and artifact, all jobs (the data-dir quota's use)."""
     with db.read() as s:

@@ -10,6 +10,7 @@ committed only after the file is complete (PROMISES.md 9).
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import mimetypes
 import os
@@ -33,6 +34,8 @@ from server.settings import Settings
 T = TypeVar("T")
 P = ParamSpec("P")
 RETRIES = 5
+
+log = logging.getLogger("rolah.worker")
 
 
 class Cancelled(Exception):
@@ -140,6 +143,7 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
     from worker.rl.config import TrainConfig
 
     config = TrainConfig.from_dict({**ctx.job.spec, "num_procs": 1}).validate()
+    remove_unregistered_checkpoints(ctx)
     latest = queue.latest_checkpoint(ctx.db, ctx.job.id)
     path = None if latest is None else _verified_checkpoint(ctx, latest)
     with ctx.interrupt_window():  # importing torch and building the herd take seconds
@@ -166,6 +170,22 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
                 save_checkpoint(ctx, trainer.save_checkpoint, iteration)
         save_artifacts(ctx, live, trainer)
     return {"iterations": trainer.iteration, "resumed_from": resumed_from, "last_metrics": last}
+
+
+def remove_unregistered_checkpoints(ctx: JobContext) -> list[str]:
+    """Files a killed attempt left in the job's checkpoint folder: temp files of a torn save
+    and files renamed but never committed. Never served; removed so retention bounds disk."""
+    folder = ctx.job_dir("checkpoints")
+    registered = durable(queue.checkpoint_paths, ctx.db, ctx.job.id)
+    removed = []
+    for path in folder.iterdir():
+        if path.is_file() and str(path.relative_to(ctx.root)) not in registered:
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+            removed.append(path.name)
+    if removed:
+        log.info("job %s: removed %d unregistered checkpoint files", ctx.job.id, len(removed))
+    return removed
 
 
 def _verified_checkpoint(ctx: JobContext, row: Checkpoint) -> Path:

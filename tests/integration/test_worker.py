@@ -15,7 +15,7 @@ from server import queue
 from server.files import sha256_file
 from server.models import Checkpoint, Job, JobStatus, Metric
 from tests.integration.conftest import TINY_TRAIN, fake_checkpoint
-from worker.jobs import JobContext, save_checkpoint
+from worker.jobs import JobContext, remove_unregistered_checkpoints, save_checkpoint
 from worker.rl.checkpoint import load_checkpoint
 from worker.rl.config import TrainConfig
 from worker.rl.trainer import HerdTrainer
@@ -191,6 +191,25 @@ def test_retention_keeps_a_long_run_under_the_quota(db, settings):
     assert [c.iteration for c in rows] == [16]  # the final checkpoint is the one kept
     assert 16 * rows[0].size > 2**20  # all 16 would not fit: retention keeps it under
     assert queue.registered_bytes(db) <= 2**20
+
+
+@pytest.mark.promise(9, 14)
+def test_a_new_attempt_removes_what_a_killed_one_left(db, settings):
+    """A torn temp file and a renamed-but-uncommitted file are removed; the registered
+    checkpoint the job resumes from is kept."""
+    job_id = _enqueue_train(db, iterations=3)
+    lease, kept = fake_checkpoint(db, settings, job_id, 1, b"registered")
+    folder = settings.ensure_data_dir() / "jobs" / str(job_id) / "checkpoints"
+    (folder / ".tmp-abc.pt").write_bytes(b"torn")
+    (folder / "iter-0002-attempt-1.pt").write_bytes(b"renamed, row never committed")
+    queue.reap(db, now=time.time() + 120)
+    claimed = queue.claim(db, "w", 60.0)
+    assert claimed is not None
+    ctx = JobContext(db, settings, settings.ensure_data_dir(), claimed[0], claimed[1])
+    removed = remove_unregistered_checkpoints(ctx)
+    assert sorted(removed) == [".tmp-abc.pt", "iter-0002-attempt-1.pt"]
+    assert [p.name for p in folder.iterdir()] == ["iter-0001-attempt-1.pt"]
+    assert [c.id for c in _checkpoints(db, job_id)] == [kept]
 
 
 @pytest.mark.promise(5)
