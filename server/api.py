@@ -9,6 +9,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Depends, Header, HTTPException, Path, Query, Response, status
 from fastapi.responses import FileResponse
+from pydantic import BaseModel, ConfigDict
 from sqlalchemy import func, select, text
 
 from server import queue
@@ -34,8 +35,61 @@ from server.schemas import (
 from server.specs import evaluate_spec, train_spec
 
 API = "/api/v1"
-public = APIRouter(prefix=API)
-router = APIRouter(prefix=API, dependencies=[Depends(require_token)])
+
+
+class Message(BaseModel):
+    """Every error body but a field-validation 422: `{"detail": "what went wrong"}`."""
+
+    detail: str
+
+
+class FieldError(BaseModel):
+    """One entry of a validation 422: where (`loc`), what (`msg`, `type`)."""
+
+    model_config = ConfigDict(extra="allow")
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class Invalid(BaseModel):
+    """422: the field errors, or a message (an Idempotency-Key reused with another body)."""
+
+    detail: list[FieldError] | str
+
+
+ERRORS = {
+    400: "Host header not in ROLAH_ALLOWED_HOSTS",
+    401: "missing, malformed or wrong bearer token",
+    403: "the registered file is outside the data dir or a symlink",
+    404: "no such job, or nothing of that id under it",
+    409: "the job has already finished",
+    410: "the registered file is gone or no longer matches its sha256",
+    413: "request body over ROLAH_MAX_BODY_BYTES",
+    422: "invalid parameters or body",
+    429: "queue full (ROLAH_MAX_QUEUED_JOBS); see Retry-After",
+    502: "the job's live view does not answer",
+    503: "database busy; see Retry-After",
+}
+
+
+def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI `responses` for these statuses, so the schema lists every status a route gives
+    (tests/integration/test_api_fuzz.py checks each response against it)."""
+    return {c: {"model": Invalid if c == 422 else Message, "description": ERRORS[c]} for c in codes}
+
+
+BINARY = {
+    "description": "the file's bytes",
+    "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+}
+JOB = errors(404, 422)
+FILE = {200: BINARY, **errors(403, 404, 410, 422)}
+REPLAYED = {"model": JobPublic, "description": "replayed: same Idempotency-Key and body"}
+public = APIRouter(prefix=API, responses=errors(503))
+router = APIRouter(
+    prefix=API, dependencies=[Depends(require_token)], responses=errors(400, 401, 503)
+)
 
 MAX_ID = 2**63 - 1  # SQLite INTEGER; larger ids are a 422, not an overflow
 JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="job id")]
@@ -73,7 +127,10 @@ def health(db: DbDep) -> Health:
     return Health(status="ok", database="ok", version=__version__)
 
 
-@router.post("/jobs", status_code=status.HTTP_201_CREATED, response_model=JobPublic, tags=["jobs"])
+@router.post(
+    "/jobs", status_code=status.HTTP_201_CREATED, response_model=JobPublic, tags=["jobs"],
+    responses={200: REPLAYED, **errors(413, 422, 429)},
+)  # fmt: skip
 def submit_job(
     payload: Annotated[JobCreate, Body()],
     db: DbDep,
@@ -104,7 +161,7 @@ def submit_job(
     return job_public(job)
 
 
-@router.get("/jobs", response_model=JobsPublic, tags=["jobs"])
+@router.get("/jobs", response_model=JobsPublic, tags=["jobs"], responses=errors(422))
 def list_jobs(
     db: DbDep,
     status_: Annotated[JobStatus | None, Query(alias="status")] = None,
@@ -126,13 +183,16 @@ def list_jobs(
     return JobsPublic(items=[job_public(j) for j in jobs], count=count, limit=limit, offset=offset)
 
 
-@router.get("/jobs/{job_id}", response_model=JobPublic, tags=["jobs"])
+@router.get("/jobs/{job_id}", response_model=JobPublic, tags=["jobs"], responses=JOB)
 def get_job(job_id: JobId, db: DbDep) -> JobPublic:
     """One job: status, progress, attempt, timings, error, result."""
     return job_public(_get_job(db, job_id))
 
 
-@router.post("/jobs/{job_id}/cancel", response_model=JobPublic, tags=["jobs"])
+@router.post(
+    "/jobs/{job_id}/cancel", response_model=JobPublic, tags=["jobs"],
+    responses=errors(404, 409, 422),
+)  # fmt: skip
 def cancel_job(job_id: JobId, db: DbDep) -> JobPublic:
     """Cancel: a queued job at once, a running one within an iteration. 409 if finished."""
     try:
@@ -143,7 +203,7 @@ def cancel_job(job_id: JobId, db: DbDep) -> JobPublic:
         raise HTTPException(409, detail=str(e)) from e
 
 
-@router.get("/jobs/{job_id}/live", tags=["jobs"])
+@router.get("/jobs/{job_id}/live", tags=["jobs"], responses=JOB)
 def job_live(job_id: JobId, db: DbDep) -> dict[str, Any]:
     """Whether the job's viser live view is up; `url` is where the API proxies it."""
     job = _get_job(db, job_id)
@@ -151,7 +211,7 @@ def job_live(job_id: JobId, db: DbDep) -> dict[str, Any]:
     return {"available": available, "url": f"/jobs/{job_id}/live/" if available else None}
 
 
-@router.get("/jobs/{job_id}/events", response_model=list[EventPublic], tags=["jobs"])
+@router.get("/jobs/{job_id}/events", response_model=list[EventPublic], tags=["jobs"], responses=JOB)
 def job_events(job_id: JobId, db: DbDep) -> list[EventPublic]:
     """Every status transition of the job, oldest first."""
     _get_job(db, job_id)
@@ -160,7 +220,7 @@ def job_events(job_id: JobId, db: DbDep) -> list[EventPublic]:
         return [EventPublic.model_validate(r, from_attributes=True) for r in rows]
 
 
-@router.get("/jobs/{job_id}/metrics", response_model=MetricsPublic, tags=["metrics"])
+@router.get("/jobs/{job_id}/metrics", response_model=MetricsPublic, tags=["metrics"], responses=JOB)
 def job_metrics(
     job_id: JobId,
     db: DbDep,
@@ -188,7 +248,10 @@ def _checkpoint_public(c: Checkpoint) -> CheckpointPublic:
     )  # fmt: skip
 
 
-@router.get("/jobs/{job_id}/checkpoints", response_model=list[CheckpointPublic], tags=["files"])
+@router.get(
+    "/jobs/{job_id}/checkpoints", response_model=list[CheckpointPublic], tags=["files"],
+    responses=JOB,
+)  # fmt: skip
 def list_checkpoints(job_id: JobId, db: DbDep) -> list[CheckpointPublic]:
     """The job's complete checkpoints, by iteration."""
     _get_job(db, job_id)
@@ -219,7 +282,10 @@ def _checkpoint_download(root: DataRootDep, c: Checkpoint | None, what: str) -> 
     return _send(root, c.path, c.size, c.sha256, name)
 
 
-@router.get("/jobs/{job_id}/checkpoints/latest", tags=["files"], response_class=FileResponse)
+@router.get(
+    "/jobs/{job_id}/checkpoints/latest", tags=["files"], response_class=FileResponse,
+    responses=FILE,
+)  # fmt: skip
 def download_latest_checkpoint(job_id: JobId, db: DbDep, root: DataRootDep) -> FileResponse:
     """The newest checkpoint; `curl -OJ` saves it as job-ID-iter-NNNN.pt."""
     _get_job(db, job_id)
@@ -227,7 +293,10 @@ def download_latest_checkpoint(job_id: JobId, db: DbDep, root: DataRootDep) -> F
     return _checkpoint_download(root, c, f"job {job_id} has no checkpoint yet")
 
 
-@router.get("/jobs/{job_id}/checkpoints/{iteration}", tags=["files"], response_class=FileResponse)
+@router.get(
+    "/jobs/{job_id}/checkpoints/{iteration}", tags=["files"], response_class=FileResponse,
+    responses=FILE,
+)  # fmt: skip
 def download_checkpoint(
     job_id: JobId, iteration: Annotated[int, Path(ge=0, le=MAX_ID)], db: DbDep, root: DataRootDep
 ) -> FileResponse:
@@ -248,7 +317,10 @@ def _artifact_public(a: Artifact) -> ArtifactPublic:
     )  # fmt: skip
 
 
-@router.get("/jobs/{job_id}/artifacts", response_model=list[ArtifactPublic], tags=["files"])
+@router.get(
+    "/jobs/{job_id}/artifacts", response_model=list[ArtifactPublic], tags=["files"],
+    responses=JOB,
+)  # fmt: skip
 def list_artifacts(job_id: JobId, db: DbDep) -> list[ArtifactPublic]:
     """Output files of the job (evaluation results, plots, videos)."""
     _get_job(db, job_id)
@@ -257,7 +329,10 @@ def list_artifacts(job_id: JobId, db: DbDep) -> list[ArtifactPublic]:
         return [_artifact_public(a) for a in rows]
 
 
-@router.get("/jobs/{job_id}/artifacts/{artifact_id}", tags=["files"], response_class=FileResponse)
+@router.get(
+    "/jobs/{job_id}/artifacts/{artifact_id}", tags=["files"], response_class=FileResponse,
+    responses=FILE,
+)  # fmt: skip
 def download_artifact(
     job_id: JobId, artifact_id: Annotated[int, Path(ge=1, le=MAX_ID)], db: DbDep, root: DataRootDep
 ) -> FileResponse:

@@ -18,10 +18,13 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match, Mount
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.websockets import WebSocketClose
 
 from server import __version__, queue
-from server.api import public, router
+from server.api import errors, public, router
 from server.db import Database, upgrade
 from server.live_proxy import router as live_router
 from server.settings import Settings, ensure_token
@@ -62,6 +65,83 @@ class BodyLimit:
     async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
         response = JSONResponse({"detail": self._detail()}, status_code=413)
         await response(scope, receive, send)
+
+
+POLICY_VIOLATION = 1008
+LIVE_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"description": "the viser page or a file of it", "content": {"*/*": {}}},
+    303: {"description": "?token= moved into a cookie, or the replay's playbackPath added"},
+    **errors(400, 401, 404, 422, 502),
+}
+"""The live-view pages' statuses, for the OpenAPI schema (server/live_proxy.py)."""
+WILDCARD_BINDS = frozenset({"0.0.0.0", "::", ""})
+HOST_EXEMPT = frozenset({"/api/v1/health"})
+"""Answered for any Host: it reads no job, and probes (containers, load balancers)
+send an address of their own as Host. Everything else, dashboard included, is checked."""
+
+
+def host_name(header: str) -> str:
+    """The name in a Host header, lower case, without port or IPv6 brackets."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[1:].partition("]")[0]
+    if header.count(":") == 1:
+        header = header.partition(":")[0]
+    return header.rstrip(".")
+
+
+def allowed_hosts(settings: Settings) -> frozenset[str]:
+    """ROLAH_ALLOWED_HOSTS, plus the bind address when it names one host."""
+    names = {host_name(h) for h in settings.allowed_hosts}
+    if settings.host not in WILDCARD_BINDS:
+        names.add(host_name(settings.host))
+    return frozenset(names)
+
+
+class HostAllowlist:
+    """400 (or a closed websocket) for a Host not in `allowed` (DNS rebinding; PROMISES.md 12)."""
+
+    def __init__(self, app: ASGIApp, allowed: frozenset[str]) -> None:
+        self.app, self.allowed = app, allowed
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket") or scope["path"] in HOST_EXEMPT:
+            await self.app(scope, receive, send)
+            return
+        given = dict(scope["headers"]).get(b"host", b"").decode("latin-1")
+        if "*" in self.allowed or host_name(given) in self.allowed:
+            await self.app(scope, receive, send)
+            return
+        await self._refuse(scope, given)(scope, receive, send)
+
+    @staticmethod
+    def _refuse(scope: Scope, given: str) -> ASGIApp:
+        if scope["type"] == "websocket":
+            return WebSocketClose(POLICY_VIOLATION, "Host not allowed: see ROLAH_ALLOWED_HOSTS")
+        shown = repr(given[:100]) if given else "(none)"
+        detail = f"Host {shown} is not allowed; add it to ROLAH_ALLOWED_HOSTS (a JSON list)"
+        return JSONResponse({"detail": detail}, status_code=400)
+
+
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+async def _method_not_allowed(request: Request, exc: Exception) -> JSONResponse:
+    """405 with every method the path takes in `Allow` (RFC 9110 15.5.6).
+
+    The dashboard's mount at `/` takes every path no route fully matches, so
+    `PUT /api/v1/jobs` got its `Allow: GET, HEAD`; and Starlette's router lists
+    only the first route of a path. Each method is tried against the routes
+    instead (not the mount: a dashboard path keeps its own `Allow`).
+    """
+    assert isinstance(exc, StarletteHTTPException)
+    routes = [r for r in request.app.router.routes if not isinstance(r, Mount)]
+    methods = [
+        m for m in METHODS
+        if any(r.matches({**request.scope, "method": m})[0] == Match.FULL for r in routes)
+    ]  # fmt: skip
+    allow = ", ".join(methods) or (exc.headers or {}).get("Allow", "")
+    return JSONResponse({"detail": exc.detail}, status_code=405, headers={"Allow": allow})
 
 
 async def _db_busy(request: Request, exc: Exception) -> JSONResponse:
@@ -124,15 +204,17 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     app.state.token = ensure_token(settings)
     app.include_router(public)
     app.include_router(router)
-    app.include_router(live_router)
+    app.include_router(live_router, responses=LIVE_RESPONSES)
     app.add_exception_handler(OperationalError, _db_busy)
     app.add_exception_handler(RequestValidationError, _invalid_request)
+    app.add_exception_handler(405, _method_not_allowed)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
             allow_headers=["Authorization", "Content-Type", "Idempotency-Key"],
         )  # fmt: skip
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(HostAllowlist, allowed=allowed_hosts(settings))  # outermost
     if FRONTEND.is_dir():  # the dashboard, last: every API and live route comes first
         app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="dashboard")
     return app

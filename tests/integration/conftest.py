@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,12 @@ TINY_TRAIN: dict[str, Any] = {
     "hidden_sizes": [16, 16],
     "checkpoint_interval": 1,
 }
+
+
+@pytest.fixture(autouse=True)
+def allow_testclient_host(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every app a test here builds answers TestClient's Host, as ROLAH_ALLOWED_HOSTS would."""
+    monkeypatch.setenv("ROLAH_ALLOWED_HOSTS", json.dumps(TEST_HOSTS))
 
 
 @pytest.fixture
