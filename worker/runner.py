@@ -49,6 +49,7 @@ class Runner:
         self.stopping = threading.Event()
         self.current: JobContext | None = None
         self.jobs_done = 0
+        self.last_reap = float("-inf")
         self.owns_signals = False
         """True once this runner handles the process's signals (it may then signal itself)."""
 
@@ -63,6 +64,8 @@ class Runner:
             while not self.stopping.is_set():
                 claimed = self._claim()
                 if claimed is None:
+                    if self._reap_if_due():
+                        continue  # a lost worker's job is queued again: claim it
                     if once:
                         break
                     self.stopping.wait(self.settings.poll_interval_s)
@@ -77,6 +80,22 @@ class Runner:
             self._seen("stopped")
             self.db.dispose()
         return 0
+
+    def _reap_if_due(self) -> int:
+        """Idle workers reap expired leases too (at most every reaper interval), so killed
+        workers' jobs come back even with no API process running (PROMISES.md 2)."""
+        now = time.monotonic()
+        if now - self.last_reap < self.settings.reaper_interval_s:
+            return 0
+        self.last_reap = now
+        try:
+            reaped = queue.reap(self.db)
+        except OperationalError as e:  # busy: the next idle round tries again
+            log.warning("reap: %s", e)
+            return 0
+        for r in reaped:
+            log.warning("reaped job %s attempt %s -> %s", r.job_id, r.attempt, r.new_status)
+        return sum(r.new_status == JobStatus.queued for r in reaped)
 
     def _claim(self) -> tuple[queue.Lease, Any] | None:
         try:

@@ -308,7 +308,13 @@ ROUTES = [
     ("GET", "/api/v1/jobs/1/artifacts"),
     ("GET", "/api/v1/jobs/1/artifacts/1"),
     ("GET", "/api/v1/workers"),
+    ("GET", "/api/v1/jobs/1/live"),
+    ("GET", "/jobs/1/live/"),
+    ("GET", "/jobs/1/replay/"),
+    ("GET", "/jobs/1/replay/rollout.viser"),
 ]
+PUBLIC_PATHS = {"/api/v1/health", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
+"""Routes that read no job: the only ones open without the token."""
 BAD_AUTH: dict[str, str | bytes | None] = {
     "missing": None,
     "empty bearer": "Bearer ",
@@ -331,6 +337,24 @@ def test_every_route_needs_the_token(client, db, method, path, case):
     assert r.headers["WWW-Authenticate"] == "Bearer"
     assert r.json()["detail"]
     assert _count_jobs(db) == 1
+
+
+@pytest.mark.promise(12)
+def test_the_auth_test_covers_every_http_route_of_the_app(client):
+    """A new route must join ROUTES (and so be checked for the token) or PUBLIC_PATHS."""
+    from starlette.routing import Match, Route
+
+    uncovered = []
+    for route in client.app.routes:
+        if not isinstance(route, Route) or route.path in PUBLIC_PATHS:
+            continue
+        for method in sorted(route.methods or ()):
+            if method == "HEAD":
+                continue
+            scopes = [{"type": "http", "path": p, "method": m} for m, p in ROUTES if m == method]
+            if not any(route.matches(scope)[0] == Match.FULL for scope in scopes):
+                uncovered.append(f"{method} {route.path}")
+    assert not uncovered, f"routes missing from ROUTES: {uncovered}"
 
 
 def test_generated_token_is_stored_and_reused(tmp_path, capsys):

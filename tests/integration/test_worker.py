@@ -212,6 +212,17 @@ def test_a_new_attempt_removes_what_a_killed_one_left(db, settings):
     assert [c.id for c in _checkpoints(db, job_id)] == [kept]
 
 
+@pytest.mark.promise(2)
+def test_an_idle_worker_reaps_a_lost_workers_job_without_the_api(db, settings):
+    job_id = _enqueue_train(db, iterations=1)
+    assert queue.claim(db, "lost", 0.01) is not None  # a worker that dies at once
+    time.sleep(0.05)
+    Runner(settings, "w").run(once=True)  # no API process, so no reaper but the worker's
+    job = _job(db, job_id)
+    assert job.status == "succeeded", job.error
+    assert (job.attempt, job.crash_count, job.worker_id) == (2, 1, "w")
+
+
 @pytest.mark.promise(5)
 def test_a_bad_spec_fails_without_retry(db, settings):
     job_id = queue.enqueue(db, "train", {**_train_spec(), "worst_k": 5})[0].id
