@@ -2,7 +2,7 @@
 outcome and the figures they measured (faults injected, bad inputs tried, load held).
 
     .venv/bin/python scripts/promise_table.py            # runs every promise test (slow too)
-    .venv/bin/python scripts/promise_table.py --report runs/promise-report.json
+    .venv/bin/python scripts/promise_table.py --report runs/promise-report.json [MORE.json]
 
 The tests carry `@pytest.mark.promise(n, ...)`; `pytest --promise-report FILE` (see
 tests/conftest.py; scripts/test.sh passes it) records their outcomes and figures. The
@@ -72,11 +72,17 @@ def run_promise_tests(report: Path) -> None:
     subprocess.run(cmd, cwd=ROOT, check=False)
 
 
-def outcomes(report: Path) -> tuple[dict[str, dict[str, Any]], str]:
-    """Per test id (file::function, parameters merged): outcome, duration, figures."""
-    data = json.loads(report.read_text())
+def outcomes(*reports: Path) -> tuple[dict[str, dict[str, Any]], str]:
+    """Per test id (file::function, parameters merged): outcome, duration, figures.
+    Of several reports, a later one's entry for a test case replaces an earlier one's."""
+    entries: dict[str, dict[str, Any]] = {}
+    finished = []
+    for report in reports:
+        data = json.loads(report.read_text())
+        entries |= {e["nodeid"]: e for e in data["tests"]}
+        finished.append(data.get("finished_at", "?"))
     merged: dict[str, dict[str, Any]] = {}
-    for entry in data["tests"]:
+    for entry in entries.values():
         file, _, name = entry["nodeid"].partition("::")
         key = f"{file}::{name.split('[')[0]}"
         m = merged.setdefault(key, {"outcome": "passed", "duration_s": 0.0, "figures": {}, "n": 0})
@@ -87,7 +93,7 @@ def outcomes(report: Path) -> tuple[dict[str, dict[str, Any]], str]:
         for k, v in entry["figures"].items():
             label = k if "[" not in entry["nodeid"] else f"{k} [{entry['nodeid'].split('[')[1]}"
             m["figures"][label] = v
-    return merged, data.get("finished_at", "?")
+    return merged, ", ".join(finished)
 
 
 def _test_label(test_id: str, result: dict[str, Any] | None) -> str:
@@ -162,15 +168,18 @@ def markdown(tests: dict[str, list[int]], results: dict[str, dict[str, Any]], wh
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--report", default=None, help="use this promise report instead of running")
+    p.add_argument(
+        "--report", nargs="+", default=None, help="use these promise reports instead of running"
+    )
     p.add_argument("--out", default=str(DOC))
     args = p.parse_args(argv)
-    report = Path(args.report) if args.report else DEFAULT_REPORT
+    reports = [Path(r) for r in args.report] if args.report else [DEFAULT_REPORT]
     if args.report is None:
-        run_promise_tests(report)
-    if not report.exists():
-        p.error(f"--report: no such file: {report}")
-    results, when = outcomes(report)
+        run_promise_tests(DEFAULT_REPORT)
+    for report in reports:
+        if not report.exists():
+            p.error(f"--report: no such file: {report}")
+    results, when = outcomes(*reports)
     tests = marked_tests()
     Path(args.out).write_text(markdown(tests, results, when))
     missing = [n for n in PROMISES if not any(n in ns for ns in tests.values())]

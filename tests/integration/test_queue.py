@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import random
 import threading
+import time
 
 import pytest
 from sqlalchemy import func, select
@@ -157,14 +159,16 @@ def test_cancel_racing_a_claim_is_never_lost(db, tmp_path, figures):
     seen by the worker's next heartbeat); never a claimed job marked cancelled, never a
     running job that missed its cancel."""
     url = str(db.engine.url)
+    jitter = random.Random(6)
     outcomes = {"cancel first": 0, "claim first": 0}
-    for _ in range(30):
+    for i in range(30):
         (job_id,) = _enqueue(db)
         barrier = threading.Barrier(2)
         claimed: list[object] = []
         thread = threading.Thread(target=_claim_on_cue, args=(url, barrier, claimed))
         thread.start()
         barrier.wait()
+        time.sleep(0.0 if i % 2 else jitter.uniform(0.0, 0.03))  # so both sides win at times
         queue.request_cancel(db, job_id)
         thread.join()
         with db.read() as s:
@@ -179,6 +183,7 @@ def test_cancel_racing_a_claim_is_never_lost(db, tmp_path, figures):
             assert queue.heartbeat(db, lease, LEASE) is True  # the worker sees the cancel
             queue.finish(db, lease, JobStatus.cancelled, error="cancelled by request")
             outcomes["claim first"] += 1
+    assert min(outcomes.values()) > 0, outcomes  # the race went both ways
     figures.record("races", 30)
     for name, n in outcomes.items():
         figures.record(name, n)
