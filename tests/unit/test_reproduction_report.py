@@ -1,0 +1,54 @@
+"""The reproduction page is computed from the stored JSON: cells over seeds, the paper beside."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from benchmarks.reproduction_report import write_report
+
+
+def _eval(method: str, seed: int, value: float) -> dict:
+    entry = {"mean": value * 3234.3, "normalized_mean": value, "normalized_std": 0.0}
+    disturbances = {row: dict(entry) for row in ("none", "action_noise", "worst_adversary")}
+    disturbances["action_noise"]["noise_std"] = 0.1
+    return {
+        "format": "rolah-evaluation", "env_id": "Hopper-v5", "method": method,
+        "optimizer": "trpo", "train_seed": seed, "disturbances": disturbances,
+        "grid": None, "wall_time_s": 60.0,
+    }  # fmt: skip
+
+
+def _cross(method: str, source: str, seed: int, value: float) -> dict:
+    cross = {"normalized_mean": value, "normalized_std": 0.0, "mean": value}
+    cross["source_method"] = source
+    return {**_eval(method, seed, value), "disturbances": {"cross_herd": cross}}
+
+
+def test_cells_are_mean_and_std_over_seeds_beside_the_papers(tmp_path: Path) -> None:
+    env = tmp_path / "results" / "Hopper-v5"
+    env.mkdir(parents=True)
+    protocol = {
+        "train": {"iterations": 100, "batch_size": 4000, "adversary_batch_size": 1000,
+                  "herd_size": 10, "worst_k": 3, "hidden_sizes": "256,256,256",
+                  "max_force": 100.0, "adv_fraction": 0.25},
+        "evaluate": {"grid": "none", "episodes": 2, "worst_adversary_seeds": 5,
+                     "worst_adversary_iterations": 30, "worst_adversary_batch_size": 2000},
+        "cross": {"episodes": 3},
+    }  # fmt: skip
+    (env / "protocol.json").write_text(json.dumps(protocol))
+    for seed, (rolah, none) in enumerate([(0.6, 0.2), (0.8, 0.4)]):
+        (env / f"rolah-seed{seed}.eval.json").write_text(json.dumps(_eval("rolah", seed, rolah)))
+        (env / f"none-seed{seed}.eval.json").write_text(json.dumps(_eval("none", seed, none)))
+        cross = _cross("none", "rolah", seed, none / 2)
+        (env / f"none-seed{seed}.cross-rolah.json").write_text(json.dumps(cross))
+    doc = tmp_path / "reproduction.md"
+    write_report(tmp_path / "results", doc)
+    text = doc.read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| Hopper (No disturbance)"))
+    # ROLAH: mean 0.7, std 0.1 over the two seeds (the best, in bold), the paper's 0.95 beside
+    assert "**0.70 ± 0.10 (n=2)** | 0.95 ± 0.01" in row
+    assert "0.30 ± 0.10 (n=2) | 0.78 ± 0.00" in row
+    assert "ROLAH minus Baseline (0 adv) +0.40 (beyond the combined std 0.14)" in text
+    cross_row = next(line for line in text.splitlines() if line.startswith("| Baseline (0 adv) |"))
+    assert "0.15 ± 0.05 (n=2)" in cross_row
