@@ -9,6 +9,7 @@ docs/reproduction/reading.md, included as is.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +75,27 @@ def cells(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str, di
         for m in methods:
             runs = [r for r in evals if r["method"] == m and row in r["disturbances"]]
             out[row][m] = table_cell(runs, row) if runs else None
+    for row in GRID_ROWS:
+        out[row] = {m: grid_cell(evals, m, row) for m in methods}
     return out
+
+
+GRID_ROWS = {"grid_mean": "Mass x friction grid, mean of the cells",
+             "grid_p10": "Mass x friction grid, 10th percentile of the cells"}  # fmt: skip
+
+
+def grid_cell(evals: list[dict[str, Any]], method: str, row: str) -> dict[str, Any] | None:
+    """A grid summary per run (mean or 10th percentile of its cells), then mean +- std."""
+    from worker.rl.eval_plots import grid_values
+
+    grids = [r["grid"] for r in evals if r["method"] == method and r.get("grid")]
+    if not grids:
+        return None
+    values = [
+        float(np.nanmean(v) if row == "grid_mean" else np.nanpercentile(v, 10))
+        for v in (grid_values(g) for g in grids)
+    ]
+    return {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": len(values)}
 
 
 def fmt(cell: dict[str, Any] | None) -> str:
@@ -93,7 +114,7 @@ def table(env: str, evals: list[dict[str, Any]], methods: tuple[str, ...]) -> li
     c = cells(evals, methods)
     head = "| disturbance | " + " | ".join(f"{METHOD_LABELS[m]}: ours | paper" for m in methods)
     lines = [head + " |", "|---|" + "---|---|" * len(methods)]
-    for row in ROWS:
+    for row in (*ROWS, *GRID_ROWS):
         present = [c[row][m]["mean"] for m in methods if c[row][m] is not None]
         best = max(present) if present else None
         parts = []
@@ -102,7 +123,9 @@ def table(env: str, evals: list[dict[str, Any]], methods: tuple[str, ...]) -> li
             if c[row][m] is not None and c[row][m]["mean"] == best and len(present) > 1:
                 text = f"**{text}**"
             parts.append(f"{text} | {fmt_paper(env, row, m)}")
-        label = ROW_LABELS[row] + (" (std 0.1)" if row == "action_noise" else "")
+        label = GRID_ROWS.get(row) or ROW_LABELS[row] + (
+            " (std 0.1)" if row == "action_noise" else ""
+        )
         lines.append(f"| {ENV_NAMES.get(env, env)} ({label}) | " + " | ".join(parts) + " |")
     return lines
 
@@ -134,7 +157,7 @@ def comparisons(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> list[s
     """Computed statements: where ROLAH stands against each baseline, per disturbance."""
     c = cells(evals, methods)
     lines = []
-    for row in ROWS:
+    for row in (*ROWS, *GRID_ROWS):
         ours = c[row].get("rolah")
         if ours is None:
             continue
@@ -146,11 +169,24 @@ def comparisons(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> list[s
             spread = float(np.hypot(ours["std"], c[row][m]["std"]))
             apart = "beyond" if abs(d) > spread else "within"
             diffs.append(f"{METHOD_LABELS[m]} {d:+.2f} ({apart} the combined std {spread:.2f})")
+        label = GRID_ROWS.get(row) or ROW_LABELS[row]
         lines.append(
-            f"- {ROW_LABELS[row]}: ROLAH ranks {rank} of {len(others) + 1}; "
+            f"- {label}: ROLAH ranks {rank} of {len(others) + 1}; "
             f"ROLAH minus " + "; ".join(diffs) + "."
         )
     return lines
+
+
+SMOOTH = 5
+"""Iterations in the learning curves' moving average (one iteration's estimate is noisy)."""
+
+
+def _moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over up to `window` iterations, per run (row)."""
+    out = np.empty_like(values)
+    for j in range(values.shape[1]):
+        out[:, j] = np.nanmean(values[:, max(0, j - window + 1) : j + 1], axis=1)
+    return out
 
 
 def curves_figure(trains: list[dict[str, Any]], path: Path, env: str) -> None:
@@ -170,12 +206,13 @@ def curves_figure(trains: list[dict[str, Any]], path: Path, env: str) -> None:
         values = np.array(
             [[p["undisturbed_return"] or np.nan for p in t["curve"][:n]] for t in runs]
         )
+        values = _moving_average(values, SMOOTH)
         mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
         ax.plot(steps, mean, color=f"C{i}", label=f"{METHOD_LABELS[m]} (n={len(runs)})")
         ax.fill_between(steps, mean - std, mean + std, color=f"C{i}", alpha=0.15)
     ax.set_xlabel("agent env steps")
     ax.set_ylabel("return without disturbance (training rollouts)")
-    ax.set_title(f"{env}: learning curves, mean ± std over seeds")
+    ax.set_title(f"{env}: learning curves ({SMOOTH}-iteration mean), mean ± std over seeds")
     ax.legend(fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -260,7 +297,7 @@ def env_section(env: str, data: dict[str, Any], doc_dir: Path, rel: str) -> list
 
 def write_report(results_dir: Path, doc: Path) -> None:
     envs = [d for d in sorted(results_dir.iterdir()) if (d / "protocol.json").exists()]
-    rel = results_dir.resolve().relative_to(doc.parent.resolve()).as_posix()
+    rel = Path(os.path.relpath(results_dir.resolve(), doc.parent.resolve())).as_posix()
     parts = [
         "# Reproducing the paper's claims",
         "",
