@@ -49,6 +49,19 @@ class Service:
         return self.log_path.read_text(errors="replace")
 
 
+def submit_train(c: httpx.Client, config: dict[str, Any]) -> dict[str, Any]:
+    """POST a training job; it must be accepted (201)."""
+    r = c.post("/api/v1/jobs", json={"kind": "train", "config": config})
+    assert r.status_code == 201, r.text
+    job: dict[str, Any] = r.json()
+    return job
+
+
+def get_job(c: httpx.Client, job_id: int) -> dict[str, Any]:
+    job: dict[str, Any] = c.get(f"/api/v1/jobs/{job_id}").json()
+    return job
+
+
 def wait_for(predicate: Callable[[], Any], timeout: float, what: str, every: float = 0.2) -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -33,8 +33,10 @@ from tests.acceptance.conftest import (
     FAST_LEASES,
     Service,
     alive,
+    get_job,
     start_service,
     stop_service,
+    submit_train,
     wait_for,
 )
 from tests.integration.conftest import TINY_TRAIN
@@ -49,21 +51,9 @@ TIMING = {"wall_time_s", "elapsed_s", "collect_s", "update_s"}
 # --- helpers ----------------------------------------------------------------------------
 
 
-def _submit(c: httpx.Client, config: dict[str, Any]) -> dict[str, Any]:
-    r = c.post("/api/v1/jobs", json={"kind": "train", "config": config})
-    assert r.status_code == 201, r.text
-    job: dict[str, Any] = r.json()
-    return job
-
-
-def _job(c: httpx.Client, job_id: int) -> dict[str, Any]:
-    job: dict[str, Any] = c.get(f"/api/v1/jobs/{job_id}").json()
-    return job
-
-
 def _wait_succeeded(c: httpx.Client, job_id: int, timeout: float) -> dict[str, Any]:
     def done() -> dict[str, Any] | None:
-        job = _job(c, job_id)
+        job = get_job(c, job_id)
         assert job["status"] not in ("failed", "cancelled"), job
         return job if job["status"] == "succeeded" else None
 
@@ -195,13 +185,13 @@ def test_sigkill_during_checkpoint_saves_loses_nothing_and_resumes_bit_exactly(
     kills: list[dict[str, Any]] = []
     try:
         with service.client() as c:
-            job_id = _submit(c, KILL_TRAIN)["id"]
+            job_id = submit_train(c, KILL_TRAIN)["id"]
             folder = service.data_dir / "jobs" / str(job_id) / "checkpoints"
             while len(kills) < KILLS:
                 attempt = len(kills) + 1
 
                 def holding(attempt: int = attempt) -> dict[str, Any] | None:
-                    job = _job(c, job_id)
+                    job = get_job(c, job_id)
                     assert job["status"] != "succeeded", f"finished after {len(kills)} kills"
                     ok = job["status"] == "running" and job["attempt"] == attempt
                     return job if ok else None
@@ -229,7 +219,7 @@ def test_sigkill_during_checkpoint_saves_loses_nothing_and_resumes_bit_exactly(
             events = c.get(f"/api/v1/jobs/{job_id}/events").json()
             faulted = _download(c, job_id, tmp_path / "faulted.pt")
 
-            reference_id = _submit(c, KILL_TRAIN)["id"]  # the same config, no kills
+            reference_id = submit_train(c, KILL_TRAIN)["id"]  # the same config, no kills
             reference = _wait_succeeded(c, reference_id, 300)
             straight = _download(c, reference_id, tmp_path / "straight.pt")
             reference_metrics = _metrics(c, reference_id)
@@ -289,10 +279,10 @@ def test_restarting_the_service_while_jobs_run_loses_no_job(tmp_path: Path, stop
     services = [first]
     try:
         with first.client() as c:
-            ids = [_submit(c, {**RESTART_TRAIN, "seed": s})["id"] for s in range(3)]
+            ids = [submit_train(c, {**RESTART_TRAIN, "seed": s})["id"] for s in range(3)]
 
             def two_running_with_checkpoints() -> bool:
-                running = [i for i in ids if _job(c, i)["status"] == "running"]
+                running = [i for i in ids if get_job(c, i)["status"] == "running"]
                 return len(running) >= 2 and all(_checkpoints(c, i) for i in running)
 
             wait_for(two_running_with_checkpoints, 180, "two running jobs with checkpoints")

@@ -20,7 +20,7 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.acceptance.conftest import Service, alive, wait_for
+from tests.acceptance.conftest import Service, alive, get_job, submit_train, wait_for
 from tests.integration.conftest import TINY_TRAIN
 from worker.rl.checkpoint import load_checkpoint
 
@@ -29,20 +29,12 @@ LEASE_S, REAPER_S = 3.0, 1.0
 
 
 def _submit(c: httpx.Client, **overrides: Any) -> dict[str, Any]:
-    r = c.post("/api/v1/jobs", json={"kind": "train", "config": {**TINY_TRAIN, **overrides}})
-    assert r.status_code == 201, r.text
-    job: dict[str, Any] = r.json()
-    return job
-
-
-def _job(c: httpx.Client, job_id: int) -> dict[str, Any]:
-    job: dict[str, Any] = c.get(f"/api/v1/jobs/{job_id}").json()
-    return job
+    return submit_train(c, {**TINY_TRAIN, **overrides})
 
 
 def _wait_status(c: httpx.Client, job_id: int, status: str, timeout: float) -> dict[str, Any]:
     def reached() -> dict[str, Any] | None:
-        job = _job(c, job_id)
+        job = get_job(c, job_id)
         assert job["status"] not in {"failed", "cancelled", "succeeded"} - {status}, job
         return job if job["status"] == status else None
 
@@ -95,18 +87,18 @@ def test_a_killed_workers_job_is_requeued_and_resumes_from_its_checkpoint(
 
         def has_checkpoint() -> bool:
             rows = c.get(f"/api/v1/jobs/{job_id}/checkpoints").json()
-            return bool(rows) and _job(c, job_id)["status"] == "running"
+            return bool(rows) and get_job(c, job_id)["status"] == "running"
 
         wait_for(has_checkpoint, 120, "a first checkpoint")
         time.sleep(0.4)  # land the kill at some moment inside a later iteration
-        running = _job(c, job_id)
+        running = get_job(c, job_id)
         (victim,) = [w for w in service.workers(c) if w["id"] == running["worker_id"]]
         os.kill(victim["pid"], signal.SIGKILL)
         killed_at = time.monotonic()
         last_ckpt = c.get(f"/api/v1/jobs/{job_id}/checkpoints").json()[-1]["iteration"]
 
         requeued = wait_for(
-            lambda: _job(c, job_id)["attempt"] == 2, LEASE_S + REAPER_S + 20, "the re-claim"
+            lambda: get_job(c, job_id)["attempt"] == 2, LEASE_S + REAPER_S + 20, "the re-claim"
         )
         assert requeued
         assert time.monotonic() - killed_at <= LEASE_S + REAPER_S + 20
@@ -138,11 +130,11 @@ def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None
     with service.client() as c:
         job_id = _submit(c, iterations=8, checkpoint_interval=2)["id"]
         wait_for(lambda: c.get(f"/api/v1/jobs/{job_id}/metrics").json()["items"], 120, "a metric")
-        running = _job(c, job_id)
+        running = get_job(c, job_id)
         (victim,) = [w for w in service.workers(c) if w["id"] == running["worker_id"]]
         os.kill(victim["pid"], signal.SIGSTOP)
         try:
-            wait_for(lambda: _job(c, job_id)["attempt"] == 2, 30, "another worker's claim")
+            wait_for(lambda: get_job(c, job_id)["attempt"] == 2, 30, "another worker's claim")
         finally:
             os.kill(victim["pid"], signal.SIGCONT)
         done = _wait_status(c, job_id, "succeeded", 240)
@@ -180,9 +172,9 @@ def test_cancel_queued_at_once_and_running_within_an_iteration(service: Service)
             final = _wait_status(c, j["id"], "cancelled", 30)
             assert final["attempt"] == 1
         assert time.monotonic() - started < 30
-        assert _job(c, queued["id"])["attempt"] == 0  # never claimed
+        assert get_job(c, queued["id"])["attempt"] == 0  # never claimed
         time.sleep(LEASE_S + REAPER_S + 1)
-        assert all(_job(c, j["id"])["status"] == "cancelled" for j in long_jobs)  # not retried
+        assert all(get_job(c, j["id"])["status"] == "cancelled" for j in long_jobs)  # not retried
 
 
 @pytest.mark.promise(14)
