@@ -209,20 +209,24 @@ def check_protocol(results_dir: Path, env_id: str) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    """Seed by seed: train and evaluate every method, then cross-validate within the seed,
+    so each finished seed is complete (its cross-validation needs only its own herds)."""
     study = Study(Path(args.runs), Path(args.results), args.rolah)
     check_protocol(study.results_dir, args.env)
-    runs = [Run(args.env, m, s) for s in args.seeds for m in args.methods]
-    runs.sort(key=lambda r: (r.seed, r.method not in HERD_METHODS))  # costly runs first
     start = time.perf_counter()
-    errors = run_parallel([lambda r=r: study.evaluate(r) for r in runs], args.jobs)
-    crosses = [
-        (r, Run(r.env_id, source, r.seed))
-        for r in runs
-        for source in HERD_METHODS
-        if source != r.method and source in args.methods
-    ]
-    cross_tasks = [lambda r=r, s=s: study.cross(r, s) for r, s in crosses]
-    errors += run_parallel(cross_tasks, args.jobs)
+    errors: list[str] = []
+    for seed in args.seeds:
+        runs = [Run(args.env, m, seed) for m in args.methods]
+        runs.sort(key=lambda r: r.method not in HERD_METHODS)  # costly runs first
+        errors += run_parallel([lambda r=r: study.evaluate(r) for r in runs], args.jobs)
+        crosses = [
+            (r, Run(r.env_id, source, seed))
+            for r in runs
+            for source in HERD_METHODS
+            if source != r.method and source in args.methods
+        ]
+        errors += run_parallel([lambda r=r, s=s: study.cross(r, s) for r, s in crosses], args.jobs)
+        print(f"seed {seed} done at {time.perf_counter() - start:.0f} s", flush=True)
     print(f"study steps done in {time.perf_counter() - start:.0f} s, {len(errors)} errors")
     return 1 if errors else 0
 
