@@ -64,7 +64,28 @@ def load_env(env_dir: Path) -> dict[str, Any]:
         elif name.endswith(".train.json"):
             trains.append(data)
     protocol = json.loads((env_dir / "protocol.json").read_text())
-    return {"evals": evals, "crosses": crosses, "trains": trains, "protocol": protocol}
+    return complete_seeds(
+        {"evals": evals, "crosses": crosses, "trains": trains, "protocol": protocol}
+    )
+
+
+def _seed(r: dict[str, Any]) -> int:
+    return int(r["config"]["seed"] if "train_seed" not in r else r["train_seed"])
+
+
+def complete_seeds(data: dict[str, Any]) -> dict[str, Any]:
+    """Keep the seeds whose every method is evaluated, so each cell has the same seeds;
+    the others are listed as in progress."""
+    methods = {r["method"] for r in data["evals"]}
+    seeds = sorted({_seed(r) for r in data["evals"]})
+    done = [s for s in seeds if {r["method"] for r in data["evals"] if _seed(r) == s} == methods]
+    partial = {
+        s: sorted(r["method"] for r in data["evals"] if _seed(r) == s)
+        for s in seeds
+        if s not in done
+    }
+    out = {k: [r for r in v if _seed(r) in done] for k, v in data.items() if k != "protocol"}
+    return {**out, "protocol": data["protocol"], "seeds": done, "partial": partial}
 
 
 def cells(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str, dict[str, Any]]:
@@ -267,7 +288,10 @@ def env_section(env: str, data: dict[str, Any], doc_dir: Path, rel: str) -> list
     slug = name.lower()
     evals, methods = data["evals"], tuple(m for m in METHOD_LABELS if any(
         r["method"] == m for r in data["evals"]))  # fmt: skip
-    out = [f"## {name} ({env})", "", "### Budget", "", *budget_lines(data), ""]
+    out = [f"## {name} ({env})", "", f"Seeds: {', '.join(map(str, data['seeds']))} (complete)."]
+    for seed, done in data["partial"].items():
+        out[-1] += f" Seed {seed} is in progress (evaluated so far: {', '.join(done)}; not shown)."
+    out += ["", "### Budget", "", *budget_lines(data), ""]
     out += ["### Table 1: normalized return under disturbances", ""]
     out += table(env, evals, tuple(m for m in TABLE1_METHODS if m in methods)) + [""]
     out += ["Computed from the cells above:", "", *comparisons(evals, methods), ""]

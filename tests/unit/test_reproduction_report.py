@@ -42,6 +42,7 @@ def test_cells_are_mean_and_std_over_seeds_beside_the_papers(tmp_path: Path) -> 
         (env / f"none-seed{seed}.eval.json").write_text(json.dumps(_eval("none", seed, none)))
         cross = _cross("none", "rolah", seed, none / 2)
         (env / f"none-seed{seed}.cross-rolah.json").write_text(json.dumps(cross))
+    (env / "rolah-seed2.eval.json").write_text(json.dumps(_eval("rolah", 2, 0.0)))  # in progress
     doc = tmp_path / "reproduction.md"
     write_report(tmp_path / "results", doc)
     text = doc.read_text()
@@ -49,6 +50,7 @@ def test_cells_are_mean_and_std_over_seeds_beside_the_papers(tmp_path: Path) -> 
     # ROLAH: mean 0.7, std 0.1 over the two seeds (the best, in bold), the paper's 0.95 beside
     assert "**0.70 ± 0.10 (n=2)** | 0.95 ± 0.01" in row
     assert "0.30 ± 0.10 (n=2) | 0.78 ± 0.00" in row
+    assert "Seed 2 is in progress (evaluated so far: rolah; not shown)" in text
     assert "ROLAH minus Baseline (0 adv) +0.40 (beyond the combined std 0.14)" in text
     cross_row = next(line for line in text.splitlines() if line.startswith("| Baseline (0 adv) |"))
     assert "0.15 ± 0.05 (n=2)" in cross_row
