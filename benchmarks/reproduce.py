@@ -62,6 +62,15 @@ EVALUATE = {
     "worst_adversary_batch_size": 2000,
 }
 CROSS = {"episodes": 3}
+WEAK = {
+    "force_bound": 5.0,
+    "episodes": 2,
+    "worst_adversary_seeds": 5,
+    "worst_adversary_iterations": 30,
+    "worst_adversary_batch_size": 2000,
+}
+"""The worst adversary again, at RARL's Hopper bound (5 N per axis): below the training
+bound, where the 25 N one topples every agent (docs/reproduction.md)."""
 
 
 @dataclass(frozen=True)
@@ -128,6 +137,19 @@ class Study:
         for key, value in EVALUATE.items():
             args += ["--" + key.replace("_", "-"), str(value)]
         self._call(args + ["--no-progress"], f"{run.env_id}-{run.name}-eval")
+        write_json(target, portable(json.loads((out / "results.json").read_text())))
+
+    def weak(self, run: Run) -> None:
+        """The worst adversary at WEAK's force bound (no grid, noise or random adversary)."""
+        target = self.result(run, "weak")
+        if target.exists():
+            return
+        out = self.run_dir(run) / "weak"
+        args = [self.rolah, "evaluate", str(self.final_checkpoint(run)), "--out", str(out)]
+        args += ["--grid", "none", "--noise", "0", "--no-random-adversary"]
+        for key, value in WEAK.items():
+            args += ["--" + key.replace("_", "-"), str(value)]
+        self._call(args + ["--no-progress"], f"{run.env_id}-{run.name}-weak")
         write_json(target, portable(json.loads((out / "results.json").read_text())))
 
     def cross(self, run: Run, source: Run) -> None:
@@ -199,7 +221,7 @@ def run_parallel(tasks: list[Callable[[], None]], jobs: int) -> list[str]:
 def check_protocol(results_dir: Path, env_id: str) -> None:
     """Results of another budget must not be mixed in: refuse, naming the difference."""
     path = results_dir / env_id / "protocol.json"
-    protocol = {"train": TRAIN, "evaluate": EVALUATE, "cross": CROSS}
+    protocol = {"train": TRAIN, "evaluate": EVALUATE, "cross": CROSS, "weak": WEAK}
     if path.exists():
         stored = json.loads(path.read_text())
         if stored != json.loads(json.dumps(protocol)):
@@ -226,6 +248,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             if source != r.method and source in args.methods
         ]
         errors += run_parallel([lambda r=r, s=s: study.cross(r, s) for r, s in crosses], args.jobs)
+        errors += run_parallel([lambda r=r: study.weak(r) for r in runs], args.jobs)
         print(f"seed {seed} done at {time.perf_counter() - start:.0f} s", flush=True)
     print(f"study steps done in {time.perf_counter() - start:.0f} s, {len(errors)} errors")
     return 1 if errors else 0

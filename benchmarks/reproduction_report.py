@@ -51,7 +51,7 @@ PAPER: dict[str, dict[str, dict[str, tuple[float, float]]]] = {
 
 def load_env(env_dir: Path) -> dict[str, Any]:
     """The stored results of one env: evaluations, cross-validations, training summaries."""
-    evals, crosses, trains = [], [], []
+    evals, crosses, trains, weak = [], [], [], []
     for path in sorted(env_dir.glob("*.json")):
         name = path.name
         if name == "protocol.json":
@@ -63,9 +63,11 @@ def load_env(env_dir: Path) -> dict[str, Any]:
             crosses.append(data)
         elif name.endswith(".train.json"):
             trains.append(data)
+        elif name.endswith(".weak.json"):
+            weak.append(data)
     protocol = json.loads((env_dir / "protocol.json").read_text())
     return complete_seeds(
-        {"evals": evals, "crosses": crosses, "trains": trains, "protocol": protocol}
+        {"evals": evals, "crosses": crosses, "trains": trains, "weak": weak, "protocol": protocol}
     )
 
 
@@ -88,8 +90,11 @@ def complete_seeds(data: dict[str, Any]) -> dict[str, Any]:
     return {**out, "protocol": data["protocol"], "seeds": done, "partial": partial}
 
 
-def cells(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str, dict[str, Any]]:
-    """row -> method -> table cell (mean +- std over seeds of normalized mean return)."""
+def cells(
+    evals: list[dict[str, Any]], methods: tuple[str, ...], weak: list[dict[str, Any]] | None = None
+) -> dict[str, dict[str, Any]]:
+    """row -> method -> table cell (mean +- std over seeds of normalized mean return);
+    `weak`: the worst-adversary runs at the weaker test bound (reproduce.py's WEAK)."""
     out: dict[str, dict[str, Any]] = {}
     for row in ROWS:
         out[row] = {}
@@ -98,11 +103,17 @@ def cells(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str, di
             out[row][m] = table_cell(runs, row) if runs else None
     for row in GRID_ROWS:
         out[row] = {m: grid_cell(evals, m, row) for m in methods}
+    if weak:
+        out["weak"] = {}
+        for m in methods:
+            runs = [r for r in weak if r["method"] == m]
+            out["weak"][m] = table_cell(runs, "worst_adversary") if runs else None
     return out
 
 
 GRID_ROWS = {"grid_mean": "Mass x friction grid, mean of the cells",
              "grid_p10": "Mass x friction grid, 10th percentile of the cells"}  # fmt: skip
+EXTRA_LABELS = {**GRID_ROWS, "weak": "Worst adversary at 5 N, RARL's bound"}
 
 
 def grid_cell(evals: list[dict[str, Any]], method: str, row: str) -> dict[str, Any] | None:
@@ -130,12 +141,23 @@ def fmt_paper(env: str, row: str, method: str) -> str:
     return "-" if value is None else f"{value[0]:.2f} ± {value[1]:.2f}"
 
 
-def table(env: str, evals: list[dict[str, Any]], methods: tuple[str, ...]) -> list[str]:
+def _label(row: str) -> str:
+    return EXTRA_LABELS.get(row) or ROW_LABELS[row] + (
+        " (std 0.1)" if row == "action_noise" else ""
+    )
+
+
+def table(
+    env: str,
+    evals: list[dict[str, Any]],
+    methods: tuple[str, ...],
+    weak: list[dict[str, Any]] | None = None,
+) -> list[str]:
     """Our cell and the paper's side by side, the best of ours in bold."""
-    c = cells(evals, methods)
+    c = cells(evals, methods, weak)
     head = "| disturbance | " + " | ".join(f"{METHOD_LABELS[m]}: ours | paper" for m in methods)
     lines = [head + " |", "|---|" + "---|---|" * len(methods)]
-    for row in (*ROWS, *GRID_ROWS):
+    for row in c:
         present = [c[row][m]["mean"] for m in methods if c[row][m] is not None]
         best = max(present) if present else None
         parts = []
@@ -144,10 +166,7 @@ def table(env: str, evals: list[dict[str, Any]], methods: tuple[str, ...]) -> li
             if c[row][m] is not None and c[row][m]["mean"] == best and len(present) > 1:
                 text = f"**{text}**"
             parts.append(f"{text} | {fmt_paper(env, row, m)}")
-        label = GRID_ROWS.get(row) or ROW_LABELS[row] + (
-            " (std 0.1)" if row == "action_noise" else ""
-        )
-        lines.append(f"| {ENV_NAMES.get(env, env)} ({label}) | " + " | ".join(parts) + " |")
+        lines.append(f"| {ENV_NAMES.get(env, env)} ({_label(row)}) | " + " | ".join(parts) + " |")
     return lines
 
 
@@ -174,11 +193,13 @@ def cross_matrix(crosses: list[dict[str, Any]], methods: tuple[str, ...]) -> lis
     return lines
 
 
-def comparisons(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> list[str]:
+def comparisons(
+    evals: list[dict[str, Any]], methods: tuple[str, ...], weak: list[dict[str, Any]] | None = None
+) -> list[str]:
     """Computed statements: where ROLAH stands against each baseline, per disturbance."""
-    c = cells(evals, methods)
+    c = cells(evals, methods, weak)
     lines = []
-    for row in (*ROWS, *GRID_ROWS):
+    for row in c:
         ours = c[row].get("rolah")
         if ours is None:
             continue
@@ -190,9 +211,8 @@ def comparisons(evals: list[dict[str, Any]], methods: tuple[str, ...]) -> list[s
             spread = float(np.hypot(ours["std"], c[row][m]["std"]))
             apart = "beyond" if abs(d) > spread else "within"
             diffs.append(f"{METHOD_LABELS[m]} {d:+.2f} ({apart} the combined std {spread:.2f})")
-        label = GRID_ROWS.get(row) or ROW_LABELS[row]
         lines.append(
-            f"- {label}: ROLAH ranks {rank} of {len(others) + 1}; "
+            f"- {_label(row)}: ROLAH ranks {rank} of {len(others) + 1}; "
             f"ROLAH minus " + "; ".join(diffs) + "."
         )
     return lines
@@ -293,11 +313,13 @@ def env_section(env: str, data: dict[str, Any], doc_dir: Path, rel: str) -> list
         out[-1] += f" Seed {seed} is in progress (evaluated so far: {', '.join(done)}; not shown)."
     out += ["", "### Budget", "", *budget_lines(data), ""]
     out += ["### Table 1: normalized return under disturbances", ""]
-    out += table(env, evals, tuple(m for m in TABLE1_METHODS if m in methods)) + [""]
-    out += ["Computed from the cells above:", "", *comparisons(evals, methods), ""]
+    weak = data.get("weak")
+    out += table(env, evals, tuple(m for m in TABLE1_METHODS if m in methods), weak) + [""]
+    out += ["Computed from the cells above:", "", *comparisons(evals, methods, weak), ""]
     if "rolah-all" in methods:
         out += ["### The ablation: ROLAH (worst-k updated) against ROLAH-all", ""]
-        out += table(env, evals, tuple(m for m in ("rolah-all", "rolah") if m in methods)) + [""]
+        pair = tuple(m for m in ("rolah-all", "rolah") if m in methods)
+        out += table(env, evals, pair, weak) + [""]
     if data["crosses"]:
         out += ["### Cross-validation: each agent against the other methods' herds", ""]
         out += ["Normalized return against the worst member of the herd of the same seed's run "
