@@ -14,7 +14,9 @@ process and one torch thread), so the same command uses all cores of a bigger ma
 It resumes: training continues from a run's latest checkpoint (`rolah train --resume`),
 and a step whose result is stored is skipped. Checkpoints live in --runs (not committed);
 the results that the report needs are small JSON files in --results (committed), so a
-later sitting can add seeds or envs without the earlier checkpoints.
+later sitting can add seeds or envs without the earlier checkpoints. A step that needs a
+checkpoint this machine lacks (a seed's cross-validation, started in another sitting)
+retrains that run first, from the same seed.
 
 `report` writes docs/reproduction.md and its figures from the stored JSON only.
 """
@@ -144,6 +146,7 @@ class Study:
         target = self.result(run, "weak")
         if target.exists():
             return
+        self.train(run)  # a later sitting on another machine has no checkpoints: retrain
         out = self.run_dir(run) / "weak"
         args = [self.rolah, "evaluate", str(self.final_checkpoint(run)), "--out", str(out)]
         args += ["--grid", "none", "--noise", "0", "--no-random-adversary"]
@@ -156,6 +159,8 @@ class Study:
         target = self.result(run, f"cross-{source.method}")
         if target.exists():
             return
+        self.train(run)  # both checkpoints are needed; retrained if this machine lacks them
+        self.train(source)
         out = self.run_dir(run) / f"cross-{source.method}"
         args = [self.rolah, "evaluate", str(self.final_checkpoint(run)), "--out", str(out)]
         args += ["--grid", "none", "--noise", "0", "--no-random-adversary"]
