@@ -122,52 +122,48 @@ class Study:
         if not self.final_checkpoint(run).exists():
             args = [self.rolah, "train", "--env", run.env_id, "--method", run.method]
             args += ["--seed", str(run.seed), "--num-procs", "1", "--out", str(out)]
-            for key, value in TRAIN.items():
-                args += ["--" + key.replace("_", "-"), str(value)]
+            args += flags(TRAIN)
             if (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("iter-*.pt")):
                 args.append("--resume")
             self._call(args + ["--no-progress"], f"{run.env_id}-{run.name}-train")
         write_json(self.result(run, "train"), train_summary(out))
 
-    def evaluate(self, run: Run) -> None:
-        target = self.result(run, "eval")
+    def _evaluate(self, run: Run, kind: str, options: list[str]) -> None:
+        """`rolah evaluate` of the run's final checkpoint, stored as RUN.KIND.json; skipped
+        when stored. The run is trained first if this machine lacks its checkpoint."""
+        target = self.result(run, kind)
         if target.exists():
             return
         self.train(run)
-        out = self.run_dir(run) / "evaluation"
+        out = self.run_dir(run) / kind
         args = [self.rolah, "evaluate", str(self.final_checkpoint(run)), "--out", str(out)]
-        for key, value in EVALUATE.items():
-            args += ["--" + key.replace("_", "-"), str(value)]
-        self._call(args + ["--no-progress"], f"{run.env_id}-{run.name}-eval")
+        self._call(args + options + ["--no-progress"], f"{run.env_id}-{run.name}-{kind}")
         write_json(target, portable(json.loads((out / "results.json").read_text())))
+
+    def evaluate(self, run: Run) -> None:
+        self._evaluate(run, "eval", flags(EVALUATE))
 
     def weak(self, run: Run) -> None:
         """The worst adversary at WEAK's force bound (no grid, noise or random adversary)."""
-        target = self.result(run, "weak")
-        if target.exists():
-            return
-        self.train(run)  # a later sitting on another machine has no checkpoints: retrain
-        out = self.run_dir(run) / "weak"
-        args = [self.rolah, "evaluate", str(self.final_checkpoint(run)), "--out", str(out)]
-        args += ["--grid", "none", "--noise", "0", "--no-random-adversary"]
-        for key, value in WEAK.items():
-            args += ["--" + key.replace("_", "-"), str(value)]
-        self._call(args + ["--no-progress"], f"{run.env_id}-{run.name}-weak")
-        write_json(target, portable(json.loads((out / "results.json").read_text())))
+        self._evaluate(run, "weak", ONLY_DISTURBANCES + flags(WEAK))
 
     def cross(self, run: Run, source: Run) -> None:
-        target = self.result(run, f"cross-{source.method}")
-        if target.exists():
-            return
-        self.train(run)  # both checkpoints are needed; retrained if this machine lacks them
-        self.train(source)
-        out = self.run_dir(run) / f"cross-{source.method}"
-        args = [self.rolah, "evaluate", str(self.final_checkpoint(run)), "--out", str(out)]
-        args += ["--grid", "none", "--noise", "0", "--no-random-adversary"]
-        args += ["--worst-adversary-seeds", "0", "--episodes", str(CROSS["episodes"])]
-        args += ["--cross-herd", str(self.final_checkpoint(source))]
-        self._call(args + ["--no-progress"], f"{run.env_id}-{run.name}-cross-{source.method}")
-        write_json(target, portable(json.loads((out / "results.json").read_text())))
+        """The run's agent against the worst member of `source`'s herd."""
+        if not self.result(run, f"cross-{source.method}").exists():
+            self.train(source)  # its herd's checkpoint is needed too
+        options = ONLY_DISTURBANCES + ["--worst-adversary-seeds", "0"]
+        options += ["--episodes", str(CROSS["episodes"])]
+        options += ["--cross-herd", str(self.final_checkpoint(source))]
+        self._evaluate(run, f"cross-{source.method}", options)
+
+
+def flags(options: dict[str, Any]) -> list[str]:
+    """{"batch_size": 4000} -> ["--batch-size", "4000"]."""
+    return [a for k, v in options.items() for a in ("--" + k.replace("_", "-"), str(v))]
+
+
+ONLY_DISTURBANCES = ["--grid", "none", "--noise", "0", "--no-random-adversary"]
+"""Evaluate flags that skip the grid, the action noise and the random adversary."""
 
 
 def train_summary(run_dir: Path) -> dict[str, Any]:
