@@ -14,9 +14,7 @@ is the mean and std (ddof=0) over seeds of those per-seed means.
 
 from __future__ import annotations
 
-import contextlib
 import math
-from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -26,25 +24,13 @@ from worker.rl.checkpoint import build_policy
 from worker.rl.networks import GaussianMLPPolicy, ValueMLP
 from worker.rl.optim import make_optimizer
 from worker.rl.rollout import CollectRequest, HerdWeights, estimate_return
-from worker.rl.trainer import policy_batch
+from worker.rl.trainer import policy_batch, torch_threads
 
 if TYPE_CHECKING:
     from worker.rl.evaluation import Evaluator, Normalization, Progress
 
 ENV_ID_OFFSET = 1_000_000
 """Persistent env ids of the adversaries' training envs (apart from any other)."""
-
-
-@contextlib.contextmanager
-def torch_threads(n: int) -> Iterator[None]:
-    """Run torch on n threads inside the block (small updates: 1 is fastest, and on shared
-    cores several threads contend badly), then restore the caller's setting."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 class WorstAdversaryTrainer:
@@ -117,7 +103,7 @@ def run_worst_adversary(
     trainer = WorstAdversaryTrainer(ev, s.worst_adversary_seeds, batch)
     step = units / (s.worst_adversary_iterations + 1)
     for i in range(s.worst_adversary_iterations):
-        with torch_threads(1):
+        with torch_threads(1):  # small updates on shared cores: one thread is fastest
             estimates = trainer.iteration()
         msg = f"worst adversary {i + 1}/{s.worst_adversary_iterations}: R {np.mean(estimates):.1f}"
         progress.report(msg, step)
