@@ -12,6 +12,7 @@ import os
 import re
 import signal
 import socket
+import sqlite3
 import subprocess
 import time
 from pathlib import Path
@@ -124,6 +125,30 @@ def test_a_killed_workers_job_is_requeued_and_resumes_from_its_checkpoint(
         assert load_checkpoint(file)["iteration"] == row["iteration"]
 
 
+def _stop_outside_a_write(pid: int, db_path: Path, tries: int = 20) -> None:
+    """SIGSTOP `pid` at a moment it holds no SQLite write lock.
+
+    A process stopped inside a write transaction keeps SQLite's one write lock, so no
+    other process can write (reap, claim) until it runs again: about 1 stop in 100 at
+    a random moment lands there. SQLite cannot break a live process's lock; that case
+    is the busy database's 503 (promise 8), not fencing, so this test avoids it.
+    """
+    probe = sqlite3.connect(db_path, timeout=1.0, isolation_level=None)
+    try:
+        for _ in range(tries):
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                probe.execute("BEGIN IMMEDIATE")
+                probe.execute("ROLLBACK")
+                return
+            except sqlite3.OperationalError:  # stopped mid-write: let it finish, stop again
+                os.kill(pid, signal.SIGCONT)
+                time.sleep(0.05)
+    finally:
+        probe.close()
+    raise AssertionError(f"worker {pid} held the write lock at each of {tries} stops")
+
+
 @pytest.mark.promise(3)
 def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None:
     """SIGSTOP a worker past its lease, another claims the job, SIGCONT: its writes are refused."""
@@ -132,7 +157,7 @@ def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None
         wait_for(lambda: c.get(f"/api/v1/jobs/{job_id}/metrics").json()["items"], 120, "a metric")
         running = get_job(c, job_id)
         (victim,) = [w for w in service.workers(c) if w["id"] == running["worker_id"]]
-        os.kill(victim["pid"], signal.SIGSTOP)
+        _stop_outside_a_write(victim["pid"], service.data_dir / "rolah.db")
         try:
             wait_for(lambda: get_job(c, job_id)["attempt"] == 2, 30, "another worker's claim")
         finally:
