@@ -129,9 +129,10 @@ def _stop_outside_a_write(pid: int, db_path: Path, tries: int = 20) -> None:
     """SIGSTOP `pid` at a moment it holds no SQLite write lock.
 
     A process stopped inside a write transaction keeps SQLite's one write lock, so no
-    other process can write (reap, claim) until it runs again: about 1 stop in 100 at
-    a random moment lands there. SQLite cannot break a live process's lock; that case
-    is the busy database's 503 (promise 8), not fencing, so this test avoids it.
+    other process can write (reap, claim) until it runs again: 1 to 2 stops in 100 at
+    a random moment land there (benchmarks/frozen_writer.py). SQLite cannot break a
+    live process's lock; that case is the busy database's 503 (promise 8), not
+    fencing, so this test avoids it.
     """
     probe = sqlite3.connect(db_path, timeout=1.0, isolation_level=None)
     try:
