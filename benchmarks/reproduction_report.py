@@ -131,8 +131,11 @@ def grid_cell(evals: list[dict[str, Any]], method: str, row: str) -> dict[str, A
 
 
 def fmt(cell: dict[str, Any] | None) -> str:
+    """Mean +- std over seeds; one seed has no spread over seeds, so none is printed."""
     if cell is None:
         return "-"
+    if cell["n"] == 1:
+        return f"{cell['mean']:.2f} (n=1)"
     return f"{cell['mean']:.2f} ± {cell['std']:.2f} (n={cell['n']})"
 
 
@@ -208,6 +211,9 @@ def comparisons(
         diffs = []
         for m in others:
             d = ours["mean"] - c[row][m]["mean"]
+            if min(ours["n"], c[row][m]["n"]) < 2:
+                diffs.append(f"{METHOD_LABELS[m]} {d:+.2f} (one seed: no spread to judge it by)")
+                continue
             spread = float(np.hypot(ours["std"], c[row][m]["std"]))
             apart = "beyond" if abs(d) > spread else "within"
             diffs.append(f"{METHOD_LABELS[m]} {d:+.2f} ({apart} the combined std {spread:.2f})")
@@ -343,6 +349,7 @@ def env_section(env: str, data: dict[str, Any], doc_dir: Path, rel: str) -> list
 
 def write_report(results_dir: Path, doc: Path) -> None:
     envs = [d for d in sorted(results_dir.iterdir()) if (d / "protocol.json").exists()]
+    loaded = {d.name: load_env(d) for d in envs}
     rel = Path(os.path.relpath(results_dir.resolve(), doc.parent.resolve())).as_posix()
     parts = [
         "# Reproducing the paper's claims",
@@ -356,13 +363,14 @@ def write_report(results_dir: Path, doc: Path) -> None:
         "Commands (resumable; `--jobs` defaults to one per core):",
         "",
         "```",
-        "python benchmarks/reproduce.py run --env Hopper-v5 --seeds 0 1 2",
+        *(f"python benchmarks/reproduce.py run --env {env} --seeds "
+          + " ".join(map(str, [*d["seeds"], *d["partial"]])) for env, d in loaded.items()),
         "python benchmarks/reproduce.py report",
         "```",
         "",
-    ]
-    for env_dir in envs:
-        parts += env_section(env_dir.name, load_env(env_dir), results_dir, rel)
+    ]  # fmt: skip
+    for env, data in loaded.items():
+        parts += env_section(env, data, results_dir, rel)
     reading = results_dir / "reading.md"
     if reading.exists():
         parts += [reading.read_text().strip(), ""]

@@ -25,18 +25,20 @@ def _cross(method: str, source: str, seed: int, value: float) -> dict:
     return {**_eval(method, seed, value), "disturbances": {"cross_herd": cross}}
 
 
+PROTOCOL = {
+    "train": {"iterations": 100, "batch_size": 4000, "adversary_batch_size": 1000,
+              "herd_size": 10, "worst_k": 3, "hidden_sizes": "256,256,256",
+              "max_force": 100.0, "adv_fraction": 0.25},
+    "evaluate": {"grid": "none", "episodes": 2, "worst_adversary_seeds": 5,
+                 "worst_adversary_iterations": 30, "worst_adversary_batch_size": 2000},
+    "cross": {"episodes": 3},
+}  # fmt: skip
+
+
 def test_cells_are_mean_and_std_over_seeds_beside_the_papers(tmp_path: Path) -> None:
     env = tmp_path / "results" / "Hopper-v5"
     env.mkdir(parents=True)
-    protocol = {
-        "train": {"iterations": 100, "batch_size": 4000, "adversary_batch_size": 1000,
-                  "herd_size": 10, "worst_k": 3, "hidden_sizes": "256,256,256",
-                  "max_force": 100.0, "adv_fraction": 0.25},
-        "evaluate": {"grid": "none", "episodes": 2, "worst_adversary_seeds": 5,
-                     "worst_adversary_iterations": 30, "worst_adversary_batch_size": 2000},
-        "cross": {"episodes": 3},
-    }  # fmt: skip
-    (env / "protocol.json").write_text(json.dumps(protocol))
+    (env / "protocol.json").write_text(json.dumps(PROTOCOL))
     for seed, (rolah, none) in enumerate([(0.6, 0.2), (0.8, 0.4)]):
         (env / f"rolah-seed{seed}.eval.json").write_text(json.dumps(_eval("rolah", seed, rolah)))
         (env / f"none-seed{seed}.eval.json").write_text(json.dumps(_eval("none", seed, none)))
@@ -54,3 +56,23 @@ def test_cells_are_mean_and_std_over_seeds_beside_the_papers(tmp_path: Path) -> 
     assert "ROLAH minus Baseline (0 adv) +0.40 (beyond the combined std 0.14)" in text
     cross_row = next(line for line in text.splitlines() if line.startswith("| Baseline (0 adv) |"))
     assert "0.15 ± 0.05 (n=2)" in cross_row
+
+
+def test_one_seed_prints_no_spread_and_judges_no_difference(tmp_path: Path) -> None:
+    """An env with one complete seed (Walker2d here) shows means only: a within-run std over
+    episodes is not a spread over seeds, and no difference is called beyond or within it."""
+    env = tmp_path / "results" / "Walker2d-v5"
+    env.mkdir(parents=True)
+    (env / "protocol.json").write_text(json.dumps(PROTOCOL))
+    for method, value in (("rolah", 0.6), ("none", 0.2)):
+        run = _eval(method, 0, value)
+        run["env_id"] = "Walker2d-v5"
+        run["disturbances"]["none"]["normalized_std"] = 0.3  # over episodes
+        (env / f"{method}-seed0.eval.json").write_text(json.dumps(run))
+    doc = tmp_path / "reproduction.md"
+    write_report(tmp_path / "results", doc)
+    text = doc.read_text()
+    row = next(ln for ln in text.splitlines() if ln.startswith("| Walker2d (No disturbance)"))
+    assert "**0.60 (n=1)** | 0.84 ± 0.44" in row and "0.20 (n=1) | 0.85 ± 0.27" in row
+    assert "ROLAH minus Baseline (0 adv) +0.40 (one seed: no spread to judge it by)" in text
+    assert "beyond the combined" not in text and "within the combined" not in text
