@@ -3,11 +3,15 @@
 Skips, saying why, without /usr/bin/chromium or the playwright package
 (scripts/setup.sh installs both). Chromium renders WebGL through SwiftShader
 with the flags of DESIGN.md ("Live view and rendering"); `--use-gl=swiftshader`
-would break it.
+would break it. Screenshots go to $ROLAH_SCREENSHOTS (the README's are refreshed with
+`ROLAH_SCREENSHOTS=docs/img ./scripts/test.sh tests/e2e`), else to a temp folder, so a
+test run leaves the tracked images alone.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -17,7 +21,7 @@ import pytest
 from tests.acceptance.conftest import Service, start_service, stop_service
 
 CHROMIUM = Path("/usr/bin/chromium")
-SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "img"
+SCREENSHOTS = Path(os.environ.get("ROLAH_SCREENSHOTS") or Path(tempfile.gettempdir()) / "rolah-e2e")
 LIVE_ENV = {"ROLAH_LIVE_RENDER_EVERY": "2", "ROLAH_LIVE_STEPS": "60"}
 
 

@@ -3,7 +3,7 @@
 Submit a training job from the form, see its progress advance, open its live
 view (herd panel lists m adversaries whose values change, the scene canvas
 renders, a rollout frame arrives), cancel it; a field error for an invalid
-value; a finished job's rollout video. Screenshots go to docs/img/.
+value; a finished job's rollout video. Screenshots go to $ROLAH_SCREENSHOTS (tests/e2e/conftest.py).
 """
 
 from __future__ import annotations
