@@ -315,8 +315,12 @@ def env_section(env: str, data: dict[str, Any], doc_dir: Path, rel: str) -> list
     evals, methods = data["evals"], tuple(m for m in METHOD_LABELS if any(
         r["method"] == m for r in data["evals"]))  # fmt: skip
     out = [f"## {name} ({env})", "", f"Seeds: {', '.join(map(str, data['seeds']))} (complete)."]
+    if not data["seeds"]:
+        out[-1] = "No seed is complete yet."
     for seed, done in data["partial"].items():
         out[-1] += f" Seed {seed} is in progress (evaluated so far: {', '.join(done)}; not shown)."
+    if not data["seeds"]:
+        return out + [""]
     out += ["", "### Budget", "", *budget_lines(data), ""]
     out += ["### Table 1: normalized return under disturbances", ""]
     weak = data.get("weak")
@@ -364,7 +368,8 @@ def write_report(results_dir: Path, doc: Path) -> None:
         "",
         "```",
         *(f"python benchmarks/reproduce.py run --env {env} --seeds "
-          + " ".join(map(str, [*d["seeds"], *d["partial"]])) for env, d in loaded.items()),
+          + " ".join(map(str, [*d["seeds"], *d["partial"]])) for env, d in loaded.items()
+          if d["seeds"] or d["partial"]),
         "python benchmarks/reproduce.py report",
         "```",
         "",

@@ -45,6 +45,9 @@ def test_cells_are_mean_and_std_over_seeds_beside_the_papers(tmp_path: Path) -> 
         cross = _cross("none", "rolah", seed, none / 2)
         (env / f"none-seed{seed}.cross-rolah.json").write_text(json.dumps(cross))
     (env / "rolah-seed2.eval.json").write_text(json.dumps(_eval("rolah", 2, 0.0)))  # in progress
+    started = tmp_path / "results" / "Walker2d-v5"  # a study just begun: its protocol only
+    started.mkdir()
+    (started / "protocol.json").write_text(json.dumps(PROTOCOL))
     doc = tmp_path / "reproduction.md"
     write_report(tmp_path / "results", doc)
     text = doc.read_text()
@@ -53,6 +56,9 @@ def test_cells_are_mean_and_std_over_seeds_beside_the_papers(tmp_path: Path) -> 
     assert "**0.70 ± 0.10 (n=2)** | 0.95 ± 0.01" in row
     assert "0.30 ± 0.10 (n=2) | 0.78 ± 0.00" in row
     assert "Seed 2 is in progress (evaluated so far: rolah; not shown)" in text
+    assert "run --env Hopper-v5 --seeds 0 1 2\n" in text and "--env Walker2d" not in text
+    walker = text[text.index("## Walker2d (Walker2d-v5)") :]
+    assert walker.splitlines()[2] == "No seed is complete yet." and "| Walker2d" not in walker
     assert "ROLAH minus Baseline (0 adv) +0.40 (beyond the combined std 0.14)" in text
     cross_row = next(line for line in text.splitlines() if line.startswith("| Baseline (0 adv) |"))
     assert "0.15 ± 0.05 (n=2)" in cross_row
