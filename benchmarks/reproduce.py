@@ -71,7 +71,7 @@ WEAK = {
     "worst_adversary_iterations": 30,
     "worst_adversary_batch_size": 2000,
 }
-"""The worst adversary again, at RARL's Hopper bound (5 N per axis): below the training
+"""The worst adversary again, at 5 N per axis (RARL's Hopper max force): below the training
 bound, where the 25 N one topples every agent (docs/reproduction.md)."""
 
 

@@ -113,7 +113,7 @@ def cells(
 
 GRID_ROWS = {"grid_mean": "Mass x friction grid, mean of the cells",
              "grid_p10": "Mass x friction grid, 10th percentile of the cells"}  # fmt: skip
-EXTRA_LABELS = {**GRID_ROWS, "weak": "Worst adversary at 5 N, RARL's bound"}
+EXTRA_LABELS = {**GRID_ROWS, "weak": "Worst adversary at 5 N"}
 
 
 def grid_cell(evals: list[dict[str, Any]], method: str, row: str) -> dict[str, Any] | None:
