@@ -314,9 +314,9 @@ def env_section(env: str, data: dict[str, Any], doc_dir: Path, rel: str) -> list
     slug = name.lower()
     evals, methods = data["evals"], tuple(m for m in METHOD_LABELS if any(
         r["method"] == m for r in data["evals"]))  # fmt: skip
-    out = [f"## {name} ({env})", "", f"Seeds: {', '.join(map(str, data['seeds']))} (complete)."]
-    if not data["seeds"]:
-        out[-1] = "No seed is complete yet."
+    seeds = ", ".join(map(str, data["seeds"]))
+    out = [f"## {name} ({env})", "", f"Seeds: {seeds} (complete)." if seeds else
+           "No seed is complete yet."]  # fmt: skip
     for seed, done in data["partial"].items():
         out[-1] += f" Seed {seed} is in progress (evaluated so far: {', '.join(done)}; not shown)."
     if not data["seeds"]:
