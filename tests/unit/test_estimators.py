@@ -1,0 +1,65 @@
+"""R-hat against the Monte-Carlo return of whole episodes of the same policies.
+
+Fixed policies are stood in for by renewal processes with known episode-length
+laws (benchmarks/bench_estimator.py): every law's true return is a Monte-Carlo
+mean over 20,000 whole episodes, and the herd runs persistently as the trainer
+runs it, windows of 100 to 1,000 steps per env.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks.bench_estimator import LAWS, H, RenewalEnvs, herd_ratios, summary
+from worker.rl.estimators import HazardPrior, bin_width, expected_length, step_ages
+
+
+def test_step_ages_match_the_episode_counters() -> None:
+    rng = np.random.default_rng(3)
+    envs = RenewalEnvs(LAWS["falls near 60"], 6, rng)
+    start = envs.age.copy()
+    rollout = envs.window(250)
+    ages = step_ages(rollout)
+    assert rollout.terminated is not None and rollout.truncated is not None
+    np.testing.assert_array_equal(ages[0], start)
+    ends = rollout.terminated | rollout.truncated
+    # within an episode the age grows by one per step; after an end it restarts at 0
+    np.testing.assert_array_equal(ages[1:][ends[:-1]], 0)
+    np.testing.assert_array_equal(ages[1:][~ends[:-1]], ages[:-1][~ends[:-1]] + 1)
+    np.testing.assert_array_equal(ages[-1] + 1 - ends[-1] * (ages[-1] + 1), rollout.partial_lengths)
+
+
+def test_expected_length_of_known_hazards() -> None:
+    bins = -(-H // bin_width(H))
+    assert expected_length(np.zeros(bins), H) == pytest.approx(H)
+    assert expected_length(np.ones(bins), H) == pytest.approx(1.0)
+    h = 1 / 300
+    geometric = (1 - (1 - h) ** H) / h  # E[min(L, H)] for a constant hazard
+    assert expected_length(np.full(bins, h), H) == pytest.approx(geometric, rel=1e-9)
+
+
+def test_an_empty_prior_has_no_hazard() -> None:
+    prior = HazardPrior(H)
+    assert not prior.hazard().any()
+    prior.load_state_dict(HazardPrior(H).state_dict())
+    assert prior.at_risk.shape == prior.events.shape
+
+
+@pytest.mark.parametrize("window", [100, 250, 334, 1000])
+@pytest.mark.parametrize(
+    "law", ["never falls", "falls near 60", "falls near 300", "mix: 30% fall near 60, else H"]
+)
+def test_r_hat_mean_ratio_to_monte_carlo(law: str, window: int) -> None:
+    ratios = herd_ratios(LAWS[law], window, np.random.default_rng(window))
+    new = summary(ratios["new"])
+    print(f"{law} N={window}: new {new}, old {summary(ratios['old'])}")
+    assert 0.95 <= new["mean"] <= 1.05, new
+
+
+def test_the_old_estimator_depended_on_where_cuts_fall() -> None:
+    """The bug this module fixes: an agent that never falls, windows shorter than H."""
+    ratios = herd_ratios(LAWS["never falls"], 250, np.random.default_rng(0))
+    assert summary(ratios["old"])["mean"] < 0.9
+    assert summary(ratios["old"])["p5"] < 0.5
+    assert summary(ratios["new"])["p5"] > 0.9

@@ -1,0 +1,182 @@
+"""R-hat: the herd's return estimates from windows of persistent collections.
+
+Training collections are persistent (an env's episode runs on across
+collections), so a window of N steps per env rarely holds whole episodes:
+episodes start before it and end after it. The estimand is the expected
+undiscounted return of a whole episode, capped at H:
+
+    R(theta, phi) = E[sum of rewards over one episode of at most H steps].
+
+By the renewal-reward theorem R = r * E[L]: the long-run reward per step
+times the expected episode length. The window estimates r directly (its mean
+reward per step). E[L] comes from the termination hazard by episode age, as a
+Kaplan-Meier estimate with delayed entry: every step of the window knows its
+age (steps since its episode began, reconstructed from the episode counters),
+so a step at age a that terminates is an event at a, and every other step is
+at risk at a. Reaching H is censoring, not an event, so an agent that never
+falls gets E[L] = H whatever the phase of the window. The hazard is piecewise
+constant over age bins (H / 40 steps wide), which keeps it stable with few
+steps per age.
+
+Short windows see few events, and ages a window does not cover carry no
+information of their own. So each member's hazard is shrunk toward a prior
+built from the whole herd's windows (current and, exponentially decayed,
+past collections): with n steps and d events of its own in a bin, the
+member's hazard there is (d + kappa * h_prior) / (n + kappa), kappa one bin
+width of pseudo-steps. Where a member has data, its own rate dominates;
+where it has none, the herd's hazard fills in. docs/rl-core.md has the
+measured bias and spread (benchmarks/bench_estimator.py) and the old
+estimator's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from worker.rl.trajectories import Rollout
+
+N_BINS = 40
+"""Age bins of the hazard: H / N_BINS steps each (at least 1)."""
+PRIOR_DECAY = 0.8
+"""Weight of the herd prior's past collections, per collection."""
+
+
+def bin_width(horizon: int) -> int:
+    return max(1, -(-horizon // N_BINS))
+
+
+def step_ages(rollout: Rollout, envs: np.ndarray | None = None) -> np.ndarray:
+    """(T, E') age of each step: steps its episode had taken before it (0: first step).
+
+    Reconstructed from the counters the rollout carries: an env whose window
+    holds an episode end knows that episode's length (`episode_lengths`), one
+    without knows its age at the end (`partial_lengths`).
+    """
+    assert rollout.terminated is not None and rollout.truncated is not None
+    cols = np.arange(rollout.terminated.shape[1]) if envs is None else np.asarray(envs)
+    ends = rollout.terminated[:, cols] | rollout.truncated[:, cols]
+    T = ends.shape[0]
+    ages = np.empty(ends.shape, np.int64)
+    for j, e in enumerate(cols):
+        end_steps = np.flatnonzero(ends[:, j])
+        if len(end_steps):
+            start_age = rollout.episode_lengths[int(e)][0] - int(end_steps[0]) - 1
+        else:
+            start_age = int(rollout.partial_lengths[int(e)]) - T
+        starts = np.concatenate([[0], end_steps + 1])
+        offsets = np.zeros(T, np.int64)
+        offsets[starts[starts < T]] = 1
+        segment = np.cumsum(offsets) - 1  # which episode of the window each step is in
+        first_step = starts[segment]
+        ages[:, j] = np.arange(T) - first_step + np.where(segment == 0, start_age, 0)
+    return ages
+
+
+def hazard_counts(
+    ages: np.ndarray, terminated: np.ndarray, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Steps at risk and terminations per age bin."""
+    width = bin_width(horizon)
+    bins = -(-horizon // width)
+    b = np.minimum(ages // width, bins - 1).ravel()
+    at_risk = np.bincount(b, minlength=bins).astype(np.float64)
+    events = np.bincount(b[terminated.ravel()], minlength=bins).astype(np.float64)
+    return at_risk, events
+
+
+def expected_length(hazard: np.ndarray, horizon: int) -> float:
+    """E[min(L, H)] for a per-step hazard constant within each age bin."""
+    width = bin_width(horizon)
+    total, alive = 0.0, 1.0
+    for b, h in enumerate(hazard):
+        steps = min(width, horizon - b * width)
+        if h <= 0.0:
+            total += alive * steps
+            continue
+        h = min(float(h), 1.0)
+        stay = (1.0 - h) ** steps
+        total += alive * (1.0 - stay) / h
+        alive *= stay
+        if alive == 0.0:
+            break
+    return total
+
+
+@dataclass
+class HazardPrior:
+    """The herd's pooled, exponentially decayed hazard: the shrinkage target of each member."""
+
+    horizon: int
+    decay: float = PRIOR_DECAY
+    at_risk: np.ndarray = field(init=False)
+    events: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        bins = -(-self.horizon // bin_width(self.horizon))
+        self.at_risk = np.zeros(bins)
+        self.events = np.zeros(bins)
+
+    def observe(self, ages: np.ndarray, terminated: np.ndarray) -> None:
+        """One collection's steps: older collections' weight falls by `decay`."""
+        n, d = hazard_counts(ages, terminated, self.horizon)
+        self.at_risk = self.decay * self.at_risk + n
+        self.events = self.decay * self.events + d
+
+    def hazard(self) -> np.ndarray:
+        total = self.at_risk.sum()
+        pooled = self.events.sum() / total if total > 0 else 0.0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rate = self.events / self.at_risk
+        return np.where(self.at_risk > 0, rate, pooled)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"at_risk": self.at_risk.tolist(), "events": self.events.tolist()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.at_risk = np.asarray(state["at_risk"], np.float64)
+        self.events = np.asarray(state["events"], np.float64)
+
+
+def estimate_return(
+    rollout: Rollout,
+    envs: np.ndarray,
+    horizon: int,
+    prior: HazardPrior | None = None,
+    ages: np.ndarray | None = None,
+) -> float:
+    """R-hat of the policies behind `envs`: reward per step x Kaplan-Meier E[L].
+
+    `prior` (the herd's hazard) fills the age bins the window barely covers;
+    None: the window's own pooled hazard does. `ages` may be passed when
+    already computed (`step_ages(rollout, envs)`).
+    """
+    assert rollout.rewards is not None and rollout.terminated is not None
+    envs = np.asarray(envs)
+    ages = step_ages(rollout, envs) if ages is None else ages
+    terminated = rollout.terminated[:, envs]
+    at_risk, events = hazard_counts(ages, terminated, horizon)
+    if prior is None:
+        prior = HazardPrior(horizon, decay=0.0)
+        prior.observe(ages, terminated)
+    kappa = float(bin_width(horizon))
+    hazard = (events + kappa * prior.hazard()) / (at_risk + kappa)
+    return float(rollout.rewards[:, envs].mean() * expected_length(hazard, horizon))
+
+
+def renewal_ratio(rollout: Rollout, envs: np.ndarray, horizon: int) -> float:
+    """The estimator before this module (kept for benchmarks/bench_estimator.py only).
+
+    Window reward / episode ends, counting the cut at H as an end; reward rate
+    x H when none ended. Biased when windows are shorter than H: its value
+    depends on how many cuts at H fall in the window.
+    """
+    assert rollout.rewards is not None and rollout.terminated is not None
+    assert rollout.truncated is not None
+    rewards = rollout.rewards[:, envs]
+    ends = int((rollout.terminated[:, envs] | rollout.truncated[:, envs]).sum())
+    if ends == 0:
+        return float(rewards.mean() * horizon)
+    return float(rewards.sum() / ends)
