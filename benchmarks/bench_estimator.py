@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -146,7 +147,7 @@ def main() -> None:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = p.parse_args()
     rng = np.random.default_rng(args.seed)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name, law in LAWS.items():
         for n in (int(x) for x in args.windows.split(",")):
             r = herd_ratios(law, n, rng)
