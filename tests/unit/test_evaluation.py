@@ -16,10 +16,12 @@ from worker.rl.checkpoint import Agent, build_policy, load_agent
 from worker.rl.config import TrainConfig
 from worker.rl.envs import Physics, build_model
 from worker.rl.eval_spec import EvalSpec, parse_grid
-from worker.rl.evaluation import Evaluator, evaluate_checkpoint, renormalized, run_grid
+from worker.rl.evaluation import evaluate_checkpoint, renormalized, run_grid
+from worker.rl.evaluator import Evaluator, Normalization, make_normalization
 from worker.rl.networks import RunningNormalizer
-from worker.rl.rollout import NO_ADVERSARY
+from worker.rl.rollout import LocalEngine
 from worker.rl.trainer import HerdTrainer
+from worker.rl.trajectories import NO_ADVERSARY
 from worker.rl.worst_adversary import WorstAdversaryTrainer, torch_threads
 
 
@@ -50,8 +52,8 @@ def test_grid_coefficients_reach_the_model_each_cell_runs_on(mass_body: str | No
     grid = parse_grid("mass=0.5:1.5:3,friction=0.8:1.2:2" + body)
     assert grid is not None
     ev = Evaluator(fresh_agent(), EvalSpec.from_dict({"episodes": 2, "grid": None}))
-    local = ev.engine._local
-    assert local is not None
+    assert isinstance(ev.engine, LocalEngine)
+    local = ev.engine.envs
     seen: list[mujoco.MjModel] = []
     new_slot = local._new_slot
 
@@ -84,9 +86,7 @@ def test_grid_coefficients_reach_the_model_each_cell_runs_on(mass_body: str | No
     assert np.asarray(out["returns"]).shape == (2, 3)  # (friction rows, mass columns)
 
 
-def make_norm():  # type: ignore[no-untyped-def]
-    from worker.rl.evaluation import make_normalization
-
+def make_norm() -> Normalization:
     return make_normalization("reference", "Hopper-v5", 0.0)
 
 

@@ -1,4 +1,5 @@
-"""The batched rollout engine: stacked herd forward, determinism across processes, estimates."""
+"""The batched rollout engine: stacked herd forward, determinism across processes, estimates,
+collections longer than a noise window."""
 
 from __future__ import annotations
 
@@ -6,15 +7,16 @@ import numpy as np
 import pytest
 import torch
 
+from worker.rl import stepping
 from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
-from worker.rl.rollout import (
+from worker.rl.rollout import LocalEngine, ProcessEngine, RolloutEngine, plan_slices
+from worker.rl.trajectories import (
     NO_ADVERSARY,
+    RANDOM_ADVERSARY,
     CollectRequest,
     HerdWeights,
     Rollout,
-    RolloutEngine,
     estimate_return,
-    plan_slices,
 )
 
 
@@ -23,7 +25,9 @@ def _weights(m: int = 3, hidden: tuple[int, ...] = (32, 32)) -> tuple:
     agent = GaussianMLPPolicy(11, 3, hidden)
     herd = [GaussianMLPPolicy(11, 2, hidden, init_log_std=-1.0) for _ in range(m)]
     for p in herd:  # make the adversaries' outputs large and distinct
-        torch.nn.init.normal_(p.layers[-1].weight, std=0.5)
+        last = p.layers[-1]
+        assert isinstance(last, torch.nn.Linear)
+        torch.nn.init.normal_(last.weight, std=0.5)
     return agent, herd, HerdWeights.pack(RunningNormalizer(11), agent, herd)
 
 
@@ -47,6 +51,7 @@ def test_each_env_reads_its_own_adversary_from_the_stacked_forward() -> None:
 
 def _two_collections(procs: int, w: HerdWeights, adversary: np.ndarray) -> tuple:
     with RolloutEngine("Hopper-v5", num_procs=procs) as engine:
+        assert isinstance(engine, ProcessEngine if procs > 1 else LocalEngine)
         first = engine.collect(CollectRequest(adversary=adversary, seed=3, n_steps=40), w)
         second = engine.collect(CollectRequest(adversary=adversary, seed=3, n_steps=40), w)
         return first, second, engine.state_dict()
@@ -83,6 +88,7 @@ def test_training_episodes_run_on_across_collections() -> None:
         first = engine.collect(req, w)
         second = engine.collect(req, w)
     assert first.final_obs is not None and second.obs is not None
+    assert second.rewards is not None
     # the next collection starts where the last one was cut, same episode
     np.testing.assert_array_equal(second.obs[0, 0], first.final_obs[-1, 0])
     assert first.partial_lengths[0] == 3 and second.partial_lengths[0] == 6
@@ -136,3 +142,47 @@ def test_plan_slices_deals_every_adversary_evenly() -> None:
     for s in slices:
         assert list(adversary[s]) == [0, 1, 2, NO_ADVERSARY]
     assert sorted(np.concatenate(slices).tolist()) == list(range(8))
+
+
+def test_noise_windows_continue_each_envs_generator(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Past a window, the next one is drawn where the generator stands: one collection of 20
+    steps in windows of 7 is three persistent collections of 7, 7 and 6 steps, step for step
+    (only the bootstrap observations at the cuts differ)."""
+    monkeypatch.setattr(stepping, "NOISE_WINDOW", 7)
+    _, _, w = _weights(m=2)
+    adversary = np.array([0, 0, 1, RANDOM_ADVERSARY, NO_ADVERSARY])
+
+    def request(n_steps: int) -> CollectRequest:
+        return CollectRequest(
+            adversary=adversary, seed=4, n_steps=n_steps, horizon=5, action_noise=0.1
+        )
+
+    with RolloutEngine("Hopper-v5", num_procs=1) as engine:
+        whole = engine.collect(request(20), w)
+    with RolloutEngine("Hopper-v5", num_procs=1) as engine:
+        parts = [engine.collect(request(n), w) for n in (7, 7, 6)]
+    fields = ["obs", "agent_actions", "adversary_actions", "rewards", "terminated", "truncated"]
+    for f in fields:
+        joined = np.concatenate([getattr(p, f) for p in parts])
+        np.testing.assert_array_equal(getattr(whole, f), joined, err_msg=f)
+    assert whole.final_obs is not None
+    joined = np.concatenate([p.final_obs for p in parts])
+    uncut = np.setdiff1d(np.arange(20), [6, 13])
+    np.testing.assert_array_equal(whole.final_obs[uncut], joined[uncut])
+    for e in range(len(adversary)):
+        assert whole.episode_returns[e] == [r for p in parts for r in p.episode_returns[e]]
+    np.testing.assert_array_equal(whole.partial_returns, parts[-1].partial_returns)
+
+
+@pytest.mark.slow
+def test_a_collection_may_run_past_the_noise_window() -> None:
+    """More steps per env than one window holds (validation allows it): about 8 s."""
+    w = _cheetah_agent()
+    n_steps = stepping.NOISE_WINDOW + 1
+    req = CollectRequest(
+        adversary=np.array([NO_ADVERSARY]), seed=2, n_steps=n_steps, horizon=5, record=False
+    )
+    with RolloutEngine("HalfCheetah-v5", num_procs=1) as engine:
+        r = engine.collect(req, w)
+    assert r.episode_lengths[0] == [5] * (n_steps // 5)
+    assert r.partial_lengths[0] == n_steps % 5

@@ -21,127 +21,32 @@ docs/evaluation.md defines each number.
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from worker.rl.checkpoint import Agent, load_agent, load_checkpoint, load_herd
 from worker.rl.envs import ENV_SPECS, Physics
-from worker.rl.eval_spec import REFERENCE_SOURCE, EvalSpec, Grid, SpecError, reference_score
-from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
-from worker.rl.rollout import (
-    NO_ADVERSARY,
-    RANDOM_ADVERSARY,
-    CollectRequest,
-    HerdWeights,
-    RolloutEngine,
+from worker.rl.eval_spec import EvalSpec, Grid, SpecError
+from worker.rl.evaluator import (
+    Evaluator,
+    Normalization,
+    Progress,
+    ProgressFn,
+    make_normalization,
+    summarize,
 )
+from worker.rl.jsonsafe import json_safe
+from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
+from worker.rl.rollout import RolloutEngine
+from worker.rl.trajectories import NO_ADVERSARY, RANDOM_ADVERSARY, HerdWeights
+from worker.rl.worst_adversary import run_worst_adversary
 
-ProgressFn = Callable[[float, str], None]
 FORMAT = "rolah-evaluation"
 VERSION = 1
-DISTURBANCES = ("none", "action_noise", "random_adversary", "worst_adversary", "cross_herd")
-
-
-@dataclass(frozen=True)
-class Normalization:
-    """normalized return = return / reference."""
-
-    kind: str
-    """"reference": a per-env expert score; "nominal": the agent's undisturbed mean return."""
-    reference: float
-    source: str
-
-    def apply(self, value: float) -> float | None:
-        """None where the reference is not positive (the ratio would mislead)."""
-        return float(value / self.reference) if self.reference > 0 else None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"normalization": self.kind, "reference": self.reference, "source": self.source}
-
-
-def summarize(returns: Sequence[float] | np.ndarray, norm: Normalization) -> dict[str, Any]:
-    """Mean and std (population, ddof=0) of returns, raw and normalized, with the definition."""
-    r = np.asarray(returns, dtype=np.float64)
-    mean, std = float(r.mean()), float(r.std())
-    n_std = norm.apply(std)
-    return {
-        "returns": r.tolist(),
-        "mean": mean,
-        "std": std,
-        "normalized_mean": norm.apply(mean),
-        "normalized_std": None if n_std is None else abs(n_std),
-        **norm.to_dict(),
-    }
-
-
-class Progress:
-    """Turns units of work done into progress(fraction, message) calls."""
-
-    def __init__(self, total: float, fn: ProgressFn | None) -> None:
-        self.total, self.done, self.fn = max(total, 1e-9), 0.0, fn
-
-    def report(self, message: str, units: float = 0.0) -> None:
-        self.done = min(self.total, self.done + units)
-        if self.fn is not None:
-            self.fn(self.done / self.total, message)
-
-
-class Evaluator:
-    """One agent, one spec, one engine: runs the batched evaluations."""
-
-    def __init__(self, agent: Agent, spec: EvalSpec) -> None:
-        c = agent.config
-        self.agent, self.spec, self.config = agent, spec, c
-        self.horizon = spec.horizon or c.horizon
-        self.bodies = ENV_SPECS[c.env_id].resolve_bodies(c.adversary_bodies)
-        self.force_bound = spec.force_bound or c.max_force * c.adv_fraction
-        self.engine = RolloutEngine(c.env_id, self.bodies, self.force_bound, spec.num_procs)
-        self.weights = HerdWeights.pack(agent.normalizer, agent.policy, [])
-
-    def episodes(
-        self,
-        adversary: np.ndarray,
-        *,
-        physics: list[Physics] | None = None,
-        action_noise: float = 0.0,
-        weights: HerdWeights | None = None,
-        engine: RolloutEngine | None = None,
-    ) -> np.ndarray:
-        """One whole episode per env, in one collection; env i starts as episode i % episodes."""
-        n = len(adversary)
-        req = CollectRequest(
-            adversary=np.asarray(adversary, dtype=np.int64),
-            seed=self.spec.seed,
-            n_episodes=1,
-            horizon=self.horizon,
-            deterministic=True,
-            adversary_deterministic=self.spec.adversary_deterministic,
-            action_noise=action_noise,
-            physics=physics,
-            record=False,
-            env_ids=np.arange(n) % self.spec.episodes,
-        )
-        rollout = (engine or self.engine).collect(req, weights or self.weights)
-        return np.array([r[0] for r in rollout.episode_returns])
-
-    def per_group(self, returns: np.ndarray) -> np.ndarray:
-        """(groups, episodes) from returns laid out group after group."""
-        return returns.reshape(-1, self.spec.episodes)
-
-    def close(self) -> None:
-        self.engine.close()
-
-
-def make_normalization(kind: str, env_id: str, undisturbed_mean: float) -> Normalization:
-    if kind == "reference":
-        return Normalization("reference", reference_score(env_id), f"{REFERENCE_SOURCE}, {env_id}")
-    return Normalization("nominal", undisturbed_mean, "the agent's undisturbed mean return")
 
 
 def grid_physics(grid: Grid, episodes: int) -> list[Physics]:
@@ -256,8 +161,6 @@ def _random_stage(ev: Evaluator, norm: Normalization) -> dict[str, Any]:
 
 
 def _stages(ev: Evaluator, norm: Normalization, progress: Progress, units: dict[str, float]):
-    from worker.rl.worst_adversary import run_worst_adversary
-
     s = ev.spec
     stages: list[tuple[str, Callable[[], dict[str, Any]]]] = []
     if s.noise > 0:
@@ -372,17 +275,6 @@ def write_outputs(results: dict[str, Any], out_dir: str) -> list[str]:
         files += ["heatmap.png", "histogram.png"]
     results["files"] = files
     with open(os.path.join(out_dir, "results.json"), "w") as f:
-        json.dump(_json_safe(results), f, indent=1)
+        json.dump(json_safe(results), f, indent=1)
         f.write("\n")
     return files
-
-
-def _json_safe(value: Any) -> Any:
-    """NaN and infinities as null (strict JSON)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    return value

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -64,16 +64,6 @@ class UpdateStats:
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
-
-
-class PolicyOptimizer(Protocol):
-    """What the trainer needs from TRPO and PPO."""
-
-    def update(self, batch: PolicyBatch) -> UpdateStats: ...
-
-    def state_dict(self) -> dict[str, Any]: ...
-
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
 class _OldPolicy(NamedTuple):

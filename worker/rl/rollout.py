@@ -6,11 +6,13 @@ observations and the whole herd runs as one stacked `baddbmm` per layer,
 each env reading its own adversary's output. Evaluating the herd's m returns
 is therefore one rollout, not m.
 
-Work is split over processes by envs (`stepping.EnvSlice` does the stepping;
-with one process it runs in the caller). Each env draws its reset noise and
-action noise from its own generator, seeded by (seed, env id): the same envs
-start alike however they are split, and a fixed split is deterministic
-(different splits may round batched products differently).
+`RolloutEngine(env_id, bodies, force_bound, num_procs)` is the interface and
+its factory: with one process it is a `LocalEngine` (the `stepping.EnvSlice`
+runs in the caller), with more a `ProcessEngine`, which splits the envs over
+child processes. Each env draws its reset noise and action noise from its own
+generator, seeded by (seed, env id): the same envs start alike however they
+are split, and a fixed split is deterministic (different splits may round
+batched products differently).
 
 Training collections are persistent: an env's episode runs on into the next
 collection that names its id (as in SB3 and CleanRL), so the agent trains on
@@ -18,6 +20,10 @@ whole episodes of up to H steps whatever the batch size. An episode ends when
 it terminates or reaches H (truncated: bootstrapped); the last step of a
 collection is cut and bootstrapped too. Evaluation collections start fresh
 envs and run whole episodes.
+
+The data types (`CollectRequest`, `HerdWeights`, `Rollout`, `estimate_return`,
+`NO_ADVERSARY`, `RANDOM_ADVERSARY`) live in `trajectories` and are re-exported
+here.
 """
 
 from __future__ import annotations
@@ -25,216 +31,120 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
-from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import torch
 
-from worker.rl.envs import Physics
-from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
-
-NO_ADVERSARY = -1
-RANDOM_ADVERSARY = -2
-"""A uniformly random adversary: actions drawn from U[-1, 1] each step."""
-
-
-@dataclass
-class HerdWeights:
-    """Weights of the agent and the herd as float32 arrays, ready to send to processes."""
-
-    obs_mean: np.ndarray
-    obs_inv_std: np.ndarray
-    obs_clip: float
-    agent: list[tuple[np.ndarray, np.ndarray]]
-    agent_log_std: np.ndarray
-    herd: list[tuple[np.ndarray, np.ndarray]]
-    """Per layer: W of shape (m, in, out) and b of shape (m, 1, out)."""
-    herd_log_std: np.ndarray
-    """(m, adversary_dim)."""
-
-    @classmethod
-    def pack(
-        cls,
-        normalizer: RunningNormalizer,
-        agent: GaussianMLPPolicy,
-        herd: list[GaussianMLPPolicy],
-    ) -> HerdWeights:
-        mean, inv_std = normalizer.scale()
-        layers = [policy.mlp_weights() for policy in herd]
-        stacked = [
-            (np.stack([p[i][0] for p in layers]), np.stack([p[i][1] for p in layers])[:, None])
-            for i in range(len(layers[0]) if layers else 0)
-        ]
-        log_std = (
-            np.stack([p.log_std.detach().numpy() for p in herd]).astype(np.float32)
-            if herd
-            else np.zeros((0, 0), np.float32)
-        )
-        return cls(
-            obs_mean=mean,
-            obs_inv_std=inv_std,
-            obs_clip=normalizer.clip,
-            agent=agent.mlp_weights(),
-            agent_log_std=agent.log_std.detach().numpy().astype(np.float32),
-            herd=stacked,
-            herd_log_std=log_std,
-        )
-
-
-@dataclass
-class CollectRequest:
-    """What to collect: E envs, each with its adversary, for n_steps steps or n episodes."""
-
-    adversary: np.ndarray
-    """(E,) int: herd index per env, NO_ADVERSARY or RANDOM_ADVERSARY."""
-    seed: int
-    """Seeds each new env's generator, with its env id."""
-    n_steps: int = 0
-    """> 0: training mode, every env steps exactly n_steps; its episode goes on
-    in the next collection that names the same env id."""
-    n_episodes: int = 0
-    """> 0: evaluation mode, fresh envs each run n_episodes whole episodes."""
-    horizon: int = 1000
-    deterministic: bool = False
-    """The agent acts with its mean action."""
-    adversary_deterministic: bool = False
-    action_noise: float = 0.0
-    """Std of Gaussian noise added to the agent's (clipped) action."""
-    physics: list[Physics] | None = None
-    """(E,) per-env model parameters; None: nominal."""
-    record: bool = True
-    """Keep the trajectories; False keeps only episode returns."""
-    env_ids: np.ndarray | None = None
-    """(E,) global id of each env; None: 0..E-1. Evaluation requests (n_episodes > 0)
-    may repeat ids: an id only seeds the env's generator (the evaluation suite gives
-    episode j of every grid cell the id j)."""
-
-    @property
-    def persistent(self) -> bool:
-        return self.n_steps > 0
-
-    def ids(self) -> np.ndarray:
-        return np.arange(len(self.adversary)) if self.env_ids is None else self.env_ids
-
-    def sliced(self, envs: np.ndarray) -> CollectRequest:
-        physics = None if self.physics is None else [self.physics[i] for i in envs]
-        return replace(
-            self, adversary=self.adversary[envs], physics=physics, env_ids=self.ids()[envs]
-        )
-
-
-_TRAJECTORY_FIELDS = (
-    "obs",
-    "agent_actions",
-    "adversary_actions",
-    "rewards",
-    "terminated",
-    "truncated",
-    "final_obs",
+from worker.rl.stepping import EnvSlice
+from worker.rl.trajectories import (
+    NO_ADVERSARY,
+    RANDOM_ADVERSARY,
+    CollectRequest,
+    HerdWeights,
+    Rollout,
+    concat_rollouts,
+    estimate_return,
 )
 
+__all__ = [
+    "NO_ADVERSARY",
+    "RANDOM_ADVERSARY",
+    "CollectRequest",
+    "HerdWeights",
+    "LocalEngine",
+    "ProcessEngine",
+    "Rollout",
+    "RolloutEngine",
+    "concat_rollouts",
+    "default_num_procs",
+    "estimate_return",
+    "plan_slices",
+]
 
-@dataclass
-class Rollout:
-    """A collection's trajectories, time-major: arrays are (T, E, ...).
 
-    `truncated` marks steps where the episode reached the horizon H; the last
-    step of a training collection is cut (the episode goes on next time).
-    `final_obs` holds the next observation wherever a value must be
-    bootstrapped: truncated steps, and the last step unless it terminated.
+def default_num_procs() -> int:
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+class RolloutEngine:
+    """Runs collections of one env kind; `RolloutEngine(...)` builds the implementation.
+
+    `num_procs` 1 gives a `LocalEngine`, more a `ProcessEngine`, 0 as many
+    processes as this process may use CPUs. Either is a context manager that
+    closes its processes.
     """
 
-    adversary: np.ndarray
-    episode_returns: list[list[float]]
-    """Per env, the returns of the episodes that ended during the collection."""
-    episode_lengths: list[list[int]]
-    partial_returns: np.ndarray
-    """(E,) return so far of the episode in progress at the end."""
-    partial_lengths: np.ndarray
-    obs: np.ndarray | None = None
-    agent_actions: np.ndarray | None = None
-    adversary_actions: np.ndarray | None = None
-    rewards: np.ndarray | None = None
-    terminated: np.ndarray | None = None
-    truncated: np.ndarray | None = None
-    final_obs: np.ndarray | None = None
-    norm: tuple[np.ndarray, np.ndarray, float] | None = None
-    """(mean, inv_std, clip) the policies normalized observations with."""
+    num_procs: int
 
-    @property
-    def n_steps(self) -> int:
-        return 0 if self.rewards is None else int(self.rewards.size)
+    def __new__(
+        cls,
+        env_id: str,
+        bodies: tuple[str, ...] = (),
+        force_bound: float = 1.25,
+        num_procs: int = 1,
+    ) -> RolloutEngine:
+        if cls is RolloutEngine:
+            cls = LocalEngine if (num_procs or default_num_procs()) == 1 else ProcessEngine
+        return super().__new__(cls)
 
-    def completed_returns(self, envs: np.ndarray | None = None) -> list[float]:
-        envs = np.arange(len(self.adversary)) if envs is None else envs
-        return [r for e in envs for r in self.episode_returns[int(e)]]
+    def collect(self, req: CollectRequest, weights: HerdWeights) -> Rollout:
+        """Run one collection; the rollout's env axis follows the request's."""
+        raise NotImplementedError
 
-    def select(self, envs: np.ndarray) -> Rollout:
-        """The trajectories of a subset of envs (columns)."""
-        arrays = {
-            f: (None if getattr(self, f) is None else getattr(self, f)[:, envs])
-            for f in _TRAJECTORY_FIELDS
-        }
-        return replace(
-            self,
-            adversary=self.adversary[envs],
-            episode_returns=[self.episode_returns[e] for e in envs],
-            episode_lengths=[self.episode_lengths[e] for e in envs],
-            partial_returns=self.partial_returns[envs],
-            partial_lengths=self.partial_lengths[envs],
-            **arrays,
-        )
+    def state_dict(self) -> dict[str, str]:
+        """The persistent envs' states (for checkpoints), keyed by env id."""
+        raise NotImplementedError
 
-    def normalized(self, obs: np.ndarray) -> np.ndarray:
-        assert self.norm is not None
-        mean, inv_std, clip = self.norm
-        return np.clip((obs - mean) * inv_std, -clip, clip).astype(np.float32)
+    def load_state_dict(
+        self, states: dict[str, str], layout: list[np.ndarray] | None = None
+    ) -> None:
+        """Restore envs; with processes, `layout` (env ids per process) says where each lives."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Stop the engine's processes, if any."""
+
+    def __enter__(self) -> RolloutEngine:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
-def estimate_return(rollout: Rollout, envs: np.ndarray, horizon: int) -> float:
-    """R-hat of the policies behind `envs`: return per episode by renewal-reward.
+class LocalEngine(RolloutEngine):
+    """Every env in the calling process, stepped by one `EnvSlice` on one torch thread."""
 
-    Over the collection's window, reward per episode = total reward / number
-    of episodes that ended (terminated or reached H). When none ended, every
-    episode lasts at least the window, and the estimate is the reward rate
-    times H. This uses every step of the window (not only episodes that began
-    in it), and reacts at once to a changed adversary: its effect on both the
-    reward rate and the termination rate counts.
-    """
-    assert rollout.rewards is not None and rollout.terminated is not None
-    assert rollout.truncated is not None
-    rewards = rollout.rewards[:, envs]
-    ends = int((rollout.terminated[:, envs] | rollout.truncated[:, envs]).sum())
-    if ends == 0:
-        return float(rewards.mean() * horizon)
-    return float(rewards.sum() / ends)
+    def __init__(
+        self,
+        env_id: str,
+        bodies: tuple[str, ...] = (),
+        force_bound: float = 1.25,
+        num_procs: int = 1,
+    ) -> None:
+        self.env_id, self.bodies, self.force_bound = env_id, bodies, force_bound
+        self.num_procs = 1
+        self.envs = EnvSlice(env_id, bodies, force_bound)
 
+    def collect(self, req: CollectRequest, weights: HerdWeights) -> Rollout:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self.envs.run(req, weights)
+        finally:
+            torch.set_num_threads(threads)
 
-def concat_rollouts(parts: list[Rollout]) -> Rollout:
-    """Join rollouts along the env axis (shorter ones padded with zeros at the end)."""
-    arrays: dict[str, np.ndarray | None] = {}
-    for f in _TRAJECTORY_FIELDS:
-        items = [getattr(p, f) for p in parts]
-        if items[0] is None:
-            arrays[f] = None
-            continue
-        T = max(a.shape[0] for a in items)
-        padded = [np.pad(a, [(0, T - a.shape[0])] + [(0, 0)] * (a.ndim - 1)) for a in items]
-        arrays[f] = np.concatenate(padded, axis=1)
-    return Rollout(
-        adversary=np.concatenate([p.adversary for p in parts]),
-        episode_returns=[r for p in parts for r in p.episode_returns],
-        episode_lengths=[n for p in parts for n in p.episode_lengths],
-        partial_returns=np.concatenate([p.partial_returns for p in parts]),
-        partial_lengths=np.concatenate([p.partial_lengths for p in parts]),
-        norm=parts[0].norm,
-        **arrays,  # type: ignore[arg-type]
-    )
+    def state_dict(self) -> dict[str, str]:
+        states = self.envs.state_dict()
+        return {str(k): v for k, v in sorted(states.items())}
+
+    def load_state_dict(
+        self, states: dict[str, str], layout: list[np.ndarray] | None = None
+    ) -> None:
+        self.envs.load_state_dict({int(k): v for k, v in states.items()})
 
 
-def _process_main(conn, env_id: str, bodies: tuple[str, ...], force_bound: float) -> None:
-    from worker.rl.stepping import EnvSlice
-
+def _process_main(conn: Any, env_id: str, bodies: tuple[str, ...], force_bound: float) -> None:
     torch.set_num_threads(1)
     envs = EnvSlice(env_id, bodies, force_bound)
     while True:
@@ -254,12 +164,8 @@ def _process_main(conn, env_id: str, bodies: tuple[str, ...], force_bound: float
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
-def default_num_procs() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
-
-
-class RolloutEngine:
-    """Runs collections over `num_procs` processes (1: in the calling process).
+class ProcessEngine(RolloutEngine):
+    """The envs split over `num_procs` spawned processes, one `EnvSlice` each.
 
     A persistent env id always lands in the same process (ids are dealt by
     `plan_slices`, which depends only on the request's layout), so its
@@ -271,18 +177,13 @@ class RolloutEngine:
         env_id: str,
         bodies: tuple[str, ...] = (),
         force_bound: float = 1.25,
-        num_procs: int = 1,
+        num_procs: int = 0,
     ) -> None:
-        from worker.rl.stepping import EnvSlice
-
         self.env_id, self.bodies, self.force_bound = env_id, bodies, force_bound
         self.num_procs = num_procs or default_num_procs()
-        self._conns: list = []
-        self._procs: list = []
+        self._conns: list[Any] = []
+        self._procs: list[Any] = []
         self._owner: dict[int, int] = {}
-        self._local = EnvSlice(env_id, bodies, force_bound) if self.num_procs == 1 else None
-        if self._local is not None:
-            return
         ctx = mp.get_context("spawn")
         for _ in range(self.num_procs):
             parent, child = ctx.Pipe()
@@ -293,7 +194,7 @@ class RolloutEngine:
             self._conns.append(parent)
             self._procs.append(proc)
 
-    def _call(self, messages: list[tuple[int, tuple]]) -> list:
+    def _call(self, messages: list[tuple[int, tuple[str, Any]]]) -> list[Any]:
         for proc, msg in messages:
             self._conns[proc].send(msg)
         results = []
@@ -305,13 +206,6 @@ class RolloutEngine:
         return results
 
     def collect(self, req: CollectRequest, weights: HerdWeights) -> Rollout:
-        if self._local is not None:
-            threads = torch.get_num_threads()
-            torch.set_num_threads(1)
-            try:
-                return self._local.run(req, weights)
-            finally:
-                torch.set_num_threads(threads)
         slices = [s for s in plan_slices(req.adversary, self.num_procs) if len(s)]
         ids = req.ids()
         for p, envs in enumerate(slices):
@@ -326,25 +220,17 @@ class RolloutEngine:
         return concat_rollouts(parts).select(order)
 
     def state_dict(self) -> dict[str, str]:
-        """The persistent envs' states (for checkpoints), keyed by env id."""
-        if self._local is not None:
-            states = self._local.state_dict()
-        else:
-            states = {}
-            for part in self._call([(p, ("state", None)) for p in range(self.num_procs)]):
-                states.update(part)
+        states: dict[int, str] = {}
+        for part in self._call([(p, ("state", None)) for p in range(self.num_procs)]):
+            states.update(part)
         return {str(k): v for k, v in sorted(states.items())}
 
     def load_state_dict(
         self, states: dict[str, str], layout: list[np.ndarray] | None = None
     ) -> None:
-        """Restore envs; with processes, `layout` (env ids per process) says where each lives."""
-        parsed = {int(k): v for k, v in states.items()}
-        if self._local is not None:
-            self._local.load_state_dict(parsed)
-            return
         assert layout is not None, "processes need the env layout"
-        messages = []
+        parsed = {int(k): v for k, v in states.items()}
+        messages: list[tuple[int, tuple[str, Any]]] = []
         for p, envs in enumerate(layout):
             part = {int(e): parsed[int(e)] for e in envs if int(e) in parsed}
             self._owner.update({e: p for e in part})
@@ -360,12 +246,6 @@ class RolloutEngine:
             if proc.is_alive():
                 proc.kill()
         self._conns, self._procs = [], []
-
-    def __enter__(self) -> RolloutEngine:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def plan_slices(adversary: np.ndarray, parts: int) -> list[np.ndarray]:

@@ -5,6 +5,10 @@ episode counters), keyed by a global env id. Training collections reuse the
 same slots every time, so episodes run on across collections as in SB3 and
 CleanRL and the agent sees whole episodes of length up to H; evaluation
 collections use fresh slots that start with a reset and are dropped after.
+
+The steps' random numbers are drawn from each env's generator a window of
+`NOISE_WINDOW` steps at a time: a collection no longer than that draws all
+of them up front, and a longer one draws the next window when it gets there.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import numpy as np
 import torch
 
 from worker.rl.envs import ENV_SPECS, NOMINAL, Physics, Task, body_ids, build_model, reset_data
-from worker.rl.rollout import (
+from worker.rl.trajectories import (
     NO_ADVERSARY,
     RANDOM_ADVERSARY,
     CollectRequest,
@@ -26,6 +30,8 @@ from worker.rl.rollout import (
 )
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+NOISE_WINDOW = 100_000
+"""Steps of noise per env drawn at a time (bounds its memory, whatever the collection's length)."""
 
 
 class _Torchified:
@@ -194,11 +200,14 @@ class _SliceRun:
         self.episodes_left = np.full(n, max(req.n_episodes, 1))
         self.returns: list[list[float]] = [[] for _ in range(n)]
         self.lengths: list[list[int]] = [[] for _ in range(n)]
-        self._draw_noise(task.nu)
+        self._draw_noise(0)
 
-    def _draw_noise(self, act_dim: int) -> None:
-        """Every random number the steps need, drawn up front from each env's generator."""
-        req, T = self.req, min(self.T, 100_000)
+    def _draw_noise(self, start: int) -> None:
+        """The random numbers of steps start .. start + NOISE_WINDOW - 1 (at most to the end),
+        drawn from each env's generator: per env, agent noise, then adversary noise, then action
+        noise, each for the whole window."""
+        req, T, act_dim = self.req, min(self.T - start, NOISE_WINDOW), self.o.task.nu
+        self.noise_start = start
         self.agent_noise = np.zeros((T, self.n, act_dim), np.float32)
         self.adv_noise = np.zeros((T, self.n, self.adv_dim), np.float32)
         self.extra_noise = np.zeros((T, self.n, act_dim))
@@ -217,17 +226,20 @@ class _SliceRun:
     def _actions(self, t: int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(raw agent sample, env control, raw adversary sample) for step t."""
         w = self.w
+        if t >= self.noise_start + len(self.agent_noise):
+            self._draw_noise(t)
+        k = t - self.noise_start
         x = torch.from_numpy(np.clip((obs - w.mean) * w.inv_std, -w.clip, w.clip))
         with torch.inference_mode():
             mean = _agent_mean(w.agent, x).numpy()
             herd_mean = self.herd(x)
-        sample = mean + w.agent_std * self.agent_noise[t]
+        sample = mean + w.agent_std * self.agent_noise[k]
         ctrl = np.clip(sample, -1.0, 1.0).astype(np.float64)
         if self.req.action_noise > 0:
-            ctrl = np.clip(ctrl + self.extra_noise[t], -1.0, 1.0)
+            ctrl = np.clip(ctrl + self.extra_noise[k], -1.0, 1.0)
         if not self.pushed.any():
             return sample, ctrl, None
-        adv = self.adv_noise[t] if herd_mean is None else herd_mean + self.adv_noise[t]
+        adv = self.adv_noise[k] if herd_mean is None else herd_mean + self.adv_noise[k]
         return sample, ctrl, adv
 
     def _physics(self, active: np.ndarray, ctrl: np.ndarray, adv: np.ndarray | None) -> None:
@@ -318,7 +330,7 @@ class _Recorder:
         self.final_obs = np.zeros((T, n, obs_dim), np.float32)
         self.has_adv = False
 
-    def add(self, t, obs, sample, adv, reward, terminated, truncated, next_obs) -> None:  # noqa: PLR0913
+    def add(self, t, obs, sample, adv, reward, terminated, truncated, next_obs) -> None:
         self.obs[t] = obs
         self.actions[t] = sample
         if adv is not None:

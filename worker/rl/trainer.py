@@ -37,14 +37,13 @@ from worker.rl.envs import ENV_SPECS, Task
 from worker.rl.herd import adversaries_for_agent, adversaries_to_update
 from worker.rl.networks import RunningNormalizer, ValueMLP
 from worker.rl.optim import PolicyBatch, UpdateStats, make_optimizer
-from worker.rl.rollout import (
+from worker.rl.rollout import RolloutEngine, plan_slices
+from worker.rl.trajectories import (
     NO_ADVERSARY,
     CollectRequest,
     HerdWeights,
     Rollout,
-    RolloutEngine,
     estimate_return,
-    plan_slices,
 )
 
 
@@ -143,10 +142,6 @@ def _subsample(batch: PolicyBatch, n: int, rng: np.random.Generator) -> PolicyBa
         return batch
     idx = torch.from_numpy(np.sort(rng.choice(len(batch.obs), size=n, replace=False)))
     return PolicyBatch(*(t[idx] for t in batch))
-
-
-def _concat(batches: list[PolicyBatch]) -> PolicyBatch:
-    return PolicyBatch(*(torch.cat(parts) for parts in zip(*batches, strict=True)))
 
 
 class HerdTrainer:

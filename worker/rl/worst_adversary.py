@@ -15,19 +15,17 @@ is the mean and std (ddof=0) over seeds of those per-seed means.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 
 from worker.rl.checkpoint import build_policy
+from worker.rl.evaluator import Evaluator, Normalization, Progress, summarize
 from worker.rl.networks import GaussianMLPPolicy, ValueMLP
 from worker.rl.optim import make_optimizer
-from worker.rl.rollout import CollectRequest, HerdWeights, estimate_return
 from worker.rl.trainer import policy_batch, torch_threads
-
-if TYPE_CHECKING:
-    from worker.rl.evaluation import Evaluator, Normalization, Progress
+from worker.rl.trajectories import CollectRequest, HerdWeights, estimate_return
 
 ENV_ID_OFFSET = 1_000_000
 """Persistent env ids of the adversaries' training envs (apart from any other)."""
@@ -96,8 +94,6 @@ def run_worst_adversary(
     ev: Evaluator, norm: Normalization, progress: Progress, units: float
 ) -> dict[str, Any]:
     """Train, then measure; reports `units` of progress over the iterations and the final test."""
-    from worker.rl.evaluation import summarize
-
     s = ev.spec
     batch = s.worst_adversary_batch_size or ev.config.adversary_batch_size
     trainer = WorstAdversaryTrainer(ev, s.worst_adversary_seeds, batch)
