@@ -1,13 +1,27 @@
 // ROLAH dashboard: plain JavaScript, no build step. The token is pasted once and kept in
 // localStorage; every API call sends it as a bearer header. Data is inserted as text, never HTML.
+// No URL ever carries the token: downloads are fetched with the header, and the live view and
+// replay pages get the HttpOnly cookie that `POST /api/v1/session` sets (server/live_proxy.py).
+//
+// The job page polls every 2 s. One refresh runs at a time, and each navigation starts a new
+// epoch: a refresh checks after every await that its epoch is still the page's, and stops
+// otherwise, so a slow answer can neither duplicate points nor bring in another job's.
 "use strict";
 
 const API = "/api/v1";
 const TOKEN_KEY = "rolah_token";
-const state = { kind: "train", schemas: null, timer: null, jobId: null, metrics: [], after: 0 };
+const METRICS_PAGE = 1000;
+const state = {
+  kind: "train", schemas: null, timer: null, jobId: null, metrics: [], after: 0,
+  epoch: 0, inflight: null, again: false, listing: null, session: null, sessionOk: false,
+  media: [],
+};
 const $ = (sel) => document.querySelector(sel);
 
 function token() { return localStorage.getItem(TOKEN_KEY) || ""; }
+
+// A promise nobody awaits: its failure goes to the banner, never to "unhandled rejection".
+function report(promise) { return promise.catch((err) => banner(String(err))); }
 
 function el(tag, attrs = {}, ...children) {
   const node = document.createElement(tag);
@@ -45,6 +59,28 @@ function fmtNum(v) { return typeof v === "number" ? v.toFixed(2) : "–"; }
 
 // --- the token -----------------------------------------------------------------------------
 
+// The live view's and the replay's cookie, set by an authenticated POST (never a URL).
+function startSession() {
+  state.sessionOk = false;
+  state.session = token()
+    ? api("/session", { method: "POST" }).then((r) => { state.sessionOk = r.ok; return r.ok; })
+      .catch(() => false)
+    : Promise.resolve(false);
+  return state.session;
+}
+
+// A link to a page behind the cookie: followed as is once the cookie is set, else after it is.
+function sessionLink(a) {
+  a.addEventListener("click", (e) => {
+    if (state.sessionOk) return;
+    e.preventDefault();
+    report((state.session || startSession()).then((ok) => {
+      if (!ok) throw new Error("The API refused the token: paste a valid one above.");
+      window.open(a.href, "_blank", "noopener");
+    }));
+  });
+}
+
 function setupToken() {
   const input = $("#token");
   input.value = token();
@@ -54,8 +90,12 @@ function setupToken() {
     localStorage.setItem(TOKEN_KEY, input.value.trim());
     $("#token-state").textContent = "saved";
     banner("");
+    startSession();
     route();
   });
+  if (token()) startSession();
+  sessionLink($("#job-live"));
+  sessionLink($("#job-replay"));
 }
 
 // --- the submit form, built from the server's OpenAPI schema --------------------------------
@@ -202,14 +242,19 @@ async function submit(e) {
   e.preventDefault();
   clearErrors();
   $("#submit-state").textContent = "submitting…";
-  const r = await api("/jobs", { method: "POST", body: JSON.stringify(await payload()) });
-  const data = await r.json().catch(() => ({}));
-  if (r.ok) {
-    $("#submit-state").textContent = `job ${data.id} queued`;
-    refreshJobs();
-  } else {
-    $("#submit-state").textContent = `rejected (HTTP ${r.status})`;
-    showErrors(data.detail);
+  try {
+    const r = await api("/jobs", { method: "POST", body: JSON.stringify(await payload()) });
+    const data = await r.json().catch(() => ({}));
+    if (r.ok) {
+      $("#submit-state").textContent = `job ${data.id} queued`;
+      refreshJobs();
+    } else {
+      $("#submit-state").textContent = `rejected (HTTP ${r.status})`;
+      showErrors(data.detail);
+    }
+  } catch (err) {
+    $("#submit-state").textContent = "not sent";
+    banner(String(err));
   }
 }
 
@@ -219,10 +264,10 @@ function setupForm() {
       document.querySelectorAll(".tab").forEach((t) => t.classList.toggle("active", t === tab));
       state.kind = tab.dataset.kind;
       clearErrors();
-      buildForm();
+      report(buildForm());
     }));
   $("#submit-form").addEventListener("submit", submit);
-  buildForm();
+  report(buildForm());
 }
 
 // --- the job list --------------------------------------------------------------------------
@@ -244,13 +289,30 @@ function jobRow(job) {
   return row;
 }
 
-async function refreshJobs() {
-  if (!token()) { banner("Paste the API token (printed by `rolah serve`, in DATA_DIR/token)."); return; }
-  try {
+// Runs task(current) unless one runs in `slot` already; current() turns false once the page
+// moves on (route() starts a new epoch), and the task must then stop touching the page.
+function single(slot, task) {
+  if (state[slot]) return state[slot];
+  const epoch = state.epoch;
+  const current = () => epoch === state.epoch;
+  const run = task(current)
+    .catch((err) => { if (current()) banner(String(err)); })
+    .finally(() => { if (state[slot] === run) state[slot] = null; });
+  state[slot] = run;
+  return run;
+}
+
+function refreshJobs() {
+  if (!token()) {
+    banner("Paste the API token (`rolah serve` names its file: DATA_DIR/token).");
+    return Promise.resolve();
+  }
+  return single("listing", async (current) => {
     const jobs = await apiJson("/jobs?limit=100");
+    if (!current()) return;
     $("#jobs tbody").replaceChildren(...jobs.items.map(jobRow));
     $("#jobs-empty").hidden = jobs.items.length > 0;
-  } catch (err) { banner(String(err)); }
+  });
 }
 
 // --- the job page --------------------------------------------------------------------------
@@ -277,6 +339,7 @@ function drawCurves(metrics) {
   ctx.clearRect(0, 0, W, H);
   const series = seriesOf(metrics);
   const xs = metrics.map((r) => r.iteration);
+  canvas.dataset.iterations = xs.join(",");  // what is drawn, for the browser tests
   const ys = metrics.flatMap((r) => series.map((s) => s.get(r.data))).filter((v) => typeof v === "number");
   $("#legend").replaceChildren(...series.map((s) => {
     const swatch = el("i"); swatch.style.background = s.color;
@@ -327,12 +390,23 @@ async function blobUrl(url) {
 
 function downloadLink(label, url, filename) {
   const a = el("a", { href: "#", text: label });
-  a.addEventListener("click", async (e) => {
+  a.addEventListener("click", (e) => {
     e.preventDefault();
-    const link = el("a", { href: await blobUrl(url), download: filename });
-    document.body.append(link); link.click(); link.remove();
+    report(blobUrl(url).then((href) => {
+      const link = el("a", { href, download: filename });
+      document.body.append(link); link.click(); link.remove();
+      setTimeout(() => URL.revokeObjectURL(href), 60_000);  // the download has its copy by then
+    }));
   });
   return a;
+}
+
+// The video and images of the job page: their blob URLs are revoked when they are replaced.
+function clearMedia() {
+  for (const url of state.media) URL.revokeObjectURL(url);
+  state.media = [];
+  $("#media").replaceChildren();
+  $("#media").dataset.key = "";
 }
 
 function kvTable(obj, depth = 0) {
@@ -347,9 +421,10 @@ function kvTable(obj, depth = 0) {
   return table;
 }
 
-async function showFiles(job) {
+async function showFiles(job, current) {
   const [checkpoints, artifacts] = await Promise.all([
     apiJson(`/jobs/${job.id}/checkpoints`), apiJson(`/jobs/${job.id}/artifacts`)]);
+  if (!current()) return;
   $("#checkpoints").replaceChildren(...checkpoints.map((c) => el("li", {},
     downloadLink(`iteration ${c.iteration}`, c.download_url, `job-${job.id}-iter-${c.iteration}.pt`),
     el("span", { class: "muted", text: ` id ${c.id}, ${(c.size / 1024).toFixed(0)} KiB` }))));
@@ -358,22 +433,24 @@ async function showFiles(job) {
     el("span", { class: "muted", text: ` ${a.content_type}` }))));
   const replay = $("#job-replay");
   replay.hidden = !artifacts.some((a) => a.name === "rollout.viser");
-  replay.href = `/jobs/${job.id}/replay/?token=${encodeURIComponent(token())}`;
+  replay.href = `/jobs/${job.id}/replay/`;  // the cookie carries the token (startSession)
   const key = artifacts.map((a) => a.id).join(",");
   if ($("#media").dataset.key === key) return;
+  clearMedia();
   $("#media").dataset.key = key;
-  $("#media").replaceChildren();
   for (const a of artifacts) {
-    if (a.content_type === "video/mp4") {
-      const v = el("video", { controls: "", loop: "", muted: "", src: await blobUrl(a.download_url) });
-      $("#media").append(el("p", { class: "muted", text: a.name }), v);
-    } else if (a.content_type === "image/png") {
-      $("#media").append(el("p", { class: "muted", text: a.name }), el("img", { alt: a.name, src: await blobUrl(a.download_url) }));
-    }
+    if (a.content_type !== "video/mp4" && a.content_type !== "image/png") continue;
+    const src = await blobUrl(a.download_url);
+    if (!current()) { URL.revokeObjectURL(src); return; }
+    state.media.push(src);
+    const node = a.content_type === "video/mp4"
+      ? el("video", { controls: "", loop: "", muted: "", src })
+      : el("img", { alt: a.name, src });
+    $("#media").append(el("p", { class: "muted", text: a.name }), node);
   }
 }
 
-function showHead(job) {
+async function showHead(job, current) {
   $("#job-title").textContent = `Job ${job.id}${job.name ? `: ${job.name}` : ""} (${job.kind})`;
   const status = $("#job-status");
   status.textContent = job.cancel_requested && job.status === "running" ? "cancelling" : job.status;
@@ -383,69 +460,84 @@ function showHead(job) {
     ? `iteration ${job.progress.iteration} of ${job.progress.total}` : "";
   const active = job.status === "queued" || job.status === "running";
   $("#job-cancel").hidden = !active || job.cancel_requested;
-  showLiveLink(job);
   $("#job-error").textContent = job.error || "";
   $("#result").replaceChildren(job.result ? kvTable(job.result) : "");
-  const events = apiJson(`/jobs/${job.id}/events`);
-  events.then((rows) => $("#events").replaceChildren(...rows.map((e) =>
-    el("li", { text: `${fmtTime(e.at)}: ${e.from_status || "–"} → ${e.to_status}${e.message ? ` (${e.message})` : ""}` }))));
+  const live = job.kind === "train" && job.status === "running";
+  const [rows, info] = await Promise.all([
+    apiJson(`/jobs/${job.id}/events`), live ? apiJson(`/jobs/${job.id}/live`) : { available: false }]);
+  if (!current()) return;
+  $("#events").replaceChildren(...rows.map((e) =>
+    el("li", { text: `${fmtTime(e.at)}: ${e.from_status || "–"} → ${e.to_status}${e.message ? ` (${e.message})` : ""}` })));
+  const link = $("#job-live");
+  link.hidden = !info.available;
+  if (info.available) link.href = info.url;  // the cookie carries the token (startSession)
 }
 
-async function showLiveLink(job) {
-  const live = $("#job-live");
-  if (!(job.kind === "train" && job.status === "running")) { live.hidden = true; return; }
-  const info = await apiJson(`/jobs/${job.id}/live`);
-  live.hidden = !info.available;
-  if (info.available) live.href = `${info.url}?token=${encodeURIComponent(token())}`;
+// New metrics only: one refresh at a time per page, so `after` and `metrics` are this job's.
+async function showMetrics(id, current) {
+  for (;;) {
+    const page = await apiJson(`/jobs/${id}/metrics?after=${state.after}&limit=${METRICS_PAGE}`);
+    if (!current()) return;
+    const fresh = page.items.filter((r) => r.iteration > state.after);
+    state.metrics.push(...fresh);
+    if (fresh.length) state.after = fresh[fresh.length - 1].iteration;
+    if (page.next_after === null || page.items.length < METRICS_PAGE) break;
+  }
+  drawCurves(state.metrics);
+  drawRanking(state.metrics);
 }
 
-async function refreshJob() {
-  const id = state.jobId;
-  try {
+// One refresh of the job page at a time; `again` (after a cancel) asks for one more at its end.
+function refreshJob(again = false) {
+  if (state.inflight && again) state.again = true;
+  return single("inflight", async (current) => {
+    const id = state.jobId;
     const job = await apiJson(`/jobs/${id}`);
-    if (id !== state.jobId) return;
-    showHead(job);
-    for (;;) {
-      const page = await apiJson(`/jobs/${id}/metrics?after=${state.after}&limit=1000`);
-      state.metrics.push(...page.items);
-      if (page.next_after === null) break;
-      state.after = page.next_after;
-      if (page.items.length < 1000) break;
-    }
-    drawCurves(state.metrics);
-    drawRanking(state.metrics);
-    await showFiles(job);
-  } catch (err) { banner(String(err)); }
+    if (!current()) return;
+    await Promise.all([showHead(job, current), showMetrics(id, current)]);
+    if (!current()) return;
+    await showFiles(job, current);
+  }).then(() => {
+    if (state.again && !state.inflight) { state.again = false; return refreshJob(); }
+    return undefined;
+  });
 }
 
 async function cancelJob() {
-  const r = await api(`/jobs/${state.jobId}/cancel`, { method: "POST" });
-  if (!r.ok) banner(`cancel: HTTP ${r.status}`);
-  refreshJob();
+  try {
+    const r = await api(`/jobs/${state.jobId}/cancel`, { method: "POST" });
+    if (!r.ok) banner(`cancel: HTTP ${r.status}`);
+  } catch (err) { banner(String(err)); }
+  return refreshJob(true);
 }
 
 // --- routing -------------------------------------------------------------------------------
 
 function route() {
   clearInterval(state.timer);
+  state.epoch += 1;  // whatever is in flight for the previous page stops at its next await
+  state.inflight = null; state.listing = null; state.again = false;
   const match = location.hash.match(/^#\/jobs\/(\d+)/);
   $("#page-list").hidden = Boolean(match);
   $("#page-job").hidden = !match;
+  state.metrics = []; state.after = 0;
+  clearMedia();
   if (match) {
     state.jobId = Number(match[1]);
-    state.metrics = []; state.after = 0;
-    $("#media").dataset.key = "";
+    drawCurves(state.metrics); drawRanking(state.metrics);
+    $("#checkpoints").replaceChildren(); $("#artifacts").replaceChildren(); $("#events").replaceChildren();
+    $("#job-live").hidden = true; $("#job-replay").hidden = true;
     refreshJob();
-    state.timer = setInterval(refreshJob, 2000);
+    state.timer = setInterval(() => refreshJob(), 2000);
   } else {
     state.jobId = null;
     refreshJobs();
-    state.timer = setInterval(refreshJobs, 2000);
+    state.timer = setInterval(() => refreshJobs(), 2000);
   }
 }
 
 setupToken();
 setupForm();
-$("#job-cancel").addEventListener("click", cancelJob);
+$("#job-cancel").addEventListener("click", () => { cancelJob(); });
 window.addEventListener("hashchange", route);
 route();

@@ -27,6 +27,8 @@ from server import __version__, queue
 from server.api import errors, public, router
 from server.db import Database, upgrade
 from server.live_proxy import router as live_router
+from server.live_proxy import session as session_router
+from server.logs import install_redaction, quiet
 from server.settings import Settings, ensure_token
 
 log = logging.getLogger("rolah.server")
@@ -34,7 +36,7 @@ FRONTEND = Path(__file__).resolve().parents[1] / "frontend_static"
 
 
 class BodyLimit:
-    """413 for request bodies over `max_bytes`, declared or streamed (PROMISES.md 14)."""
+    """413 for request bodies over `max_bytes`, declared or streamed (docs/promises.md 14)."""
 
     def __init__(self, app: ASGIApp, max_bytes: int) -> None:
         self.app, self.max_bytes = app, max_bytes
@@ -70,7 +72,7 @@ class BodyLimit:
 POLICY_VIOLATION = 1008
 LIVE_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {"description": "the viser page or a file of it", "content": {"*/*": {}}},
-    303: {"description": "?token= moved into a cookie, or the replay's playbackPath added"},
+    303: {"description": "an old link's ?token= moved into the cookie, or playbackPath added"},
     **errors(400, 401, 404, 422, 502),
 }
 """The live-view pages' statuses, for the OpenAPI schema (server/live_proxy.py)."""
@@ -99,7 +101,7 @@ def allowed_hosts(settings: Settings) -> frozenset[str]:
 
 
 class HostAllowlist:
-    """400 (or a closed websocket) for a Host not in `allowed` (DNS rebinding; PROMISES.md 12)."""
+    """400, or a closed websocket, for a Host not in `allowed` (docs/promises.md 12)."""
 
     def __init__(self, app: ASGIApp, allowed: frozenset[str]) -> None:
         self.app, self.allowed = app, allowed
@@ -136,10 +138,12 @@ async def _method_not_allowed(request: Request, exc: Exception) -> JSONResponse:
     """
     assert isinstance(exc, StarletteHTTPException)
     routes = [r for r in request.app.router.routes if not isinstance(r, Mount)]
-    methods = [
-        m for m in METHODS
-        if any(r.matches({**request.scope, "method": m})[0] == Match.FULL for r in routes)
-    ]  # fmt: skip
+
+    def takes(method: str) -> bool:
+        scope = {**request.scope, "method": method}
+        return any(r.matches(scope)[0] == Match.FULL for r in routes)
+
+    methods = [m for m in METHODS if takes(m)]
     allow = ", ".join(methods) or (exc.headers or {}).get("Allow", "")
     return JSONResponse({"detail": exc.detail}, status_code=405, headers={"Allow": allow})
 
@@ -183,12 +187,20 @@ async def _reaper(db: Database, interval_s: float) -> None:
 
 
 def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> FastAPI:
-    """The API app. Migrates the database to head at startup and runs the lease reaper."""
+    """The API app. Migrates the database to head at startup and runs the lease reaper.
+
+    It also puts the token redaction on the logs (server/logs.py), whoever runs it.
+    """
     settings = settings or Settings()
+
+    def migrate() -> None:
+        with quiet("alembic"):  # its INFO lines say nothing a user needs at every start
+            upgrade(db)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        await run_in_threadpool(upgrade, app.state.db)
+        install_redaction(app.state.token)  # again: the server may have set up its logging since
+        await run_in_threadpool(migrate)
         task = asyncio.create_task(_reaper(db, settings.reaper_interval_s)) if run_reaper else None
         yield
         if task is not None:
@@ -202,17 +214,21 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     app.state.settings, app.state.db = settings, db
     app.state.data_root = settings.ensure_data_dir()
     app.state.token = ensure_token(settings)
+    install_redaction(app.state.token)
     app.include_router(public)
     app.include_router(router)
+    app.include_router(session_router, responses=errors(400, 401, 503))
     app.include_router(live_router, responses=LIVE_RESPONSES)
     app.add_exception_handler(OperationalError, _db_busy)
     app.add_exception_handler(RequestValidationError, _invalid_request)
     app.add_exception_handler(405, _method_not_allowed)
     if settings.cors_origins:
         app.add_middleware(
-            CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
             allow_headers=["Authorization", "Content-Type", "Idempotency-Key"],
-        )  # fmt: skip
+        )
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HostAllowlist, allowed=allowed_hosts(settings))  # outermost
     if FRONTEND.is_dir():  # the dashboard, last: every API and live route comes first

@@ -2,25 +2,27 @@
 
 The viser server of a job listens on 127.0.0.1 at the port stored on its row
 (`jobs.live_port`); the browser only ever talks to the API's port. A browser
-cannot put an Authorization header on a websocket, so the token is accepted
-as a bearer header, as the `rolah_token` cookie, or once as `?token=` (which
-sets the cookie, HttpOnly and SameSite=Strict, and redirects to the same
-address without it). Every comparison is `secrets.compare_digest`; websockets
-from another origin are refused (PROMISES.md 12).
+cannot put an Authorization header on a websocket or on a page it opens, so
+the dashboard first calls `POST /api/v1/session` with its bearer header; the
+answer sets the `rolah_token` cookie (HttpOnly, SameSite=Strict, Path=/jobs),
+which the pages here and their websockets then carry. No page puts the token
+in a URL. A `?token=` from an old link is still accepted once: the answer sets
+the cookie and redirects to the same address without it, and server/logs.py
+redacts it from the access log. The check is server/deps.py's `token_problem`
+(constant time); websockets from another origin are refused (docs/promises.md 12).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import secrets
 from pathlib import Path
 from typing import Annotated
 from urllib.parse import urlencode, urlsplit
 
 import httpx
 import websockets
-from fastapi import APIRouter, HTTPException, Request, WebSocket
+from fastapi import APIRouter, Depends, HTTPException, Request, WebSocket
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, RedirectResponse, Response
 from sqlalchemy import select
@@ -29,30 +31,48 @@ from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
 
 from server.db import Database
+from server.deps import COOKIE, require_token, token_problem, unauthorized
 from server.files import FileMismatch, UnsafePath, verified_file
 from server.models import Artifact, Job, JobStatus
 
-COOKIE = "rolah_token"
 RECORDING = "rollout.viser"
 MAX_MESSAGE = 50 * 2**20
 """viser's own websocket message limit."""
 POLICY_VIOLATION = 1008
 JobId = Annotated[int, PathParam(ge=1, le=2**63 - 1)]
 
+COOKIE_PATH = "/jobs"
+"""The cookie goes to the live views and replays only, never to /api/v1 (bearer only)."""
+
 router = APIRouter(tags=["live view"])
+session = APIRouter(prefix="/api/v1", tags=["service"], dependencies=[Depends(require_token)])
 
 
-def presented_token(conn: HTTPConnection) -> str | None:
-    """The token a request carries: bearer header, else cookie, else ?token=."""
-    scheme, _, value = conn.headers.get("authorization", "").partition(" ")
-    if scheme.lower() == "bearer" and value.strip():
-        return value.strip()
-    return conn.cookies.get(COOKIE) or conn.query_params.get("token") or None
+def set_token_cookie(response: Response, request: Request) -> None:
+    response.set_cookie(
+        COOKIE,
+        request.app.state.token,
+        httponly=True,
+        samesite="strict",
+        secure=request.url.scheme == "https",
+        path=COOKIE_PATH,
+    )
+
+
+@session.post("/session", status_code=204, response_class=Response, summary="Browser session")
+def open_session(request: Request) -> Response:
+    """Set the `rolah_token` cookie (HttpOnly, SameSite=Strict, Path=/jobs) for the live views.
+
+    The dashboard calls this with its bearer header before it links to a live
+    view or a replay, so that no URL carries the token.
+    """
+    response = Response(status_code=204)
+    set_token_cookie(response, request)
+    return response
 
 
 def authorized(conn: HTTPConnection) -> bool:
-    given, expected = presented_token(conn), conn.app.state.token
-    return given is not None and secrets.compare_digest(given.encode(), expected.encode())
+    return token_problem(conn, browser=True) is None
 
 
 def same_origin(conn: HTTPConnection) -> bool:
@@ -72,20 +92,19 @@ def live_port(db: Database, job_id: int) -> int:
     return int(job.live_port)
 
 
-def _unauthorized() -> HTTPException:
-    detail = "the live view needs the API token (Authorization header, cookie or ?token=)"
-    return HTTPException(401, detail=detail, headers={"WWW-Authenticate": "Bearer"})
+def check(request: Request) -> None:
+    """401, saying why, unless the request carries the token (header or cookie)."""
+    problem = token_problem(request, browser=True)
+    if problem is not None:
+        raise unauthorized(f"the live view needs the API token: {problem}")
 
 
-def _strip_token(request: Request, job_id: int) -> RedirectResponse:
-    """Set the token cookie and redirect to the same address without ?token=."""
+def _strip_token(request: Request) -> RedirectResponse:
+    """An old `?token=` link: set the cookie, redirect to the same address without it."""
     rest = [(k, v) for k, v in request.query_params.multi_items() if k != "token"]
     url = request.url.path + (f"?{urlencode(rest)}" if rest else "")
     response = RedirectResponse(url, status_code=303)
-    response.set_cookie(
-        COOKIE, request.query_params["token"], httponly=True, samesite="strict",
-        path=f"/jobs/{job_id}",
-    )  # fmt: skip
+    set_token_cookie(response, request)
     return response
 
 
@@ -97,11 +116,10 @@ def live_root(job_id: JobId, request: Request) -> RedirectResponse:
 
 @router.get("/jobs/{job_id}/live/{path:path}", summary="A running job's viser page")
 async def live_page(job_id: JobId, path: str, request: Request) -> Response:
-    """The job's viser page and its files (token as header, cookie or ?token=)."""
-    if not authorized(request):
-        raise _unauthorized()
+    """The job's viser page and its files (token as bearer header or cookie)."""
+    check(request)
     if "token" in request.query_params:
-        return _strip_token(request, job_id)
+        return _strip_token(request)
     port = await run_in_threadpool(live_port, request.app.state.db, job_id)
     upstream = f"http://127.0.0.1:{port}/{path}"
     try:
@@ -129,9 +147,12 @@ async def live_socket(websocket: WebSocket, job_id: JobId, path: str = "") -> No
     protocols = websocket.scope.get("subprotocols") or []
     try:
         upstream = await websockets.connect(
-            f"ws://127.0.0.1:{port}/", subprotocols=protocols, max_size=MAX_MESSAGE,
-            compression=None, open_timeout=10,
-        )  # fmt: skip
+            f"ws://127.0.0.1:{port}/",
+            subprotocols=protocols,
+            max_size=MAX_MESSAGE,
+            compression=None,
+            open_timeout=10,
+        )
     except (OSError, TimeoutError, websockets.InvalidHandshake):
         await websocket.close(code=1011, reason="live view unreachable")
         return
@@ -201,10 +222,9 @@ def recording_artifact(db: Database, job_id: int) -> Artifact:
 @router.get("/jobs/{job_id}/replay/", summary="A job's last rollout, replayed by viser")
 def replay_page(job_id: JobId, request: Request) -> Response:
     """The stock viser client, playing the job's rollout.viser (same token rules)."""
-    if not authorized(request):
-        raise _unauthorized()
+    check(request)
     if "token" in request.query_params:
-        return _strip_token(request, job_id)
+        return _strip_token(request)
     recording_artifact(request.app.state.db, job_id)
     if "playbackPath" not in request.query_params:
         target = f"/jobs/{job_id}/replay/?playbackPath=/jobs/{job_id}/replay/{RECORDING}"
@@ -214,8 +234,7 @@ def replay_page(job_id: JobId, request: Request) -> Response:
 
 @router.get(f"/jobs/{{job_id}}/replay/{RECORDING}", include_in_schema=False)
 def replay_recording(job_id: JobId, request: Request) -> FileResponse:
-    if not authorized(request):
-        raise _unauthorized()
+    check(request)
     row = recording_artifact(request.app.state.db, job_id)
     try:
         path = verified_file(request.app.state.data_root, row.path, row.size, row.sha256)

@@ -1,9 +1,13 @@
 """`rolah serve`: the API (uvicorn) and N worker processes, stopped together.
 
-The parent process migrates the database, creates the token (printed once),
-starts `rolah worker` children, runs uvicorn with the lease reaper in its
-lifespan, restarts a worker that dies, and on SIGINT/SIGTERM stops uvicorn,
-sends SIGTERM to every worker, waits `--grace` seconds, then SIGKILLs the rest.
+The parent process migrates the database (alembic kept quiet), creates the
+token file if there is none, binds the port, starts `rolah worker` children,
+runs uvicorn with the lease reaper in its lifespan, restarts a worker that
+dies, and on SIGINT/SIGTERM stops uvicorn, sends SIGTERM to every worker,
+waits `--grace` seconds, then SIGKILLs the rest. Once it listens it prints a
+short summary (URL, token file, workers); at `--log-level INFO` uvicorn's own
+start-up lines are left out, and every log line has its tokens redacted
+(server/logs.py).
 """
 
 from __future__ import annotations
@@ -12,19 +16,27 @@ import argparse
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from types import FrameType
+from typing import TYPE_CHECKING
 
+from server.logs import install_redaction, quiet
 from server.settings import (
     SETTING_FLAGS,
+    TOKEN_FILE,
     Settings,
     add_setting_flags,
     ensure_token,
     parse_command,
 )
+
+if TYPE_CHECKING:
+    import uvicorn
 
 log = logging.getLogger("rolah.serve")
 
@@ -67,7 +79,7 @@ class Supervisor:
     def _spawn(self) -> subprocess.Popen[bytes]:
         cmd = [sys.executable, "-m", "worker.runner", "--log-level", self.log_level]
         child = subprocess.Popen(cmd, env=self._env(), start_new_session=True)
-        log.info("started worker pid %s", child.pid)
+        log.debug("started worker pid %s", child.pid)
         return child
 
     def start(self) -> None:
@@ -100,6 +112,44 @@ class Supervisor:
                 child.wait()
 
 
+def url_of(settings: Settings, sock: socket.socket) -> str:
+    """The address to open: the bound port; a wildcard bind shown as 127.0.0.1."""
+    host = settings.host if settings.host not in ("0.0.0.0", "::", "") else "127.0.0.1"
+    host = f"[{host}]" if ":" in host else host
+    return f"http://{host}:{sock.getsockname()[1]}/"
+
+
+def summary(settings: Settings, url: str, supervisor: Supervisor) -> str:
+    """What a user needs once the server listens, and nothing else."""
+    if settings.token:
+        token = "ROLAH_TOKEN (from the environment)"
+    else:
+        token = str(settings.data_dir.resolve() / TOKEN_FILE)
+    pids = ", ".join(str(c.pid) for c in supervisor.children)
+    workers = f"{supervisor.count} (pid {pids})" if pids else "none (--workers 0)"
+    return (
+        f"rolah serve is up at {url}\n"
+        f"  dashboard  {url}  (paste the token once)\n"
+        f"  API        {url}api/v1  (Authorization: Bearer TOKEN; docs at {url}docs)\n"
+        f"  token      {token}\n"
+        f"  workers    {workers}\n"
+        f"  data       {settings.data_dir.resolve()}"
+    )
+
+
+def listening_server(config: uvicorn.Config, on_started: Callable[[], None]) -> uvicorn.Server:
+    """uvicorn's Server, calling `on_started` once it listens (after the app's startup)."""
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+            await super().startup(sockets)
+            if self.started:
+                on_started()
+
+    return Server(config)
+
+
 def run(settings: Settings, workers: int, grace: float, log_level: str) -> int:
     import uvicorn
 
@@ -107,10 +157,19 @@ def run(settings: Settings, workers: int, grace: float, log_level: str) -> int:
     from server.db import Database, upgrade
 
     db = Database(settings.resolved_database_url, settings.busy_timeout_ms)
-    upgrade(db)
+    with quiet("alembic"):
+        upgrade(db)
     db.dispose()
-    ensure_token(settings)
+    token = ensure_token(settings)
     app = create_app(settings)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=log_level.lower()
+    )
+    install_redaction(token)  # after uvicorn.Config, which replaces uvicorn's handlers
+    if log_level == "INFO":  # its start and stop lines; the summary below says what matters
+        logging.getLogger("uvicorn.error").setLevel(logging.WARNING)
+    sock = config.bind_socket()  # before the workers start: a port in use stops here
+    url = url_of(settings, sock)
     supervisor = Supervisor(settings, workers, log_level)
     supervisor.start()
     signals: list[int] = []
@@ -118,13 +177,14 @@ def run(settings: Settings, workers: int, grace: float, log_level: str) -> int:
     def remember(signum: int, _frame: FrameType | None) -> None:
         signals.append(signum)  # uvicorn re-raises the signal it handled after it stops
 
+    def announce() -> None:
+        log.info("%s", summary(settings, url, supervisor))
+
     previous = {s: signal.signal(s, remember) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        config = uvicorn.Config(
-            app, host=settings.host, port=settings.port, log_level=log_level.lower()
-        )
-        uvicorn.Server(config).run()
+        listening_server(config, announce).run(sockets=[sock])
     finally:
+        sock.close()
         supervisor.stop(grace)
         for s, handler in previous.items():
             signal.signal(s, handler)

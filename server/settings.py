@@ -75,7 +75,11 @@ class Settings(BaseSettings):
 
 
 def ensure_token(settings: Settings, announce: bool = True) -> str:
-    """The bearer token: ROLAH_TOKEN, else `<data_dir>/token`, else a new one (printed once)."""
+    """The bearer token: ROLAH_TOKEN, else `<data_dir>/token`, else a new one written there.
+
+    A new token's path is printed, never the token: a server's output ends up in
+    logs (docs/promises.md 12); `cat` the file to read it.
+    """
     if settings.token:
         return settings.token
     path = settings.ensure_data_dir() / TOKEN_FILE
@@ -89,7 +93,7 @@ def ensure_token(settings: Settings, announce: bool = True) -> str:
     with os.fdopen(fd, "w") as f:
         f.write(token + "\n")
     if announce:
-        print(f"rolah: generated API token (stored in {path}):\n{token}", file=sys.stderr)
+        print(f"rolah: generated a new API token in {path} (mode 600)", file=sys.stderr)
     return token
 
 

@@ -1,4 +1,8 @@
-"""The live-view proxy: refuses requests and websockets without the token, relays with it."""
+"""The live-view proxy: refuses requests and websockets without the token, relays with it.
+
+The browser's way in is the cookie that `POST /api/v1/session` sets from a bearer
+header (server/live_proxy.py); no URL carries the token.
+"""
 
 from __future__ import annotations
 
@@ -98,16 +102,51 @@ def test_page_is_proxied_with_the_token(app_client: Any, viser_port: int) -> Non
     assert r.headers["cache-control"] == "no-store"
 
 
-def test_query_token_sets_a_cookie_and_redirects_without_it(
+def cookie_attributes(header: str) -> set[str]:
+    return {part.strip().lower() for part in header.split(";")[1:]}
+
+
+@pytest.mark.promise(12)
+def test_the_session_sets_an_httponly_strict_cookie_for_the_pages(
     app_client: Any, viser_port: int
 ) -> None:
     client, db = app_client
     job = running_job(db, viser_port)
-    r = client.get(f"/jobs/{job}/live/?token={TOKEN}", follow_redirects=False)
-    assert r.status_code == 303 and r.headers["location"] == f"/jobs/{job}/live/"
-    cookie = r.headers["set-cookie"]
-    assert "HttpOnly" in cookie and "SameSite=strict" in cookie and f"Path=/jobs/{job}" in cookie
+    assert client.post("/api/v1/session").status_code == 401
+    assert client.post("/api/v1/session", headers=bearer("wrong")).status_code == 401
+    assert "rolah_token" not in client.cookies
+    r = client.post("/api/v1/session", headers=bearer())
+    assert r.status_code == 204 and not r.content
+    assert {"httponly", "samesite=strict", "path=/jobs"} <= cookie_attributes(
+        r.headers["set-cookie"]
+    )
+    assert client.get(f"/jobs/{job}/live/").status_code == 200  # the cookie, no header
+    assert client.get("/api/v1/jobs").status_code == 401  # the API takes the header only
+
+
+def test_an_old_query_token_link_sets_the_cookie_and_redirects_without_it(
+    app_client: Any, viser_port: int
+) -> None:
+    client, db = app_client
+    job = running_job(db, viser_port)
+    r = client.get(f"/jobs/{job}/live/?token={TOKEN}&x=1", follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"] == f"/jobs/{job}/live/?x=1"
+    assert {"httponly", "samesite=strict", "path=/jobs"} <= cookie_attributes(
+        r.headers["set-cookie"]
+    )
     assert client.get(f"/jobs/{job}/live/").status_code == 200  # the cookie now
+
+
+def test_both_checks_are_one_function(app_client: Any, viser_port: int) -> None:
+    """The API's bearer check and the pages' check agree on the same header."""
+    client, db = app_client
+    job = running_job(db, viser_port)
+    for header, ok in [(bearer(), True), (bearer("wrong"), False), ({"Authorization": "x"}, False)]:
+        api = client.get(f"/api/v1/jobs/{job}", headers=header).status_code
+        page = client.get(f"/jobs/{job}/live/", headers=header).status_code
+        assert (api == 200, page == 200) == (ok, ok), header
+    client.cookies.set("rolah_token", TOKEN)  # a cookie does not override a wrong header
+    assert client.get(f"/jobs/{job}/live/", headers=bearer("wrong")).status_code == 401
 
 
 def test_websocket_is_relayed_with_the_cookie(app_client: Any, viser_port: int) -> None:
