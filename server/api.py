@@ -347,7 +347,8 @@ def download_artifact(
 
 @router.get("/workers", response_model=list[WorkerPublic], tags=["service"])
 def list_workers(db: DbDep, settings: SettingsDep) -> list[WorkerPublic]:
-    """Worker processes and their last heartbeat; `alive` if seen within one lease."""
+    """Worker processes and their last heartbeat; `alive`: not stopped or lost, and seen within
+    one lease (the reaper marks the others lost)."""
     now = time.time()
     with db.read() as s:
         rows = s.scalars(select(Worker).order_by(Worker.started_at)).all()
@@ -355,7 +356,7 @@ def list_workers(db: DbDep, settings: SettingsDep) -> list[WorkerPublic]:
 
 
 def _worker_public(w: Worker, now: float, lease_s: float) -> WorkerPublic:
-    alive = w.state != "stopped" and now - w.last_seen_at <= lease_s
+    alive = queue.worker_alive(w, now, lease_s)
     data: dict[str, Any] = {c: getattr(w, c) for c in WorkerPublic.model_fields if c != "alive"}
     return WorkerPublic(**data, alive=alive)
 

@@ -1,4 +1,4 @@
-"""Files the service wrote, served by id only (PROMISES.md 13).
+"""Files the service wrote, served by id only (docs/promises.md, promise 13).
 
 A row's path is relative to the data dir; it must resolve inside it, with no
 symlink anywhere on the way, to a regular file of the registered size and
@@ -59,7 +59,3 @@ def verified_file(root: Path, relative: str, size: int, sha256: str) -> Path:
     if sha256_file(path) != sha256:
         raise FileMismatch(f"{relative}: sha256 on disk differs from the registered one")
     return path
-
-
-def relative_to_root(root: Path, path: Path) -> str:
-    return str(path.resolve().relative_to(root.resolve()))

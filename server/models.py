@@ -38,6 +38,16 @@ class JobStatus(enum.StrEnum):
 TERMINAL = (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
 
 
+class WorkerState(enum.StrEnum):
+    idle = "idle"
+    busy = "busy"
+    stopped = "stopped"
+    """Exited cleanly."""
+    lost = "lost"
+    """Not seen within a lease (`queue.worker_alive`); set by the reaper, undone by the
+    worker's next heartbeat."""
+
+
 class JobKind(enum.StrEnum):
     train = "train"
     evaluate = "evaluate"
@@ -143,6 +153,7 @@ class Worker(Base):
     hostname: Mapped[str] = mapped_column(String(255))
     pid: Mapped[int] = mapped_column(Integer)
     state: Mapped[str] = mapped_column(String(16))
+    """A WorkerState."""
     job_id: Mapped[int | None] = mapped_column(Integer)
     started_at: Mapped[float] = mapped_column(Float)
     last_seen_at: Mapped[float] = mapped_column(Float)

@@ -1,7 +1,8 @@
 """The job queue as plain functions over the database (procrastinate's shape).
 
 enqueue, claim, heartbeat, finish, release, request_cancel, reap, and the
-fenced effects record_metric / record_checkpoint / record_artifact. Every
+fenced effects record_metric / record_checkpoint / record_artifact /
+set_live_port. Every
 write a worker makes is conditional on its `Lease` (job id, attempt, lease
 token) and the job still running: a worker whose lease was taken over gets
 `LeaseLost` and must stop. This module imports no FastAPI, so a worker never
@@ -39,7 +40,11 @@ from server.models import (
     JobStatus,
     Metric,
     Worker,
+    WorkerState,
 )
+from server.settings import Settings
+
+DEFAULT_LEASE_S: float = Settings.model_fields["lease_s"].default
 
 
 class QueueError(Exception):
@@ -87,9 +92,13 @@ def _event(
     s: Session, job_id: int, old: str | None, new: str, attempt: int, at: float, msg: str | None
 ) -> None:
     values = {
-        "job_id": job_id, "from_status": old, "to_status": new, "attempt": attempt, "at": at,
+        "job_id": job_id,
+        "from_status": old,
+        "to_status": new,
+        "attempt": attempt,
+        "at": at,
         "message": msg,
-    }  # fmt: skip
+    }
     s.execute(insert(EVENTS), values)
 
 
@@ -136,11 +145,21 @@ def enqueue(
                 if (queued or 0) >= max_queued:
                     raise QueueFull(f"{queued} jobs queued; the limit is {max_queued}")
             job = Job(
-                kind=kind, spec=spec, name=name, status=JobStatus.queued, attempt=0,
-                crash_count=0, max_retries=max_retries, cancel_requested=False, iteration=0,
-                total_iterations=total_iterations, idempotency_key=idempotency_key,
-                request_hash=request_hash, created_at=t, updated_at=t,
-            )  # fmt: skip
+                kind=kind,
+                spec=spec,
+                name=name,
+                status=JobStatus.queued,
+                attempt=0,
+                crash_count=0,
+                max_retries=max_retries,
+                cancel_requested=False,
+                iteration=0,
+                total_iterations=total_iterations,
+                idempotency_key=idempotency_key,
+                request_hash=request_hash,
+                created_at=t,
+                updated_at=t,
+            )
             s.add(job)
             s.flush()
             _event(s, job.id, None, JobStatus.queued, 0, t, "submitted")
@@ -206,7 +225,7 @@ def claim(
             live_port=None,  # a previous attempt's live view is gone
             updated_at=t,
             started_at=func.coalesce(JOBS.c.started_at, t),
-        )  # fmt: skip
+        )
         .returning(*JOBS.c)
     )
     with db.write() as s:
@@ -240,9 +259,16 @@ def finish(
     t = _now(now)
     with db.write() as s:
         _touch(
-            s, lease, t, status=status, error=error, result=result, finished_at=t,
-            lease_token=None, lease_expires_at=None,
-        )  # fmt: skip
+            s,
+            lease,
+            t,
+            status=status,
+            error=error,
+            result=result,
+            finished_at=t,
+            lease_token=None,
+            lease_expires_at=None,
+        )
         _event(s, lease.job_id, JobStatus.running, status, lease.attempt, t, error)
 
 
@@ -254,6 +280,12 @@ def release(db: Database, lease: Lease, reason: str, now: float | None = None) -
         _event(s, lease.job_id, JobStatus.running, JobStatus.queued, lease.attempt, t, reason)
 
 
+def set_live_port(db: Database, lease: Lease, port: int | None, now: float | None = None) -> None:
+    """Put the running attempt's live-view port on its job row (None: there is none now)."""
+    with db.write() as s:
+        _touch(s, lease, _now(now), live_port=port)
+
+
 def record_metric(
     db: Database, lease: Lease, iteration: int, data: dict[str, Any], now: float | None = None
 ) -> bool:
@@ -262,9 +294,12 @@ def record_metric(
     with db.write() as s:
         _touch(s, lease, t, iteration=iteration)
         values = {
-            "job_id": lease.job_id, "iteration": iteration, "attempt": lease.attempt,
-            "data": data, "created_at": t,
-        }  # fmt: skip
+            "job_id": lease.job_id,
+            "iteration": iteration,
+            "attempt": lease.attempt,
+            "data": data,
+            "created_at": t,
+        }
         stmt = _insert_ignore(s, Metric, values, ["job_id", "iteration"])
         return bool(cast(CursorResult[Any], s.execute(stmt)).rowcount)
 
@@ -309,9 +344,14 @@ def record_checkpoint(
             s.delete(old)
             s.flush()
         row = Checkpoint(
-            job_id=lease.job_id, iteration=iteration, attempt=lease.attempt, path=path,
-            size=size, sha256=sha256, created_at=t,
-        )  # fmt: skip
+            job_id=lease.job_id,
+            iteration=iteration,
+            attempt=lease.attempt,
+            path=path,
+            size=size,
+            sha256=sha256,
+            created_at=t,
+        )
         s.add(row)
     return row, replaced
 
@@ -350,9 +390,15 @@ def record_artifact(
         _touch(s, lease, t)
         s.execute(delete(Artifact).where(Artifact.job_id == lease.job_id, Artifact.name == name))
         row = Artifact(
-            job_id=lease.job_id, name=name, attempt=lease.attempt, path=path, size=size,
-            sha256=sha256, content_type=content_type, created_at=t,
-        )  # fmt: skip
+            job_id=lease.job_id,
+            name=name,
+            attempt=lease.attempt,
+            path=path,
+            size=size,
+            sha256=sha256,
+            content_type=content_type,
+            created_at=t,
+        )
         s.add(row)
     return row
 
@@ -391,10 +437,13 @@ class Reaped:
     new_status: JobStatus
 
 
-def reap(db: Database, now: float | None = None) -> list[Reaped]:
+def reap(
+    db: Database, now: float | None = None, *, lease_s: float = DEFAULT_LEASE_S
+) -> list[Reaped]:
     """Re-queue running jobs whose lease expired; fail them past their retry cap.
 
-    A job with a cancel request is cancelled, never retried.
+    A job with a cancel request is cancelled, never retried. Workers not alive
+    (`worker_alive`, with the service's `lease_s`) are marked lost.
     """
     t = _now(now)
     out: list[Reaped] = []
@@ -406,8 +455,8 @@ def reap(db: Database, now: float | None = None) -> list[Reaped]:
             out.append(_reap_one(s, job, t))
         s.execute(
             update(Worker)
-            .where(Worker.state != "stopped", Worker.last_seen_at < t - 600)
-            .values(state="lost")
+            .where(Worker.state.not_in(GONE), Worker.last_seen_at < _seen_since(t, lease_s))
+            .values(state=WorkerState.lost)
         )
     return out
 
@@ -433,18 +482,32 @@ def _reap_one(s: Session, job: Job, t: float) -> Reaped:
 # --- workers ----------------------------------------------------------------------------
 
 
+GONE = (WorkerState.stopped, WorkerState.lost)
+
+
+def _seen_since(now: float, lease_s: float) -> float:
+    """A live worker was seen at or after this time: it heartbeats every third of a lease, so
+    one that missed a whole lease is gone (its job's lease has expired as well)."""
+    return now - lease_s
+
+
+def worker_alive(worker: Worker, now: float, lease_s: float) -> bool:
+    """The one definition of a live worker: not stopped or lost, and seen within one lease."""
+    return worker.state not in GONE and worker.last_seen_at >= _seen_since(now, lease_s)
+
+
 def worker_seen(
     db: Database,
     worker_id: str,
     *,
     hostname: str,
     pid: int,
-    state: str,
+    state: WorkerState | str,
     job_id: int | None,
     now: float | None = None,
 ) -> None:
-    """Upsert the worker's heartbeat row."""
-    t = _now(now)
+    """Upsert the worker's heartbeat row; `state` must be a WorkerState (or its value)."""
+    t, state = _now(now), WorkerState(state)
     with db.write() as s:
         row = s.get(Worker, worker_id)
         if row is None:

@@ -1,137 +1,37 @@
 """Running one claimed job: training through HerdTrainer, evaluation through evaluate_checkpoint.
 
 Every effect goes through the fenced queue functions with the job's lease;
-`JobContext.check()` raises `Cancelled` or `Stopping` between iterations.
-Checkpoints land in DATA_DIR/jobs/<id>/checkpoints/ (file names carry the
-attempt, so a fenced-out worker can only clobber its own files); a row is
-committed only after the file is complete (PROMISES.md 9).
+`JobContext.check()` (worker.context) raises `Cancelled` or `Stopping` between
+iterations. Checkpoints land in DATA_DIR/jobs/<id>/checkpoints/ (file names
+carry the attempt, so a fenced-out worker can only clobber its own files); a
+row is committed only after the file is complete (docs/promises.md, promise 9).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import math
-import mimetypes
 import os
 import shutil
-import threading
-import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, ParamSpec, TypeVar
-
-from sqlalchemy.exc import OperationalError
+from typing import Any
 
 import worker.live  # noqa: F401  (MUJOCO_GL=egl by default, before MuJoCo loads)
 from server import queue
-from server.db import Database
 from server.files import FileMismatch, UnsafePath, sha256_file, verified_file
-from server.models import Checkpoint, Job
-from server.settings import Settings
-
-T = TypeVar("T")
-P = ParamSpec("P")
-RETRIES = 5
+from server.models import Checkpoint, JobKind
+from worker.context import DiskFull, JobContext, check_quota, register_artifacts, retry_while_busy
+from worker.rl.jsonsafe import json_safe
 
 log = logging.getLogger("rolah.worker")
 
 
-class Cancelled(Exception):
-    """The job's cancel flag was seen."""
-
-
-class Stopping(Exception):
-    """The worker was asked to stop (SIGTERM/SIGINT); the job goes back to the queue."""
-
-
-class DiskFull(RuntimeError):
-    """Too little free disk to write a checkpoint safely, or the data-dir quota is reached."""
-
-
-def check_quota(ctx: JobContext, incoming: int, what: str) -> None:
-    """Refuse `incoming` new bytes that would take the registered files past the quota."""
-    quota_mb = ctx.settings.data_quota_mb
-    if quota_mb <= 0:
-        return
-    used = durable(queue.registered_bytes, ctx.db)
-    if used + incoming > quota_mb * 2**20:
-        raise DiskFull(
-            f"data-dir quota of {quota_mb} MB (ROLAH_DATA_QUOTA_MB) reached: {used / 2**20:.1f} MB "
-            f"registered, {what} needs {incoming / 2**20:.1f} MB more; "
-            "the last committed checkpoint is intact"
-        )
-
-
-@dataclass
-class JobContext:
-    """One attempt of one job, shared by the main thread and the heartbeat thread."""
-
-    db: Database
-    settings: Settings
-    root: Path
-    lease: queue.Lease
-    job: Job
-    cancel: threading.Event = field(default_factory=threading.Event)
-    lost: threading.Event = field(default_factory=threading.Event)
-    stop: threading.Event = field(default_factory=threading.Event)
-    interruptible: bool = False
-
-    def check(self) -> None:
-        if self.lost.is_set():
-            raise queue.LeaseLost(f"job {self.lease.job_id}: lease lost")
-        if self.cancel.is_set():
-            raise Cancelled()
-        if self.stop.is_set():
-            raise Stopping()
-
-    @contextlib.contextmanager
-    def interrupt_window(self) -> Iterator[None]:
-        """Mark a stretch (an iteration, an evaluation) that a signal may abort."""
-        self.interruptible = True
-        try:
-            yield
-        finally:
-            self.interruptible = False
-
-    def job_dir(self, *parts: str) -> Path:
-        path = self.root.joinpath("jobs", str(self.job.id), *parts)
-        path.mkdir(parents=True, exist_ok=True)
-        return path
-
-
-def durable(call: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
-    """Run a queue write, retrying while the database stays busy past busy_timeout."""
-    for attempt in range(RETRIES):
-        try:
-            return call(*args, **kwargs)
-        except OperationalError as e:
-            busy = "locked" in str(e).lower() or "busy" in str(e).lower()
-            if not busy or attempt == RETRIES - 1:
-                raise
-            time.sleep(0.5 * 2**attempt)
-    raise AssertionError("unreachable")
-
-
-def finite(value: Any) -> Any:
-    """JSON-safe copy: NaN and infinities become None (the API emits strict JSON)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [finite(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):  # numpy scalars
-        return finite(value.item())
-    return value
-
-
 def run_job(ctx: JobContext) -> dict[str, Any]:
     """Run the job to its end; returns its result. Raises Cancelled, Stopping, LeaseLost."""
-    if ctx.job.kind == "train":
+    if ctx.job.kind == JobKind.train:
         return run_train(ctx)
-    if ctx.job.kind == "evaluate":
+    if ctx.job.kind == JobKind.evaluate:
         return run_evaluate(ctx)
     raise ValueError(f"unknown job kind {ctx.job.kind!r}")
 
@@ -162,9 +62,9 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
             ctx.check()
             with ctx.interrupt_window():
                 metrics = trainer.run_iteration()
-            last = finite(metrics.to_dict())
+            last = json_safe(metrics.to_dict())
             iteration = int(last["iteration"])
-            durable(queue.record_metric, ctx.db, ctx.lease, iteration, last)
+            retry_while_busy(queue.record_metric, ctx.db, ctx.lease, iteration, last)
             live.on_iteration(last, trainer)
             if iteration % config.checkpoint_interval == 0 or iteration >= config.iterations:
                 save_checkpoint(ctx, trainer.save_checkpoint, iteration)
@@ -176,7 +76,7 @@ def remove_unregistered_checkpoints(ctx: JobContext) -> list[str]:
     """Files a killed attempt left in the job's checkpoint folder: temp files of a torn save
     and files renamed but never committed. Never served; removed so retention bounds disk."""
     folder = ctx.job_dir("checkpoints")
-    registered = durable(queue.checkpoint_paths, ctx.db, ctx.job.id)
+    registered = retry_while_busy(queue.checkpoint_paths, ctx.db, ctx.job.id)
     removed = []
     for path in folder.iterdir():
         if path.is_file() and str(path.relative_to(ctx.root)) not in registered:
@@ -214,10 +114,12 @@ def save_checkpoint(ctx: JobContext, save: Callable[[str], None], iteration: int
         raise
     relative = str(path.relative_to(ctx.root))
     size, digest = path.stat().st_size, sha256_file(path)
-    row, replaced = durable(
+    row, replaced = retry_while_busy(
         queue.record_checkpoint, ctx.db, ctx.lease, iteration, relative, size, digest
     )
-    stale = durable(queue.prune_checkpoints, ctx.db, ctx.lease, ctx.settings.keep_checkpoints)
+    stale = retry_while_busy(
+        queue.prune_checkpoints, ctx.db, ctx.lease, ctx.settings.keep_checkpoints
+    )
     for old in [p for p in [replaced, *stale] if p]:
         with contextlib.suppress(FileNotFoundError):
             os.remove(ctx.root / old)
@@ -243,7 +145,7 @@ def run_evaluate(ctx: JobContext) -> dict[str, Any]:
     with ctx.interrupt_window():
         result = evaluate_checkpoint(str(path), tests, str(out_dir), progress)
     register_artifacts(ctx, out_dir)
-    return dict(finite(result))
+    return dict(json_safe(result))
 
 
 def _checkpoint_by_id(ctx: JobContext, checkpoint_id: int) -> Path:
@@ -252,21 +154,3 @@ def _checkpoint_by_id(ctx: JobContext, checkpoint_id: int) -> Path:
     if row is None:
         raise RuntimeError(f"checkpoint {checkpoint_id} no longer exists")
     return _verified_checkpoint(ctx, row)
-
-
-def register_artifacts(ctx: JobContext, out_dir: Path) -> int:
-    """Register every regular file under out_dir (symlinks skipped) as an artifact."""
-    files = [p for p in sorted(out_dir.rglob("*")) if p.is_file() and not p.is_symlink()]
-    try:
-        check_quota(ctx, sum(p.stat().st_size for p in files), f"{len(files)} artifact files")
-    except DiskFull:
-        shutil.rmtree(out_dir, ignore_errors=True)
-        raise
-    count = 0
-    for path in files:
-        kind = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
-        name, relative = path.relative_to(out_dir).as_posix(), str(path.relative_to(ctx.root))
-        size, digest = path.stat().st_size, sha256_file(path)
-        durable(queue.record_artifact, ctx.db, ctx.lease, name, relative, size, digest, kind)
-        count += 1
-    return count

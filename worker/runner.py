@@ -27,9 +27,10 @@ from sqlalchemy.exc import OperationalError
 
 from server import queue
 from server.db import Database
-from server.models import JobStatus
+from server.models import JobStatus, WorkerState
 from server.settings import Settings, add_setting_flags, parse_command
-from worker.jobs import Cancelled, JobContext, Stopping, durable, run_job
+from worker.context import Cancelled, JobContext, Stopping, retry_while_busy
+from worker.jobs import run_job
 
 log = logging.getLogger("rolah.worker")
 
@@ -57,7 +58,7 @@ class Runner:
 
     def run(self, *, once: bool = False, max_jobs: int | None = None) -> int:
         """Claim and run jobs until stopped; `once`: return when the queue is empty."""
-        self._seen("idle")
+        self._seen(WorkerState.idle)
         beat = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
         beat.start()
         try:
@@ -77,19 +78,19 @@ class Runner:
         finally:
             self.stopping.set()
             beat.join(timeout=5)
-            self._seen("stopped")
+            self._seen(WorkerState.stopped)
             self.db.dispose()
         return 0
 
     def _reap_if_due(self) -> int:
         """Idle workers reap expired leases too (at most every reaper interval), so killed
-        workers' jobs come back even with no API process running (PROMISES.md 2)."""
+        workers' jobs come back even with no API process running (docs/promises.md, promise 2)."""
         now = time.monotonic()
         if now - self.last_reap < self.settings.reaper_interval_s:
             return 0
         self.last_reap = now
         try:
-            reaped = queue.reap(self.db)
+            reaped = queue.reap(self.db, lease_s=self.settings.lease_s)
         except OperationalError as e:  # busy: the next idle round tries again
             log.warning("reap: %s", e)
             return 0
@@ -108,7 +109,7 @@ class Runner:
         """Run one claimed job to a final state (or give it back when stopping)."""
         ctx = JobContext(self.db, self.settings, self.root, lease, job)
         self.current = ctx
-        self._seen("busy", job.id)
+        self._seen(WorkerState.busy, job.id)
         log.info("job %s attempt %s: started", job.id, lease.attempt)
         try:
             self._finish(ctx, JobStatus.succeeded, result=run_job(ctx))
@@ -126,18 +127,18 @@ class Runner:
             self._finish(ctx, JobStatus.failed, error=f"{type(e).__name__}: {e}")
         finally:
             self.current = None
-            self._seen("idle")
+            self._seen(WorkerState.idle)
 
     def _finish(self, ctx: JobContext, status: JobStatus, **kw: Any) -> None:
         try:
-            durable(queue.finish, self.db, ctx.lease, status, **kw)
+            retry_while_busy(queue.finish, self.db, ctx.lease, status, **kw)
             log.info("job %s: %s", ctx.lease.job_id, status)
         except queue.LeaseLost as e:
             log.warning("job %s: cannot finish as %s: %s", ctx.lease.job_id, status, e)
 
     def _give_back(self, ctx: JobContext) -> None:
         with contextlib.suppress(queue.LeaseLost):
-            durable(queue.release, self.db, ctx.lease, f"worker {self.id} stopping")
+            retry_while_busy(queue.release, self.db, ctx.lease, f"worker {self.id} stopping")
 
     # --- heartbeat thread ---------------------------------------------------------------
 
@@ -147,7 +148,7 @@ class Runner:
         while not self.stopping.wait(period):
             self._check_parent()
             ctx = self.current
-            self._seen("busy" if ctx else "idle", ctx.job.id if ctx else None)
+            self._seen(WorkerState.busy if ctx else WorkerState.idle, ctx.job.id if ctx else None)
             if ctx is None:
                 cancel_seen = None
                 continue
@@ -183,12 +184,16 @@ class Runner:
         elif waited >= self.settings.cancel_grace_s / 2 and ctx.interruptible and self.owns_signals:
             os.kill(os.getpid(), signal.SIGUSR1)
 
-    def _seen(self, state: str, job_id: int | None = None) -> None:
+    def _seen(self, state: WorkerState, job_id: int | None = None) -> None:
         try:
             queue.worker_seen(
-                self.db, self.id, hostname=socket.gethostname(), pid=os.getpid(),
-                state=state, job_id=job_id,
-            )  # fmt: skip
+                self.db,
+                self.id,
+                hostname=socket.gethostname(),
+                pid=os.getpid(),
+                state=state,
+                job_id=job_id,
+            )
         except OperationalError as e:
             log.warning("worker heartbeat: %s", e)
 

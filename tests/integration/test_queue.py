@@ -11,7 +11,7 @@ from sqlalchemy import func, select
 
 from server import queue
 from server.db import Database
-from server.models import Job, JobEvent, JobStatus, Metric
+from server.models import Job, JobEvent, JobStatus, Metric, Worker, WorkerState
 
 T0 = 1_000_000.0
 LEASE = 10.0
@@ -19,6 +19,12 @@ LEASE = 10.0
 
 def _enqueue(db, n=1, **kw):
     return [queue.enqueue(db, "train", {"i": i}, now=T0, **kw)[0].id for i in range(n)]
+
+
+def _claim(db: Database, worker_id: str, **kw: float) -> tuple[queue.Lease, Job]:
+    claimed = queue.claim(db, worker_id, LEASE, **kw)
+    assert claimed is not None, "nothing to claim"
+    return claimed
 
 
 def _job(db, job_id) -> Job:
@@ -30,7 +36,7 @@ def _job(db, job_id) -> Job:
 
 def test_claim_takes_the_oldest_and_sets_the_lease(db):
     first, _second = _enqueue(db, 2)
-    lease, job = queue.claim(db, "w1", LEASE, now=T0 + 1)
+    lease, job = _claim(db, "w1", now=T0 + 1)
     assert (lease.job_id, lease.attempt, job.status) == (first, 1, "running")
     assert job.lease_expires_at == T0 + 1 + LEASE and job.worker_id == "w1"
 
@@ -60,7 +66,7 @@ def test_concurrent_claims_never_share_a_job(db):
 
 def test_heartbeat_extends_the_lease_and_reports_cancel(db):
     (job_id,) = _enqueue(db)
-    lease, _ = queue.claim(db, "w1", LEASE, now=T0)
+    lease, _ = _claim(db, "w1", now=T0)
     assert queue.heartbeat(db, lease, LEASE, now=T0 + 5) is False
     assert _job(db, job_id).lease_expires_at == T0 + 5 + LEASE
     assert queue.reap(db, now=T0 + 12) == []  # renewed: not expired
@@ -74,7 +80,7 @@ def test_expired_lease_is_requeued_then_reclaimed_with_attempt_plus_one(db):
     queue.claim(db, "w1", LEASE, now=T0)
     reaped = queue.reap(db, now=T0 + LEASE + 0.1)
     assert reaped == [queue.Reaped(job_id, 1, JobStatus.queued)]
-    lease, job = queue.claim(db, "w2", LEASE, now=T0 + 12)
+    lease, job = _claim(db, "w2", now=T0 + 12)
     assert (lease.attempt, job.crash_count, job.worker_id) == (2, 1, "w2")
 
 
@@ -95,9 +101,9 @@ def test_retries_are_capped_and_the_job_fails_with_the_reason(db):
 @pytest.mark.promise(3)
 def test_fenced_out_worker_cannot_write(db, settings):
     (job_id,) = _enqueue(db)
-    old, _ = queue.claim(db, "w1", LEASE, now=T0)
+    old, _ = _claim(db, "w1", now=T0)
     queue.reap(db, now=T0 + LEASE + 1)
-    new, _ = queue.claim(db, "w2", LEASE, now=T0 + LEASE + 2)
+    new, _ = _claim(db, "w2", now=T0 + LEASE + 2)
     for write in (
         lambda: queue.heartbeat(db, old, LEASE),
         lambda: queue.record_metric(db, old, 1, {"x": 1}),
@@ -115,11 +121,11 @@ def test_fenced_out_worker_cannot_write(db, settings):
 @pytest.mark.promise(1, 4)
 def test_metrics_are_one_row_per_iteration_across_attempts(db):
     (job_id,) = _enqueue(db)
-    a1, _ = queue.claim(db, "w1", LEASE, now=T0)
+    a1, _ = _claim(db, "w1", now=T0)
     assert queue.record_metric(db, a1, 1, {"r": 1.0}, now=T0)
     assert queue.record_metric(db, a1, 2, {"r": 2.0}, now=T0)
     queue.reap(db, now=T0 + LEASE + 1)
-    a2, _ = queue.claim(db, "w2", LEASE, now=T0 + LEASE + 2)
+    a2, _ = _claim(db, "w2", now=T0 + LEASE + 2)
     assert not queue.record_metric(db, a2, 2, {"r": 2.5})  # replayed iteration: ignored
     assert queue.record_metric(db, a2, 3, {"r": 3.0})
     with db.read() as s:
@@ -191,7 +197,7 @@ def test_cancel_racing_a_claim_is_never_lost(db, tmp_path, figures):
 
 def test_cancel_finished_or_missing_raises(db):
     (job_id,) = _enqueue(db)
-    lease, _ = queue.claim(db, "w1", LEASE)
+    lease, _ = _claim(db, "w1")
     queue.finish(db, lease, JobStatus.succeeded)
     with pytest.raises(queue.JobFinished):
         queue.request_cancel(db, job_id)
@@ -202,7 +208,7 @@ def test_cancel_finished_or_missing_raises(db):
 @pytest.mark.promise(5)
 def test_release_requeues_without_counting_a_crash(db):
     (job_id,) = _enqueue(db)
-    lease, _ = queue.claim(db, "w1", LEASE)
+    lease, _ = _claim(db, "w1")
     queue.release(db, lease, "stopping")
     job = _job(db, job_id)
     assert (job.status, job.crash_count, job.lease_token) == ("queued", 0, None)
@@ -210,7 +216,7 @@ def test_release_requeues_without_counting_a_crash(db):
 
 def test_every_transition_is_an_event(db):
     (job_id,) = _enqueue(db)
-    lease, _ = queue.claim(db, "w1", LEASE)
+    lease, _ = _claim(db, "w1")
     queue.finish(db, lease, JobStatus.failed, error="boom")
     with db.read() as s:
         events = s.scalars(select(JobEvent).where(JobEvent.job_id == job_id).order_by(JobEvent.id))
@@ -245,3 +251,28 @@ def test_fifty_concurrent_identical_submissions_create_one_job(db):
     assert len(set(results)) == 1 and len(results) == 50
     with pytest.raises(queue.IdempotencyConflict):
         queue.enqueue(db, "train", {"a": 2}, idempotency_key="k1", request_hash="other")
+
+
+def _worker(db: Database, worker_id: str) -> Worker:
+    with db.read() as s:
+        row = s.get(Worker, worker_id)
+    assert row is not None
+    return row
+
+
+def test_a_worker_is_lost_exactly_when_it_is_no_longer_alive(db):
+    """One definition: alive while seen within a lease; the reaper marks the others lost."""
+    queue.worker_seen(db, "w1", hostname="h", pid=1, state=WorkerState.busy, job_id=None, now=0.0)
+    queue.worker_seen(db, "w2", hostname="h", pid=2, state=WorkerState.stopped, job_id=None, now=0)
+    queue.reap(db, now=LEASE, lease_s=LEASE)
+    w1 = _worker(db, "w1")
+    assert w1.state == WorkerState.busy and queue.worker_alive(w1, LEASE, LEASE)
+    queue.reap(db, now=LEASE + 0.5, lease_s=LEASE)
+    w1 = _worker(db, "w1")
+    assert w1.state == WorkerState.lost and not queue.worker_alive(w1, LEASE + 0.5, LEASE)
+    assert _worker(db, "w2").state == WorkerState.stopped  # a clean exit is never "lost"
+    queue.worker_seen(db, "w1", hostname="h", pid=1, state="idle", job_id=None, now=LEASE + 1)
+    w1 = _worker(db, "w1")
+    assert w1.state == WorkerState.idle and queue.worker_alive(w1, LEASE + 1, LEASE)
+    with pytest.raises(ValueError):
+        queue.worker_seen(db, "w1", hostname="h", pid=1, state="asleep", job_id=None)

@@ -15,7 +15,8 @@ from server import queue
 from server.files import sha256_file
 from server.models import Checkpoint, Job, JobStatus, Metric
 from tests.integration.conftest import TINY_TRAIN, fake_checkpoint
-from worker.jobs import JobContext, remove_unregistered_checkpoints, save_checkpoint
+from worker.context import JobContext
+from worker.jobs import remove_unregistered_checkpoints, save_checkpoint
 from worker.rl.checkpoint import load_checkpoint
 from worker.rl.config import TrainConfig
 from worker.rl.trainer import HerdTrainer
@@ -307,7 +308,7 @@ def test_worker_writes_outlast_a_lock_held_past_the_busy_timeout(tmp_path):
     import sqlite3
 
     from server.db import Database, upgrade
-    from worker.jobs import durable
+    from worker.context import retry_while_busy
 
     db = Database(f"sqlite:///{tmp_path / 'x.db'}", busy_timeout_ms=100)
     upgrade(db)
@@ -316,7 +317,7 @@ def test_worker_writes_outlast_a_lock_held_past_the_busy_timeout(tmp_path):
     release = threading.Timer(1.0, lambda: holder.execute("ROLLBACK"))
     release.start()
     try:
-        job, created = durable(queue.enqueue, db, "train", {"a": 1})
+        job, created = retry_while_busy(queue.enqueue, db, "train", {"a": 1})
     finally:
         release.join()
         holder.close()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,8 +12,8 @@ from server import queue
 from server.db import Database, upgrade
 from server.models import Job
 from server.settings import Settings
-from worker.jobs import JobContext
-from worker.live.job import JobLiveView, NoLiveView, live_view, store_port
+from worker.context import JobContext
+from worker.live.job import JobLiveView, NoLiveView, live_view
 from worker.live.process import LiveProcess
 from worker.live.view import LiveOptions
 from worker.rl.config import TrainConfig
@@ -48,11 +47,11 @@ def port_of(ctx: JobContext) -> int | None:
 
 @pytest.mark.promise(3)
 def test_the_port_write_is_fenced(ctx: JobContext) -> None:
-    store_port(ctx, 4321)
+    queue.set_live_port(ctx.db, ctx.lease, 4321)
     assert port_of(ctx) == 4321
-    stale = dataclasses.replace(ctx, lease=queue.Lease(ctx.job.id, ctx.lease.attempt, "other"))
+    stale = queue.Lease(ctx.job.id, ctx.lease.attempt, "other")
     with pytest.raises(queue.LeaseLost):
-        store_port(stale, None)
+        queue.set_live_port(ctx.db, stale, None)
     assert port_of(ctx) == 4321
 
 

@@ -1,28 +1,26 @@
 """The worker's side: a live view around a training job's loop, its port on the job row.
 
 `live_view(ctx, trainer)` starts the live view's child process; once it has
-reported its viser port, the port goes on the job row with a write fenced
-like every other (job id, attempt, lease token, running); it is cleared at
-the end. `save_artifacts` registers the last rollout's MP4 and
-.viser recording as the job's artifacts. Neither may fail the job: a live view
-that cannot start (no OpenGL, say) is logged and replaced by `NoLiveView`.
+reported its viser port, the port goes on the job row through
+`queue.set_live_port`, fenced like every other write of the job (job id,
+attempt, lease token, running); it is cleared at the end. `save_artifacts`
+registers the last rollout's MP4 and .viser recording as the job's artifacts.
+Neither may fail the job: a live view that cannot start (no OpenGL, say) is
+logged and replaced by `NoLiveView`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import update
 from sqlalchemy.exc import OperationalError
 
 from server import queue
-from server.models import Job, JobStatus
-from worker.jobs import DiskFull, JobContext, register_artifacts
+from worker.context import DiskFull, JobContext, register_artifacts
 
 log = logging.getLogger("rolah.live")
 
@@ -39,20 +37,6 @@ class NoLiveView:
         return []
 
 
-def store_port(ctx: JobContext, port: int | None) -> None:
-    """Fenced write of jobs.live_port; raises LeaseLost when the job is no longer ours."""
-    lease = ctx.lease
-    stmt = (
-        update(Job)
-        .where(Job.id == lease.job_id, Job.attempt == lease.attempt)
-        .where(Job.lease_token == lease.token, Job.status == JobStatus.running.value)
-        .values(live_port=port, updated_at=time.time())
-    )
-    with ctx.db.write() as s:
-        if s.execute(stmt).rowcount != 1:  # type: ignore[attr-defined]
-            raise queue.LeaseLost(f"job {lease.job_id} attempt {lease.attempt}: lease lost")
-
-
 class JobLiveView:
     """A LiveProcess whose port is stored on the job row as soon as it is known."""
 
@@ -62,7 +46,7 @@ class JobLiveView:
     def on_iteration(self, metrics: dict[str, Any], trainer: Any) -> None:
         self.view.on_iteration(metrics, trainer)
         if not self.stored and self.view.poll_port() is not None:
-            store_port(self.ctx, self.view.port)
+            queue.set_live_port(self.ctx.db, self.ctx.lease, self.view.port)
             self.stored = True
             log.info("job %s: live view on 127.0.0.1:%s", self.ctx.job.id, self.view.port)
 
@@ -99,7 +83,7 @@ def live_view(ctx: JobContext, trainer: Any) -> Iterator[Any]:
     finally:
         if live.stored:
             with contextlib.suppress(queue.LeaseLost, OperationalError):
-                store_port(ctx, None)
+                queue.set_live_port(ctx.db, ctx.lease, None)
         view.close()
 
 

@@ -66,9 +66,11 @@ class LiveProcess:
         self.options = options or LiveOptions()
         self.conn, child = mp.get_context("spawn").Pipe()
         self.process = mp.get_context("spawn").Process(
-            target=_serve, args=(child, env_id, m, title, self.options), daemon=True,
+            target=_serve,
+            args=(child, env_id, m, title, self.options),
+            daemon=True,
             name="rolah-live-view",
-        )  # fmt: skip
+        )
         self.process.start()
         child.close()
         self.port: int | None = None

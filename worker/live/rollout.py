@@ -43,14 +43,21 @@ class Snapshot:
         agent = Agent(policy, copy.deepcopy(trainer.normalizer), c, int(trainer.iteration))
         adversary = None if worst is None else copy.deepcopy(trainer.herd[worst])
         return cls(
-            agent, adversary, worst, c.env_id, tuple(trainer.bodies), c.max_force,
-            c.adv_fraction, int(trainer.iteration),
-        )  # fmt: skip
+            agent,
+            adversary,
+            worst,
+            c.env_id,
+            tuple(trainer.bodies),
+            c.max_force,
+            c.adv_fraction,
+            int(trainer.iteration),
+        )
 
 
 @dataclass
-class Rollout:
-    """Per env step t: geom poses, the pushed bodies' positions and forces, the reward."""
+class Recording:
+    """A replay recording: per env step t, geom poses, the pushed bodies' positions and forces,
+    the reward."""
 
     iteration: int
     adversary_index: int | None
@@ -85,7 +92,7 @@ def adversary_action(snapshot: Snapshot, obs: np.ndarray) -> np.ndarray | None:
         return np.clip(snapshot.adversary.mean(x).numpy()[0], -1.0, 1.0)
 
 
-def record_step(rollout: Rollout, env: AdversarialEnv, force: np.ndarray) -> None:
+def record_step(rollout: Recording, env: AdversarialEnv, force: np.ndarray) -> None:
     rollout.geom_pos.append(env.data.geom_xpos.copy())
     rollout.geom_quat.append(geom_quats(env.data))
     rollout.body_pos.append(env.data.xpos[env.body_ids].copy())
@@ -98,11 +105,11 @@ def make_env(snapshot: Snapshot) -> AdversarialEnv:
     )
 
 
-def play(snapshot: Snapshot, steps: int, seed: int = 0, on_step: Any = None) -> Rollout:
+def play(snapshot: Snapshot, steps: int, seed: int = 0, on_step: Any = None) -> Recording:
     """One deterministic episode (at most `steps` env steps); `on_step(env)` after each."""
     env = make_env(snapshot)
     obs = env.reset(seed=seed)
-    rollout = Rollout(snapshot.iteration, snapshot.adversary_index, env.task.dt)
+    rollout = Recording(snapshot.iteration, snapshot.adversary_index, env.task.dt)
     nb = len(env.body_ids)
     record_step(rollout, env, np.zeros((nb, 3)))
     for _ in range(steps):

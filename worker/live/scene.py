@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 import trimesh
 
-from worker.live.rollout import Rollout
+from worker.live.rollout import Recording
 
 G = mujoco.mjtGeom
 ARROW_SCALE = 0.05
@@ -57,10 +57,12 @@ def geom_color(model: mujoco.MjModel, i: int) -> tuple[int, int, int]:
 def visible_geoms(model: mujoco.MjModel) -> list[int]:
     """Geoms drawn by default (group < 3, not transparent), planes excluded."""
     return [
-        i for i in range(model.ngeom)
-        if model.geom_group[i] < 3 and model.geom_rgba[i][3] > 0
+        i
+        for i in range(model.ngeom)
+        if model.geom_group[i] < 3
+        and model.geom_rgba[i][3] > 0
         and G(int(model.geom_type[i])) != G.mjGEOM_PLANE
-    ]  # fmt: skip
+    ]
 
 
 class ReplayScene:
@@ -68,7 +70,7 @@ class ReplayScene:
 
     def __init__(self, server: Any, model: mujoco.MjModel, fps: float = 20.0) -> None:
         self.server, self.fps = server, fps
-        self.rollout: Rollout | None = None
+        self.rollout: Recording | None = None
         self.playing = threading.Event()
         self.lock = threading.Lock()
         server.scene.add_grid("/floor", width=40.0, height=4.0, cell_size=0.5, position=(0, 0, 0))
@@ -84,9 +86,13 @@ class ReplayScene:
         if mesh is None:
             return None
         return self.server.scene.add_mesh_simple(
-            f"/replay/geom_{i}", mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32),
-            color=geom_color(model, i), cast_shadow=False, receive_shadow=False,
-        )  # fmt: skip
+            f"/replay/geom_{i}",
+            mesh.vertices.astype(np.float32),
+            mesh.faces.astype(np.uint32),
+            color=geom_color(model, i),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
 
     def _add_controls(self) -> None:
         gui = self.server.gui
@@ -102,7 +108,7 @@ class ReplayScene:
         if not self.playing.is_set():
             self.show_frame(int(self.slider.value))
 
-    def load(self, rollout: Rollout) -> None:
+    def load(self, rollout: Recording) -> None:
         """Replace the replayed rollout; shows its first frame."""
         with self.lock:
             self.rollout = rollout
@@ -126,9 +132,13 @@ class ReplayScene:
         points = np.stack([at, at + ARROW_SCALE * force], axis=1).astype(np.float32)
         if self.arrows is None:
             self.arrows = self.server.scene.add_arrows(
-                "/replay/force", points, colors=(230, 40, 40), shaft_radius=0.02,
-                head_radius=0.05, head_length=0.1,
-            )  # fmt: skip
+                "/replay/force",
+                points,
+                colors=(230, 40, 40),
+                shaft_radius=0.02,
+                head_radius=0.05,
+                head_length=0.1,
+            )
         else:
             self.arrows.points = points
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from worker.live.panels import Curves, ranking_markdown
 from worker.live.render import FrameRenderer, write_mp4
-from worker.live.rollout import Rollout, Snapshot, make_env, play
+from worker.live.rollout import Recording, Snapshot, make_env, play
 from worker.live.scene import ReplayScene
 
 log = logging.getLogger("rolah.live")
@@ -60,7 +60,7 @@ class LiveView:
         self.pending: Snapshot | None = None
         self.wake, self.stop, self.hurry = threading.Event(), threading.Event(), threading.Event()
         self.idle = threading.Event()
-        self.last_rollout: Rollout | None = None
+        self.last_rollout: Recording | None = None
         self.last_frames: list[np.ndarray] = []
         self.rollouts = 0
         self.threads = [
@@ -168,9 +168,12 @@ class LiveView:
     # --- the end -------------------------------------------------------------------------------
 
     def finish(
-        self, out_dir: Path, trainer: Any | None = None, snapshot: Snapshot | None = None,
+        self,
+        out_dir: Path,
+        trainer: Any | None = None,
+        snapshot: Snapshot | None = None,
         timeout: float = 60.0,
-    ) -> list[Path]:  # fmt: skip
+    ) -> list[Path]:
         """Write the last rollout as rollout.mp4 and rollout.viser; returns the files written.
 
         Without a rollout yet, plays one of `snapshot` (or of `trainer`) first.

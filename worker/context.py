@@ -1,0 +1,129 @@
+"""One attempt of one job as the worker sees it, and the effects every part of a job shares.
+
+`JobContext` carries the attempt's lease, settings and stop signals; the job
+runners (`worker.jobs`) and the live view (`worker.live.job`) both take one.
+Their writes go through the fenced queue functions, each wrapped in
+`retry_while_busy`; files become the job's artifacts through
+`register_artifacts`, which refuses them (`DiskFull`) past the data-dir quota.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import mimetypes
+import shutil
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import ParamSpec, TypeVar
+
+from sqlalchemy.exc import OperationalError
+
+from server import queue
+from server.db import Database
+from server.files import sha256_file
+from server.models import Job
+from server.settings import Settings
+
+T = TypeVar("T")
+P = ParamSpec("P")
+RETRIES = 5
+
+
+class Cancelled(Exception):
+    """The job's cancel flag was seen."""
+
+
+class Stopping(Exception):
+    """The worker was asked to stop (SIGTERM/SIGINT); the job goes back to the queue."""
+
+
+class DiskFull(RuntimeError):
+    """Too little free disk to write a checkpoint safely, or the data-dir quota is reached."""
+
+
+def retry_while_busy(call: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
+    """Run a queue call, retrying (with backoff) while the database stays busy past
+    busy_timeout; any other error, or a database still busy after RETRIES tries, is raised."""
+    for attempt in range(RETRIES):
+        try:
+            return call(*args, **kwargs)
+        except OperationalError as e:
+            busy = "locked" in str(e).lower() or "busy" in str(e).lower()
+            if not busy or attempt == RETRIES - 1:
+                raise
+            time.sleep(0.5 * 2**attempt)
+    raise AssertionError("unreachable")
+
+
+@dataclass
+class JobContext:
+    """One attempt of one job, shared by the main thread and the heartbeat thread."""
+
+    db: Database
+    settings: Settings
+    root: Path
+    lease: queue.Lease
+    job: Job
+    cancel: threading.Event = field(default_factory=threading.Event)
+    lost: threading.Event = field(default_factory=threading.Event)
+    stop: threading.Event = field(default_factory=threading.Event)
+    interruptible: bool = False
+
+    def check(self) -> None:
+        if self.lost.is_set():
+            raise queue.LeaseLost(f"job {self.lease.job_id}: lease lost")
+        if self.cancel.is_set():
+            raise Cancelled()
+        if self.stop.is_set():
+            raise Stopping()
+
+    @contextlib.contextmanager
+    def interrupt_window(self) -> Iterator[None]:
+        """Mark a stretch (an iteration, an evaluation) that a signal may abort."""
+        self.interruptible = True
+        try:
+            yield
+        finally:
+            self.interruptible = False
+
+    def job_dir(self, *parts: str) -> Path:
+        path = self.root.joinpath("jobs", str(self.job.id), *parts)
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+
+def check_quota(ctx: JobContext, incoming: int, what: str) -> None:
+    """Refuse `incoming` new bytes that would take the registered files past the quota."""
+    quota_mb = ctx.settings.data_quota_mb
+    if quota_mb <= 0:
+        return
+    used = retry_while_busy(queue.registered_bytes, ctx.db)
+    if used + incoming > quota_mb * 2**20:
+        raise DiskFull(
+            f"data-dir quota of {quota_mb} MB (ROLAH_DATA_QUOTA_MB) reached: {used / 2**20:.1f} MB "
+            f"registered, {what} needs {incoming / 2**20:.1f} MB more; "
+            "the last committed checkpoint is intact"
+        )
+
+
+def register_artifacts(ctx: JobContext, out_dir: Path) -> int:
+    """Register every regular file under out_dir (symlinks skipped) as an artifact."""
+    files = [p for p in sorted(out_dir.rglob("*")) if p.is_file() and not p.is_symlink()]
+    try:
+        check_quota(ctx, sum(p.stat().st_size for p in files), f"{len(files)} artifact files")
+    except DiskFull:
+        shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+    count = 0
+    for path in files:
+        kind = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
+        name, relative = path.relative_to(out_dir).as_posix(), str(path.relative_to(ctx.root))
+        size, digest = path.stat().st_size, sha256_file(path)
+        retry_while_busy(
+            queue.record_artifact, ctx.db, ctx.lease, name, relative, size, digest, kind
+        )
+        count += 1
+    return count
