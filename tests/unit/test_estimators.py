@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 
 from benchmarks.bench_estimator import LAWS, H, RenewalEnvs, herd_ratios, summary
-from worker.rl.estimators import HazardPrior, bin_width, expected_length, step_ages
+from worker.rl.estimators import (
+    HazardPrior,
+    bin_width,
+    estimate_return,
+    expected_length,
+    jackknife_error,
+    step_ages,
+)
 
 
 def test_step_ages_match_the_episode_counters() -> None:
@@ -63,3 +70,23 @@ def test_the_old_estimator_depended_on_where_cuts_fall() -> None:
     assert summary(ratios["old"])["mean"] < 0.9
     assert summary(ratios["old"])["p5"] < 0.5
     assert summary(ratios["new"])["p5"] > 0.9
+
+
+def test_jackknife_error_matches_the_spread_of_identical_members() -> None:
+    """Ten members with one law: their estimates scatter by about their own standard error."""
+    rng = np.random.default_rng(5)
+    envs = RenewalEnvs(LAWS["falls near 300"], 40, rng)
+    prior = HazardPrior(H)
+    z = []
+    for _ in range(20):
+        rollout = envs.window(250)
+        ages = step_ages(rollout)
+        assert rollout.terminated is not None
+        prior.observe(ages, rollout.terminated)
+        groups = [np.arange(4 * g, 4 * g + 4) for g in range(10)]
+        est = [estimate_return(rollout, c, H, prior, ages[:, c]) for c in groups]
+        err = [jackknife_error(rollout, c, H, prior, ages[:, c]) for c in groups]
+        z.extend((np.array(est) - np.mean(est)) / np.array(err))
+    # the jackknife of 4 envs is rough, so a wide band: far from 0 (no noise seen)
+    # and from the 3+ of an estimator whose spread exceeds its own noise
+    assert 0.5 < float(np.std(z)) < 2.0

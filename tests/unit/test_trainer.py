@@ -103,7 +103,14 @@ def test_rolah_metrics_follow_the_worst_k(tmp_path: Path) -> None:
     assert m.updated_adversaries == [
         i for i, r in enumerate(m.adversary_returns_before) if r <= before_kth
     ]
-    assert m.env_steps == 4 * 150 + 5 * 150
+    # adversary phase, re-estimation (4 members + the agent alone), then the agent's
+    # fresh batch against the worst-k (Algorithm 1)
+    assert m.agent_batch == "fresh"
+    assert m.env_steps == 4 * 150 + 5 * 150 + m.agent_steps
+    assert m.agent_steps >= trainer.config.batch_size
+    assert -1.0 <= m.herd["rank_correlation"] <= 1.0
+    assert 1 <= m.herd["near_min"] <= 4
+    assert len(m.adversary_return_errors) == 4
     json.dumps(m.to_dict())  # a plain record
 
 

@@ -166,6 +166,29 @@ def estimate_return(
     return float(rollout.rewards[:, envs].mean() * expected_length(hazard, horizon))
 
 
+def jackknife_error(
+    rollout: Rollout,
+    envs: np.ndarray,
+    horizon: int,
+    prior: HazardPrior | None = None,
+    ages: np.ndarray | None = None,
+) -> float | None:
+    """Standard error of `estimate_return` by leave-one-env-out jackknife (None: one env).
+
+    The envs of one member are independent given the policies, so the spread of
+    the estimate without each of them measures the sampling noise of the
+    episodes the estimate contains.
+    """
+    envs = np.asarray(envs)
+    if len(envs) < 2:
+        return None
+    ages = step_ages(rollout, envs) if ages is None else ages
+    keep = ~np.eye(len(envs), dtype=bool)
+    values = np.array([estimate_return(rollout, envs[k], horizon, prior, ages[:, k]) for k in keep])
+    n = len(envs)
+    return float(np.sqrt((n - 1) / n * ((values - values.mean()) ** 2).sum()))
+
+
 def renewal_ratio(rollout: Rollout, envs: np.ndarray, horizon: int) -> float:
     """The estimator before this module (kept for benchmarks/bench_estimator.py only).
 

@@ -9,6 +9,7 @@ update the agent against some adversaries). A method is the pair of choices
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -63,3 +64,58 @@ def adversaries_for_agent(method: str, estimates: Sequence[float], k: int) -> li
     if method in ("rarl", "rap"):
         return list(range(m))
     raise ValueError(f"unknown method {method!r}")
+
+
+def rank_correlation(a: Sequence[float], b: Sequence[float]) -> float | None:
+    """Spearman's rho between two rankings of the herd (average ranks for ties); None if m < 2."""
+    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if len(x) < 2:
+        return None
+    rx, ry = _ranks(x), _ranks(y)
+    sx, sy = rx.std(), ry.std()
+    if sx == 0 or sy == 0:
+        return None
+    return float(((rx - rx.mean()) * (ry - ry.mean())).mean() / (sx * sy))
+
+
+def _ranks(values: np.ndarray) -> np.ndarray:
+    order = np.argsort(values, kind="stable")
+    ranks = np.empty(len(values))
+    ranks[order] = np.arange(len(values), dtype=np.float64)
+    for v in np.unique(values):  # ties share their mean rank
+        tied = values == v
+        ranks[tied] = ranks[tied].mean()
+    return ranks
+
+
+NEAR_MIN = 0.05
+"""epsilon of the herd diagnostics, relative: members within 5 % of |min R-hat| of the minimum."""
+
+
+def herd_diagnostics(before: Sequence[float], after: Sequence[float], k: int) -> dict[str, Any]:
+    """How well the herd's estimates separate its members, per iteration (docs/rl-core.md).
+
+    - spread: std / |mean| of the agent-phase estimates (0: all equal);
+    - near_min: members within NEAR_MIN * |min| of the minimum (many: worst-k is a coin toss);
+    - rank_correlation: Spearman's rho between the adversary-phase and agent-phase rankings;
+    - same_worst_k: whether both phases pick the same worst-k set, and their overlap (Jaccard).
+    """
+    if len(after) == 0:
+        return {}
+    values = np.asarray(after, np.float64)
+    low = float(values.min())
+    out: dict[str, Any] = {
+        "spread": float(values.std() / abs(values.mean())) if values.mean() != 0 else None,
+        "near_min": int((values <= low + NEAR_MIN * abs(low)).sum()),
+        "near_min_epsilon": NEAR_MIN,
+        "rank_correlation": None,
+        "same_worst_k": None,
+        "worst_k_overlap": None,
+    }
+    if len(before) == len(after) and len(after) >= 1:
+        out["rank_correlation"] = rank_correlation(before, after)
+        k = min(k, len(after))
+        first, second = set(select_worst_k(before, k)), set(select_worst_k(after, k))
+        out["same_worst_k"] = first == second
+        out["worst_k_overlap"] = len(first & second) / len(first | second)
+    return out

@@ -167,9 +167,9 @@ def _process_main(conn: Any, env_id: str, bodies: tuple[str, ...], force_bound: 
 class ProcessEngine(RolloutEngine):
     """The envs split over `num_procs` spawned processes, one `EnvSlice` each.
 
-    A persistent env id always lands in the same process (ids are dealt by
-    `plan_slices`, which depends only on the request's layout), so its
-    episode goes on there.
+    A persistent env id stays in the process that first stepped it (new ids
+    are dealt by `plan_slices`), so its episode goes on there whatever
+    subset of envs a later request names.
     """
 
     def __init__(
@@ -205,18 +205,26 @@ class ProcessEngine(RolloutEngine):
             results.append(payload)
         return results
 
-    def collect(self, req: CollectRequest, weights: HerdWeights) -> Rollout:
-        slices = [s for s in plan_slices(req.adversary, self.num_procs) if len(s)]
+    def _slices(self, req: CollectRequest) -> list[np.ndarray]:
+        """Env indices per process; a persistent env goes to the process that holds it."""
+        planned = plan_slices(req.adversary, self.num_procs)
+        if not req.persistent:
+            return planned
         ids = req.ids()
-        for p, envs in enumerate(slices):
-            for e in ids[envs]:
-                owner = self._owner.setdefault(int(e), p) if req.persistent else p
-                if owner != p:
-                    raise RuntimeError(f"env {e} moved between processes; keep the layout fixed")
-        parts = self._call(
-            [(p, ("collect", (req.sliced(envs), weights))) for p, envs in enumerate(slices)]
-        )
-        order = np.argsort(np.concatenate(slices), kind="stable")
+        owner = np.empty(len(ids), np.int64)
+        for p, envs in enumerate(planned):
+            for i in envs:
+                owner[i] = self._owner.setdefault(int(ids[i]), p)
+        key = np.where(req.adversary >= 0, req.adversary, np.iinfo(np.int64).max + req.adversary)
+        return [
+            np.array(sorted(np.flatnonzero(owner == p), key=lambda e: (key[e], e)), np.int64)
+            for p in range(len(planned))
+        ]
+
+    def collect(self, req: CollectRequest, weights: HerdWeights) -> Rollout:
+        used = [(p, envs) for p, envs in enumerate(self._slices(req)) if len(envs)]
+        parts = self._call([(p, ("collect", (req.sliced(envs), weights))) for p, envs in used])
+        order = np.argsort(np.concatenate([envs for _, envs in used]), kind="stable")
         return concat_rollouts(parts).select(order)
 
     def state_dict(self) -> dict[str, str]:

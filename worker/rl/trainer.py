@@ -7,10 +7,20 @@ Per iteration:
    on -r with those same trajectories (the paper's reuse).
 2. Agent phase: a second batched rollout with the updated herd
    (`estimation_steps` each, plus the agent alone when tracked) re-estimates
-   all m; the agent learns from the rollouts of the adversaries the method
-   selects (`herd.adversaries_for_agent`): again the estimation rollouts
-   themselves, so the worst-k's k * b_p samples cost no extra collection.
-3. The observation normalizer takes this iteration's observations.
+   all m, and the method selects the adversaries the agent learns against
+   (`herd.adversaries_for_agent`).
+3. For rolah and rolah-all, as Algorithm 1 does, a fresh rollout against the
+   selected worst-k (`batch_size / |I|` steps each) is the agent's batch
+   (`agent_batch="fresh"`); training on the very rollouts that scored lowest
+   would bias the batch toward unlucky windows. `agent_batch="reuse"` trains
+   on the re-estimation rollouts instead (k * b_p fewer steps, biased). rarl
+   and rap select without looking at the estimates, so their re-estimation
+   rollouts are already a fresh batch.
+4. The observation normalizer takes this iteration's observations.
+
+R-hat is `estimators.estimate_return`: reward per step times the
+Kaplan-Meier expected episode length, each member's hazard shrunk toward the
+herd's pooled one (`herd_prior`, kept in checkpoints).
 
 Env slots are fixed per adversary (group g owns env ids g*e .. g*e+e-1, the
 agent alone owns the last group), so each adversary's episodes run on across
@@ -34,7 +44,8 @@ from worker.rl.advantages import compute_gae
 from worker.rl.checkpoint import build_policy, load_checkpoint, save_checkpoint
 from worker.rl.config import TrainConfig
 from worker.rl.envs import ENV_SPECS, Task
-from worker.rl.herd import adversaries_for_agent, adversaries_to_update
+from worker.rl.estimators import HazardPrior, estimate_return, jackknife_error, step_ages
+from worker.rl.herd import adversaries_for_agent, adversaries_to_update, herd_diagnostics
 from worker.rl.networks import RunningNormalizer, ValueMLP
 from worker.rl.optim import PolicyBatch, UpdateStats, make_optimizer
 from worker.rl.rollout import RolloutEngine, plan_slices
@@ -43,7 +54,6 @@ from worker.rl.trajectories import (
     CollectRequest,
     HerdWeights,
     Rollout,
-    estimate_return,
 )
 
 
@@ -66,6 +76,13 @@ class IterationMetrics:
     """R-hat(theta, phi_i) for each adversary after its update (agent phase)."""
     adversary_returns_before: list[float]
     """R-hat(theta, phi_i) before the adversary update (adversary phase)."""
+    adversary_return_errors: list[float | None]
+    """Jackknife standard error of each agent-phase R-hat (over the member's envs)."""
+    herd: dict[str, Any]
+    """The herd's diagnostics (`herd.herd_diagnostics`): spread, near_min, rank stability."""
+    agent_batch: str
+    """fresh: the agent learned from new rollouts against the worst-k; reuse: from the
+    re-estimation rollouts that chose them; none: no selection to bias (none, rarl, rap)."""
     worst_k: list[int]
     worst_k_mean: float | None
     updated_adversaries: list[int]
@@ -170,6 +187,9 @@ class HerdTrainer:
         self.env_steps = 0
         self.agent_steps = 0
         self.elapsed_s = 0.0
+        self.herd_prior = HazardPrior(c.horizon)
+        """The herd's pooled hazard by episode age (worker/rl/estimators.py)."""
+        self.alone_prior = HazardPrior(c.horizon)
         procs = c.num_procs if num_procs is None else num_procs
         bound = c.max_force * c.adv_fraction
         self.engine = RolloutEngine(c.env_id, self.bodies, bound, procs)
@@ -248,7 +268,7 @@ class HerdTrainer:
         assert rollout.obs is not None and rollout.adversary_actions is not None
         observations.append(rollout.obs.reshape(-1, self.task.obs_dim))
         cols = [self._columns(req, self.group_envs(g)) for g in range(self.m)]
-        before = [estimate_return(rollout, ix, c.horizon) for ix in cols]
+        before, _ = self._estimates(rollout, cols)
         updated = adversaries_to_update(c.method, before, c.k)
         t = time.perf_counter()
         with torch_threads(self.update_threads):
@@ -264,6 +284,51 @@ class HerdTrainer:
         )
         return self.herd_opts[j].update(batch)
 
+    def _estimates(
+        self, rollout: Rollout, cols: list[np.ndarray]
+    ) -> tuple[list[float], list[float | None]]:
+        """R-hat and its standard error per member; the herd prior takes the collection first."""
+        assert rollout.terminated is not None
+        herd_cols = np.concatenate(cols)
+        ages = step_ages(rollout, herd_cols)
+        self.herd_prior.observe(ages, rollout.terminated[:, herd_cols])
+        H, prior, offset = self.config.horizon, self.herd_prior, 0
+        values: list[float] = []
+        errors: list[float | None] = []
+        for ix in cols:
+            a = ages[:, offset : offset + len(ix)]
+            offset += len(ix)
+            values.append(estimate_return(rollout, ix, H, prior, a))
+            errors.append(jackknife_error(rollout, ix, H, prior, a))
+        return values, errors
+
+    def _alone_estimate(self, rollout: Rollout, ix: np.ndarray) -> float:
+        assert rollout.terminated is not None
+        ages = step_ages(rollout, ix)
+        self.alone_prior.observe(ages, rollout.terminated[:, ix])
+        return estimate_return(rollout, ix, self.config.horizon, self.alone_prior, ages)
+
+    def _fresh_batch(self, chosen: list[int]) -> bool:
+        """Whether the agent needs new rollouts: the worst-k were chosen on the ones at hand."""
+        c = self.config
+        return (
+            bool(chosen)
+            and c.method in ("rolah", "rolah-all")
+            and getattr(c, "agent_batch", "fresh") == "fresh"
+        )
+
+    def _agent_rollout(
+        self, timings: dict[str, float], chosen: list[int], rollout: Rollout, req: CollectRequest
+    ) -> Rollout:
+        """The agent's batch: fresh rollouts against the chosen (Algorithm 1), or the ones used."""
+        if self._fresh_batch(chosen):
+            fresh = self._request(chosen, math.ceil(self.config.batch_size / len(chosen)))
+            return self._collect(fresh, timings)
+        groups = chosen or [self.m]
+        return rollout.select(
+            np.concatenate([self._columns(req, self.group_envs(g)) for g in groups])
+        )
+
     def _agent_phase(
         self,
         timings: dict[str, float],
@@ -276,25 +341,20 @@ class HerdTrainer:
         steps = c.batch_size if self.m == 0 else c.estimation_steps
         req = self._request(self._agent_phase_groups(), steps)
         rollout = self._collect(req, timings)
-        assert rollout.obs is not None and rollout.agent_actions is not None
+        assert rollout.obs is not None
         observations.append(rollout.obs.reshape(-1, self.task.obs_dim))
         cols = [self._columns(req, self.group_envs(g)) for g in range(self.m + 1)]
-        after = [estimate_return(rollout, cols[g], c.horizon) for g in range(self.m)]
+        after, errors = self._estimates(rollout, cols[: self.m]) if self.m else ([], [])
         chosen = adversaries_for_agent(c.method, after, c.k)
-        train_cols = np.concatenate([cols[g] for g in chosen]) if chosen else cols[self.m]
-        t = time.perf_counter()
-        part = rollout.select(train_cols)
-        assert part.agent_actions is not None
-        batch = policy_batch(part, part.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda)
-        if c.method == "rap":
-            batch = _subsample(batch, c.batch_size, self.rng)
-        with torch_threads(self.update_threads):
-            stats = self.agent_opt.update(batch)
-        timings["update"] += time.perf_counter() - t
-        self.agent_steps += len(batch.obs)
+        part = self._agent_rollout(timings, chosen, rollout, req)
+        if part is not rollout and self._fresh_batch(chosen):
+            assert part.obs is not None
+            observations.append(part.obs.reshape(-1, self.task.obs_dim))
+        stats, n_samples = self._update_agent(part, timings)
+        self.agent_steps += n_samples
         tracked = self.m == 0 or c.track_undisturbed
-        undisturbed = estimate_return(rollout, cols[self.m], c.horizon) if tracked else None
-        ended = rollout.completed_returns(train_cols)
+        undisturbed = self._alone_estimate(rollout, cols[self.m]) if tracked else None
+        ended = part.completed_returns()
         worst_k = chosen if c.method in ("rolah", "rolah-all") else []
         return IterationMetrics(
             iteration=self.iteration + 1,
@@ -306,6 +366,9 @@ class HerdTrainer:
             episode_return=float(np.mean(ended)) if ended else None,
             adversary_returns=after,
             adversary_returns_before=before,
+            adversary_return_errors=errors,
+            herd=herd_diagnostics(before, after, c.k) if c.method != "none" else {},
+            agent_batch=getattr(c, "agent_batch", "fresh") if worst_k else "none",
             worst_k=worst_k,
             worst_k_mean=float(np.mean([after[i] for i in worst_k])) if worst_k else None,
             updated_adversaries=updated,
@@ -319,6 +382,18 @@ class HerdTrainer:
             collect_s=timings["collect"],
             update_s=timings["update"],
         )
+
+    def _update_agent(self, part: Rollout, timings: dict[str, float]) -> tuple[UpdateStats, int]:
+        c = self.config
+        t = time.perf_counter()
+        assert part.agent_actions is not None
+        batch = policy_batch(part, part.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda)
+        if c.method == "rap":
+            batch = _subsample(batch, c.batch_size, self.rng)
+        with torch_threads(self.update_threads):
+            stats = self.agent_opt.update(batch)
+        timings["update"] += time.perf_counter() - t
+        return stats, len(batch.obs)
 
     # -- checkpoints ------------------------------------------------------------
 
@@ -338,6 +413,9 @@ class HerdTrainer:
             "normalizer": self.normalizer.state_dict(),
             "rng": json.dumps(self.rng.bit_generator.state),
             "engine": self.engine.state_dict(),
+            "hazard_priors": json.dumps(
+                {"herd": self.herd_prior.state_dict(), "alone": self.alone_prior.state_dict()}
+            ),
         }
 
     def save_checkpoint(self, path: str) -> None:
@@ -367,6 +445,10 @@ class HerdTrainer:
                 module.load_state_dict(state)
         self.normalizer.load_state_dict(archive["normalizer"])
         self.rng.bit_generator.state = json.loads(archive["rng"])
+        if "hazard_priors" in archive:  # absent in checkpoints written before the KM R-hat
+            priors = json.loads(archive["hazard_priors"])
+            self.herd_prior.load_state_dict(priors["herd"])
+            self.alone_prior.load_state_dict(priors["alone"])
         self.engine.load_state_dict(archive["engine"], self._layout())
 
     def close(self) -> None:
