@@ -15,7 +15,15 @@ from typing import Any
 
 import numpy as np
 
-from worker.rl.report import METHOD_LABELS, ROW_LABELS, mean_grids, table_cell
+from worker.rl.report import (
+    METHOD_LABELS,
+    ROW_LABELS,
+    mean_grids,
+    normalization_heading,
+    seed_cell,
+    table_cell,
+)
+from worker.rl.stats import compare_methods, fmt_p
 
 ENV_NAMES = {"Hopper-v5": "Hopper", "Walker2d-v5": "Walker2d", "HalfCheetah-v5": "Half-Cheetah"}
 ROWS = ("none", "action_noise", "random_adversary", "worst_adversary")
@@ -93,7 +101,8 @@ def complete_seeds(data: dict[str, Any]) -> dict[str, Any]:
 def cells(
     evals: list[dict[str, Any]], methods: tuple[str, ...], weak: list[dict[str, Any]] | None = None
 ) -> dict[str, dict[str, Any]]:
-    """row -> method -> table cell (mean +- std over seeds of normalized mean return);
+    """row -> method -> table cell (mean and 95 % interval over seeds of the normalized mean
+    return, raw beside: worker.rl.report.seed_cell);
     `weak`: the worst-adversary runs at the weaker test bound (reproduce.py's WEAK)."""
     out: dict[str, dict[str, Any]] = {}
     for row in ROWS:
@@ -111,32 +120,43 @@ def cells(
     return out
 
 
+CELLS_NOTE = (
+    "Cells (ours): the mean over training seeds of each run's normalized mean return, "
+    "[its 95 % Student t interval over seeds, df = n - 1], (n = seeds), then the raw mean "
+    "return (`raw`); one seed: no interval. The paper's cells: mean ± std as its tables "
+    "print them."
+)
 GRID_ROWS = {"grid_mean": "Mass x friction grid, mean of the cells",
              "grid_p10": "Mass x friction grid, 10th percentile of the cells"}  # fmt: skip
 EXTRA_LABELS = {**GRID_ROWS, "weak": "Worst adversary at 5 N"}
 
 
 def grid_cell(evals: list[dict[str, Any]], method: str, row: str) -> dict[str, Any] | None:
-    """A grid summary per run (mean or 10th percentile of its cells), then mean +- std."""
+    """A grid summary per run (mean or 10th percentile of its cells), normalized and raw,
+    then their mean and 95 % interval over seeds."""
     from worker.rl.eval_plots import grid_values
 
     grids = [r["grid"] for r in evals if r["method"] == method and r.get("grid")]
     if not grids:
         return None
-    values = [
-        float(np.nanmean(v) if row == "grid_mean" else np.nanpercentile(v, 10))
-        for v in (grid_values(g) for g in grids)
-    ]
-    return {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": len(values)}
+
+    def summary(v: np.ndarray) -> float:
+        return float(np.nanmean(v) if row == "grid_mean" else np.nanpercentile(v, 10))
+
+    values = [summary(grid_values(g)) for g in grids]
+    raw = [summary(np.array(g["returns"], dtype=np.float64)) for g in grids]
+    return seed_cell(values, raw)
 
 
 def fmt(cell: dict[str, Any] | None) -> str:
-    """Mean +- std over seeds; one seed has no spread over seeds, so none is printed."""
+    """Mean [95 % interval over seeds] (n), raw mean beside; one seed has no spread over
+    seeds, so no interval is printed."""
     if cell is None:
         return "-"
-    if cell["n"] == 1:
-        return f"{cell['mean']:.2f} (n=1)"
-    return f"{cell['mean']:.2f} ± {cell['std']:.2f} (n={cell['n']})"
+    raw = f", raw {cell['raw']['mean']:.0f}" if "raw" in cell else ""
+    if cell["lower"] is None:
+        return f"{cell['mean']:.2f} (n={cell['n']}){raw}"
+    return f"{cell['mean']:.2f} [{cell['lower']:.2f}, {cell['upper']:.2f}] (n={cell['n']}){raw}"
 
 
 def fmt_paper(env: str, row: str, method: str) -> str:
@@ -199,8 +219,21 @@ def cross_matrix(crosses: list[dict[str, Any]], methods: tuple[str, ...]) -> lis
 def comparisons(
     evals: list[dict[str, Any]], methods: tuple[str, ...], weak: list[dict[str, Any]] | None = None
 ) -> list[str]:
-    """Computed statements: where ROLAH stands against each baseline, per disturbance."""
+    """Computed statements: ROLAH against each other method, per disturbance: Welch's test
+    on the per-seed values, Holm-adjusted over every test of the env (worker.rl.stats)."""
     c = cells(evals, methods, weak)
+    values = {
+        row: {m: None if cell is None else cell["values"] for m, cell in by_method.items()}
+        for row, by_method in c.items()
+    }
+    tests: dict[str, list[str]] = {}
+    for comp in compare_methods(values, "rolah"):
+        test = ""
+        if comp.t is not None and comp.df is not None and comp.p is not None:
+            test = f"t = {comp.t:.2f}, df = {comp.df:.1f}, p = {fmt_p(comp.p)}; "
+        tests.setdefault(comp.row, []).append(
+            f"{METHOD_LABELS[comp.method]} {comp.diff:+.2f} ({test}{comp.label})"
+        )
     lines = []
     for row in c:
         ours = c[row].get("rolah")
@@ -208,20 +241,19 @@ def comparisons(
             continue
         others = [m for m in methods if m != "rolah" and c[row][m] is not None]
         rank = 1 + sum(c[row][m]["mean"] > ours["mean"] for m in others)
-        diffs = []
-        for m in others:
-            d = ours["mean"] - c[row][m]["mean"]
-            if min(ours["n"], c[row][m]["n"]) < 2:
-                diffs.append(f"{METHOD_LABELS[m]} {d:+.2f} (one seed: no spread to judge it by)")
-                continue
-            spread = float(np.hypot(ours["std"], c[row][m]["std"]))
-            apart = "beyond" if abs(d) > spread else "within"
-            diffs.append(f"{METHOD_LABELS[m]} {d:+.2f} ({apart} the combined std {spread:.2f})")
         lines.append(
             f"- {_label(row)}: ROLAH ranks {rank} of {len(others) + 1}; "
-            f"ROLAH minus " + "; ".join(diffs) + "."
+            f"ROLAH minus " + "; ".join(tests.get(row, [])) + "."
         )
     return lines
+
+
+COMPARISONS_NOTE = (
+    "ROLAH minus each other method's mean normalized return, per disturbance: Welch's "
+    "two-sided t test (unequal variances) over training seeds, p-values adjusted with "
+    "Holm-Bonferroni over every test of this env (family-wise error 0.05); a pair with one "
+    "seed on a side is not tested. Computed from the cells above:"
+)
 
 
 SMOOTH = 5
@@ -322,18 +354,22 @@ def env_section(env: str, data: dict[str, Any], doc_dir: Path, rel: str) -> list
     if not data["seeds"]:
         return out + [""]
     out += ["", "### Budget", "", *budget_lines(data), ""]
-    out += ["### Table 1: normalized return under disturbances", ""]
+    out += [f"### Table 1: return under disturbances, {normalization_heading(evals)}", ""]
+    out += [CELLS_NOTE, ""]
     weak = data.get("weak")
     out += table(env, evals, tuple(m for m in TABLE1_METHODS if m in methods), weak) + [""]
-    out += ["Computed from the cells above:", "", *comparisons(evals, methods, weak), ""]
+    out += [COMPARISONS_NOTE, "", *comparisons(evals, methods, weak), ""]
     if "rolah-all" in methods:
         out += ["### The ablation: ROLAH (worst-k updated) against ROLAH-all", ""]
         pair = tuple(m for m in ("rolah-all", "rolah") if m in methods)
         out += table(env, evals, pair, weak) + [""]
     if data["crosses"]:
         out += ["### Cross-validation: each agent against the other methods' herds", ""]
-        out += ["Normalized return against the worst member of the herd of the same seed's run "
-                "of another method (mean ± std over seeds).", ""]  # fmt: skip
+        out += [
+            "Normalized return against the worst member of the herd of the same seed's run "
+            "of another method (mean [95 % interval over seeds] (n), raw beside).",
+            "",
+        ]
         out += cross_matrix(data["crosses"], methods) + [""]
     grids = mean_grids(evals)
     if grids:
@@ -361,8 +397,9 @@ def write_report(results_dir: Path, doc: Path) -> None:
         "Generated by `python benchmarks/reproduce.py report` from the JSON results in "
         f"`{rel}/` (raw, committed); do not edit by hand. The paper's numbers are its Table 1 "
         "and its appendix's ablation table. Normalized return = mean return / D4RL's expert "
-        "reference (Hopper 3234.3, Walker2d 4592.3, HalfCheetah 12135.0; docs/evaluation.md). "
-        "Cells: mean ± std over training seeds (n) of each run's normalized mean return.",
+        "reference (Hopper 3234.3, Walker2d 4592.3, HalfCheetah 12135.0; docs/evaluation.md); "
+        "each table's heading states the normalization its results carry. "
+        + CELLS_NOTE,
         "",
         "Commands (resumable; `--jobs` defaults to one per core):",
         "",

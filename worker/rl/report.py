@@ -2,11 +2,14 @@
 
 Inputs are evaluation results (`results.json` of `rolah evaluate`); runs and
 checkpoints are evaluated first (`resolve_inputs`). Runs of the same env and
-method (and optimizer) are that method's seeds: a table cell is the mean +-
-std (ddof=0) over them of each run's normalized mean return; with a single
-run, the +- is that run's own spread (over episodes; over adversary seeds for
-the worst adversary) and the cell is marked. Figures average the normalized
-grids over a method's runs.
+method (and optimizer) are that method's seeds: a table cell is the mean over
+them of each run's normalized mean return with a 95 % interval over seeds
+(Student t, worker/rl/stats.py), n, and the raw mean return beside it; with a
+single run there is no interval, and the cell shows that run's own spread
+(over episodes; over adversary seeds for the worst adversary), marked. ROLAH
+is compared with every other method per env and disturbance (Welch's test,
+Holm over the env's tests). Figures average the normalized grids over a
+method's runs.
 """
 
 from __future__ import annotations
@@ -20,9 +23,14 @@ from typing import Any
 import numpy as np
 
 from worker.rl.config import METHODS
+from worker.rl.stats import LEVEL, compare_methods, fmt_p, mean_interval
 
 FORMAT = "rolah-report"
-VERSION = 1
+VERSION = 2
+"""2: cells carry a 95 % interval over seeds (lower, upper, interval) and raw returns; the
+report carries the comparisons (Welch's test, Holm-adjusted p)."""
+REFERENCE_METHOD = "rolah"
+"""The method every other is compared with (ROLAH minus the other)."""
 METHOD_LABELS = {
     "none": "Baseline (0 adv)",
     "rarl": "RARL (1 adv)",
@@ -147,27 +155,52 @@ def row_label(row: str, runs: list[dict[str, Any]]) -> str:
     return ROW_LABELS[row]
 
 
-def table_cell(runs: list[dict[str, Any]], row: str) -> dict[str, Any] | None:
-    entries = [_entry(r, row) for r in runs if row in row_keys(r)]
-    values = [e["normalized_mean"] for e in entries if e["normalized_mean"] is not None]
-    if not values:
-        return None
-    cell = {
-        "mean": float(np.mean(values)),
-        "std": float(np.std(values)),
-        "n": len(values),
-        "values": values,
-        "raw_means": [e["mean"] for e in entries],
-        "std_over": "runs (seeds)",
+def seed_cell(
+    values: list[float], raw_values: list[float] | None = None, interval: str = "student-t"
+) -> dict[str, Any]:
+    """Mean and 95 % interval over seeds (worker.rl.stats.mean_interval) of one value per run,
+    with the raw returns' mean and interval beside when given."""
+    iv = mean_interval(values, LEVEL, method=interval)
+    cell: dict[str, Any] = {
+        "mean": iv.mean,
+        "lower": iv.lower,
+        "upper": iv.upper,
+        "n": iv.n,
+        "level": iv.level,
+        "interval": iv.method,
+        "interval_detail": iv.detail,
+        "std": float(np.std(values, ddof=1)) if iv.n > 1 else None,
+        "std_ddof": 1,
+        "values": [float(v) for v in values],
     }
-    if len(values) == 1:
-        cell["std"] = float(entries[0]["normalized_std"] or 0.0)
+    if raw_values is not None:
+        raw = mean_interval(raw_values, LEVEL, method=interval)
+        cell["raw"] = {"mean": raw.mean, "lower": raw.lower, "upper": raw.upper}
+        cell["raw_values"] = [float(v) for v in raw_values]
+    return cell
+
+
+def table_cell(
+    runs: list[dict[str, Any]], row: str, interval: str = "student-t"
+) -> dict[str, Any] | None:
+    """One cell over runs (seeds): see seed_cell; None where no run has a normalized value."""
+    entries = [_entry(r, row) for r in runs if row in row_keys(r)]
+    entries = [e for e in entries if e["normalized_mean"] is not None]
+    if not entries:
+        return None
+    cell = seed_cell(
+        [e["normalized_mean"] for e in entries], [e["mean"] for e in entries], interval
+    )
+    cell["std_over"] = "runs (seeds)"
+    if len(entries) == 1:
+        cell["within_run_std"] = float(entries[0].get("normalized_std") or 0.0)
         cell["std_over"] = entries[0].get("std_over", "episodes")
     return cell
 
 
-def build_table(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """{"columns": [...], "rows": [{"env_id", "row", "label", "cells": {column: cell}}]}."""
+def build_table(results: list[dict[str, Any]], interval: str = "student-t") -> dict[str, Any]:
+    """{"columns": [...], "rows": [{"env_id", "row", "label", "cells": {column: cell}}]};
+    interval: "student-t" or "bootstrap" (from 5 seeds on; see worker.rl.stats)."""
     columns = _column_order({column_of(r) for r in results})
     envs = sorted({r["env_id"] for r in results})
     rows = []
@@ -178,7 +211,8 @@ def build_table(results: list[dict[str, Any]]) -> dict[str, Any]:
             keys += [k for k in row_keys(r) if k not in keys]
         for key in keys:
             cells = {
-                c: table_cell([r for r in env_runs if column_of(r) == c], key) for c in columns
+                c: table_cell([r for r in env_runs if column_of(r) == c], key, interval)
+                for c in columns
             }
             rows.append(
                 {"env_id": env, "row": key, "label": row_label(key, env_runs), "cells": cells}
@@ -189,8 +223,12 @@ def build_table(results: list[dict[str, Any]]) -> dict[str, Any]:
 def _fmt(cell: dict[str, Any] | None) -> str:
     if cell is None:
         return "-"
-    mark = "" if cell["n"] > 1 else " †"
-    return f"{cell['mean']:.3f} ± {cell['std']:.3f} (n={cell['n']}){mark}"
+    raw = f"; raw {cell['raw']['mean']:.1f}" if "raw" in cell else ""
+    if cell["lower"] is None:
+        spread = cell.get("within_run_std")
+        within = "" if spread is None else f" ± {spread:.3f}"
+        return f"{cell['mean']:.3f}{within} (n={cell['n']}) †{raw}"
+    return f"{cell['mean']:.3f} [{cell['lower']:.3f}, {cell['upper']:.3f}] (n={cell['n']}){raw}"
 
 
 def table_markdown(table: dict[str, Any]) -> str:
@@ -201,6 +239,48 @@ def table_markdown(table: dict[str, Any]) -> str:
         cells = " | ".join(_fmt(row["cells"][c]) for c in table["columns"])
         lines.append(f"| {env} ({row['label']}) | {cells} |")
     return "\n".join(lines)
+
+
+def build_comparisons(table: dict[str, Any], reference: str = REFERENCE_METHOD) -> dict[str, Any]:
+    """ROLAH (`reference`) against every other column, per env and row: Welch's two-sided
+    test on the per-run normalized returns, Holm-adjusted over all the tests of one env."""
+    tests: list[dict[str, Any]] = []
+    if reference in table["columns"]:
+        for env in dict.fromkeys(r["env_id"] for r in table["rows"]):
+            rows = [r for r in table["rows"] if r["env_id"] == env]
+            cells = {
+                r["row"]: {c: (cell or {}).get("values") for c, cell in r["cells"].items()}
+                for r in rows
+            }
+            labels = {r["row"]: r["label"] for r in rows}
+            for comp in compare_methods(cells, reference):
+                tests.append({"env_id": env, "row_label": labels[comp.row], **comp.to_dict()})
+    return {
+        "reference": reference,
+        "difference": f"{reference} minus the other method (normalized return)",
+        "test": "Welch's two-sided t test (unequal variances) over runs (seeds)",
+        "correction": "Holm-Bonferroni over every test of one env (family-wise error 0.05)",
+        "tests": tests,
+    }
+
+
+def comparisons_markdown(comparisons: dict[str, Any]) -> list[str]:
+    ref = METHOD_LABELS.get(comparisons["reference"], comparisons["reference"])
+    if not comparisons["tests"]:
+        return [f"No {ref} runs to compare with, or no other method beside them."]
+    lines = []
+    for c in comparisons["tests"]:
+        other = column_label(c["method"])
+        test = (
+            f"t = {c['t']:.2f}, df = {c['df']:.1f}, p = {fmt_p(c['p'])}; "
+            if c["t"] is not None
+            else ""
+        )
+        env = c["env_id"].removesuffix("-v5")
+        lines.append(
+            f"- {env}, {c['row_label']}: {ref} minus {other} {c['diff']:+.3f} ({test}{c['label']})"
+        )
+    return lines
 
 
 # -- figures ------------------------------------------------------------------
@@ -241,16 +321,44 @@ def mean_grids(results: list[dict[str, Any]]) -> list[tuple[str, list[tuple[str,
 # -- the report -----------------------------------------------------------------
 
 
-def _normalizations(results: list[dict[str, Any]]) -> list[str]:
-    seen: dict[tuple[str, str, float], dict[str, Any]] = {}
+def _normalization_of(r: dict[str, Any]) -> dict[str, Any] | None:
+    """The run's normalization as stored (top level, else its first disturbance's)."""
+    if isinstance(r.get("normalization"), dict):
+        return r["normalization"]
+    for entry in r.get("disturbances", {}).values():
+        if "normalization" in entry and "reference" in entry:
+            return {k: entry.get(k) for k in ("normalization", "reference", "source")}
+    return None
+
+
+def normalization_heading(results: list[dict[str, Any]]) -> str:
+    """How the results are normalized, from what they store (Normalization.to_dict): e.g.
+    "normalized by the per-env reference score R_ref (Hopper-v5 R_ref = 3234.3; D4RL ...)"
+    or "normalized by each agent's nominal return (...)"."""
+    by_source: dict[str, dict[str, set[float]]] = {}
+    nominal: set[str] = set()
+    unknown = False
     for r in results:
-        n = r["normalization"]
-        key = (r["env_id"], n["normalization"], round(n["reference"], 6))
-        seen.setdefault(key, n)
-    lines = []
-    for (env, kind, _), n in sorted(seen.items()):
-        lines.append(f"- {env}: divided by {n['reference']:.1f} ({kind}: {n['source']})")
-    return lines
+        n = _normalization_of(r)
+        if n is None:
+            unknown = True
+        elif n["normalization"] == "nominal":
+            nominal.add(str(n.get("source") or "the agent's undisturbed mean return"))
+        else:
+            source = str(n.get("source") or "source not recorded").removesuffix(f", {r['env_id']}")
+            by_source.setdefault(source, {}).setdefault(r["env_id"], set()).add(n["reference"])
+    parts = []
+    for source, envs in sorted(by_source.items()):
+        refs = "; ".join(
+            f"{env} R_ref = " + ", ".join(f"{v:.1f}" for v in sorted(values))
+            for env, values in sorted(envs.items())
+        )
+        parts.append(f"by the per-env reference score R_ref ({refs}; {source})")
+    for source in sorted(nominal):
+        parts.append(f"by each agent's nominal return ({source})")
+    if unknown:
+        parts.append("by a normalization the results do not record")
+    return "normalized " + " and ".join(parts)
 
 
 def _runs_markdown(results: list[dict[str, Any]], out_dir: str) -> str:
@@ -267,27 +375,33 @@ def _runs_markdown(results: list[dict[str, Any]], out_dir: str) -> str:
     return "\n".join(lines)
 
 
-def build_report(results: list[dict[str, Any]], out_dir: str, command: str = "") -> dict[str, Any]:
-    """Write report.md, report.json, heatmaps.png and histograms.png into out_dir."""
+def build_report(
+    results: list[dict[str, Any]], out_dir: str, command: str = "", interval: str = "student-t"
+) -> dict[str, Any]:
+    """Write report.md, report.json, heatmaps.png and histograms.png into out_dir;
+    interval: "student-t" (default) or "bootstrap" (cells of 5 seeds or more)."""
     from worker.rl.eval_plots import figure_rows
 
     if not results:
         raise ValueError("no results to report")
     os.makedirs(out_dir, exist_ok=True)
-    table = build_table(results)
+    table = build_table(results, interval)
+    comparisons = build_comparisons(table)
     grids = mean_grids(results)
     figures = []
     if grids:
         figure_rows(grids, os.path.join(out_dir, "heatmaps.png"), "heatmap")
         figure_rows(grids, os.path.join(out_dir, "histograms.png"), "histogram")
         figures = ["heatmaps.png", "histograms.png"]
-    md = _markdown(results, table, figures, out_dir, command)
+    md = _markdown(results, table, comparisons, figures, out_dir, command)
     Path(out_dir, "report.md").write_text(md)
     report = {
         "format": FORMAT,
         "version": VERSION,
         "command": command,
+        "normalization": normalization_heading(results),
         "table": table,
+        "comparisons": comparisons,
         "figures": figures,
         "runs": [_run_summary(r, out_dir) for r in results],
     }
@@ -306,6 +420,7 @@ def _run_summary(r: dict[str, Any], out_dir: str) -> dict[str, Any]:
 def _markdown(
     results: list[dict[str, Any]],
     table: dict[str, Any],
+    comparisons: dict[str, Any],
     figures: list[str],
     out_dir: str,
     command: str,
@@ -313,17 +428,35 @@ def _markdown(
     parts = ["# ROLAH robustness report", ""]
     if command:
         parts += ["Generated by:", "", "```", command, "```", ""]
+    details = sorted(
+        {
+            c["interval_detail"]
+            for row in table["rows"]
+            for c in row["cells"].values()
+            if c is not None and c["n"] > 1
+        }
+    )
+    ref = METHOD_LABELS[REFERENCE_METHOD]
     parts += [
-        "Normalized return = mean return / reference (docs/evaluation.md); per env:",
+        f"## Table 1: return under disturbances, {normalization_heading(results)}",
         "",
-        *_normalizations(results),
-        "",
-        "## Table 1: normalized return under disturbances",
-        "",
-        "Cells: mean ± std over runs (seeds) of each run's normalized mean return, n = runs.",
-        "† one run: ± is that run's spread over episodes (worst adversary: over adversary seeds).",
+        "Normalized return = mean return / reference (docs/evaluation.md). Cells: the mean "
+        "over runs (seeds) of each run's normalized mean return, [its 95 % interval over "
+        "seeds], (n = runs); raw: the mean raw return over the same runs."
+        + (f" Intervals: {'; '.join(details)}." if details else ""),
+        "† one run: no interval over seeds; ± is that run's own spread over episodes (worst "
+        "adversary: over adversary seeds), not a spread over seeds.",
         "",
         table_markdown(table),
+        "",
+        f"## Comparisons: {ref} against each other method",
+        "",
+        f"{ref} minus the other method's mean normalized return, per env and disturbance: "
+        "Welch's two-sided t test (unequal variances) over runs (seeds), p-values adjusted "
+        "with Holm-Bonferroni over every test of one env (family-wise error 0.05). A pair "
+        "with one run on a side is not tested.",
+        "",
+        *comparisons_markdown(comparisons),
         "",
     ]
     if figures:

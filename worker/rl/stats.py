@@ -1,0 +1,359 @@
+"""Statistics over seeds for the reports: intervals, Welch's test, Holm's correction.
+
+Pure functions on floats (numpy and the standard library only; scipy is not a
+dependency). Student's t distribution is computed from the regularized
+incomplete beta function, evaluated with its continued fraction (modified
+Lentz), so non-integer degrees of freedom (Welch-Satterthwaite) work too:
+
+    P(|T| > t) = I_{df / (df + t^2)}(df / 2, 1 / 2)
+
+- `mean_interval`: mean and a confidence interval over seeds, by Student's t
+  (default) or, for n >= 5, a percentile bootstrap with a fixed seed; the
+  result says which was used.
+- `welch_test`: Welch's two-sample t test (unequal variances), two-sided.
+- `holm`: Holm-Bonferroni adjusted p-values (family-wise error control under
+  any dependence between the tests).
+- `compare_methods`: a reference method (ROLAH in the reports) against every
+  other method, per row (disturbance), Welch's test per pair, Holm over every
+  test of the family passed in, each labelled "significant (p_adj = ...)",
+  "not significant (p_adj = ...)" or "n = 1: not tested".
+
+docs/evaluation.md ("Statistics") states the choices.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+LEVEL = 0.95
+ALPHA = 0.05
+BOOTSTRAP_MIN_N = 5
+"""The bootstrap is offered from this many seeds on; below, its percentile interval is far
+too narrow (with 3 seeds there are only 10 distinct resample means)."""
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+
+_EPS = 1e-15
+_TINY = 1e-300
+_MAX_ITER = 10_000
+
+
+# -- Student's t --------------------------------------------------------------
+
+
+def _beta_cf(a: float, b: float, x: float) -> float:
+    """The continued fraction of I_x(a, b) (Numerical Recipes' betacf, modified Lentz)."""
+    qab, qap, qam = a + b, a + 1.0, a - 1.0
+    c = 1.0
+    d = 1.0 - qab * x / qap
+    d = 1.0 / (d if abs(d) > _TINY else _TINY)
+    h = d
+    for m in range(1, _MAX_ITER + 1):
+        m2 = 2 * m
+        for aa in (
+            m * (b - m) * x / ((qam + m2) * (a + m2)),
+            -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2)),
+        ):
+            d = 1.0 + aa * d
+            d = 1.0 / (d if abs(d) > _TINY else _TINY)
+            c = 1.0 + aa / c
+            c = c if abs(c) > _TINY else _TINY
+            h *= d * c
+        if abs(d * c - 1.0) < _EPS:
+            return h
+    raise ArithmeticError(f"incomplete beta: no convergence for a={a}, b={b}, x={x}")
+
+
+def betainc(a: float, b: float, x: float) -> float:
+    """The regularized incomplete beta function I_x(a, b), for a, b > 0 and 0 <= x <= 1."""
+    if not 0.0 <= x <= 1.0:
+        raise ValueError(f"betainc: x must lie in [0, 1], got {x}")
+    return _betainc(a, b, x, 1.0 - x)
+
+
+def _betainc(a: float, b: float, x: float, y: float) -> float:
+    """I_x(a, b) with y = 1 - x given by the caller (exact where x is close to 1)."""
+    if a <= 0 or b <= 0:
+        raise ValueError(f"betainc: a and b must be positive, got a={a}, b={b}")
+    if x <= 0.0:
+        return 0.0
+    if y <= 0.0:
+        return 1.0
+    log_front = (
+        math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log(y)
+    )
+    # the fraction converges fast for x below the mean; use the symmetry above it
+    if x < (a + 1.0) / (a + b + 2.0):
+        return math.exp(log_front) * _beta_cf(a, b, x) / a
+    return 1.0 - math.exp(log_front) * _beta_cf(b, a, y) / b
+
+
+def _check_df(df: float) -> None:
+    if not df > 0:
+        raise ValueError(f"degrees of freedom must be positive, got {df}")
+
+
+def t_two_sided_p(t: float, df: float) -> float:
+    """P(|T| >= |t|) for Student's t with df degrees of freedom (df need not be an integer)."""
+    _check_df(df)
+    if math.isnan(t):
+        raise ValueError("t is NaN")
+    if math.isinf(t):
+        return 0.0
+    t2 = t * t
+    return _betainc(df / 2.0, 0.5, df / (df + t2), t2 / (df + t2))
+
+
+def t_cdf(t: float, df: float) -> float:
+    """P(T <= t) for Student's t with df degrees of freedom."""
+    tail = t_two_sided_p(t, df) / 2.0
+    return 1.0 - tail if t > 0 else tail
+
+
+@lru_cache(maxsize=1024)
+def t_quantile(p: float, df: float) -> float:
+    """The t with P(T <= t) = p (0 < p < 1): bisection on P(|T| >= t) = 2 (1 - p)."""
+    _check_df(df)
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"t_quantile: p must lie in (0, 1), got {p}")
+    if p == 0.5:
+        return 0.0
+    if p < 0.5:
+        return -t_quantile(1.0 - p, df)
+    target = 2.0 * (1.0 - p)  # the two-sided tail beyond t, which falls as t grows
+    lo, hi = 0.0, 1.0
+    while t_two_sided_p(hi, df) > target:
+        lo, hi = hi, 2.0 * hi
+    while hi - lo > 1e-15 * hi:
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if t_two_sided_p(mid, df) > target:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+# -- intervals ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A mean over seeds and its confidence interval (None bounds for a single seed)."""
+
+    mean: float
+    lower: float | None
+    upper: float | None
+    n: int
+    level: float
+    method: str
+    """"student-t", "bootstrap" or "none" (n = 1: no spread over seeds to build one from)."""
+    detail: str
+    """The method in words, for tables and report.json."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _finite(values: Sequence[float] | np.ndarray) -> np.ndarray:
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if v.size == 0:
+        raise ValueError("no values")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("values must be finite")
+    return v
+
+
+def mean_interval(
+    values: Sequence[float] | np.ndarray,
+    level: float = LEVEL,
+    method: str = "student-t",
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> Interval:
+    """The mean of `values` (one per seed) and a `level` confidence interval for it.
+
+    method "student-t": mean +- t_{(1+level)/2, n-1} s / sqrt(n), s the sample std (ddof 1).
+    method "bootstrap": the percentile interval of the means of `resamples` resamples
+    with replacement, drawn from numpy's default_rng(seed) (deterministic); only from
+    BOOTSTRAP_MIN_N seeds on, below which Student's t is used and the result says so.
+    One value: no interval (lower = upper = None, method "none").
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    if method not in ("student-t", "bootstrap"):
+        raise ValueError(f"method must be 'student-t' or 'bootstrap', got {method!r}")
+    v = _finite(values)
+    n, mean = int(v.size), float(v.mean())
+    if n == 1:
+        return Interval(mean, None, None, 1, level, "none", "n = 1: no interval over seeds")
+    pct = f"{level * 100:g} %"
+    if method == "bootstrap" and n >= BOOTSTRAP_MIN_N:
+        rng = np.random.default_rng(seed)
+        means = v[rng.integers(0, n, size=(resamples, n))].mean(axis=1)
+        alpha = 1.0 - level
+        lower, upper = np.quantile(means, [alpha / 2.0, 1.0 - alpha / 2.0])
+        detail = f"{pct} percentile bootstrap over seeds ({resamples} resamples, seed {seed})"
+        return Interval(mean, float(lower), float(upper), n, level, "bootstrap", detail)
+    half = t_quantile((1.0 + level) / 2.0, n - 1) * float(v.std(ddof=1)) / math.sqrt(n)
+    detail = f"{pct} Student t interval over seeds (df = n - 1)"
+    if method == "bootstrap":
+        detail += f"; n < {BOOTSTRAP_MIN_N}, so no bootstrap"
+    return Interval(mean, mean - half, mean + half, n, level, "student-t", detail)
+
+
+# -- tests ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WelchResult:
+    """Welch's two-sample t test of mean(a) = mean(b), two-sided."""
+
+    t: float
+    df: float
+    p: float
+    diff: float
+    """mean(a) - mean(b)."""
+    n_a: int
+    n_b: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def welch_test(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> WelchResult:
+    """t = (mean a - mean b) / sqrt(s_a^2/n_a + s_b^2/n_b) (ddof 1), Welch-Satterthwaite df
+    = (v_a + v_b)^2 / (v_a^2/(n_a-1) + v_b^2/(n_b-1)) with v = s^2/n, p = P(|T_df| >= |t|).
+
+    Needs two values per side. Both samples without any spread: the test is degenerate;
+    t = 0, p = 1 for equal means, t = +-inf, p = 0 otherwise, df = n_a + n_b - 2.
+    """
+    x, y = _finite(a), _finite(b)
+    if x.size < 2 or y.size < 2:
+        raise ValueError(f"welch_test needs two values per sample, got {x.size} and {y.size}")
+    na, nb = int(x.size), int(y.size)
+    diff = float(x.mean() - y.mean())
+    va, vb = float(x.var(ddof=1)) / na, float(y.var(ddof=1)) / nb
+    se2 = va + vb
+    if se2 == 0.0:
+        if diff == 0.0:
+            return WelchResult(0.0, float(na + nb - 2), 1.0, diff, na, nb)
+        return WelchResult(math.copysign(math.inf, diff), float(na + nb - 2), 0.0, diff, na, nb)
+    t = diff / math.sqrt(se2)
+    df = se2 * se2 / (va * va / (na - 1) + vb * vb / (nb - 1))
+    return WelchResult(t, df, t_two_sided_p(t, df), diff, na, nb)
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values, in the order given.
+
+    Sorted ascending p_(1) <= ... <= p_(m): p_adj_(i) = max_{j <= i} min(1, (m - j + 1) p_(j)).
+    Rejecting where p_adj <= alpha controls the family-wise error rate at alpha.
+    """
+    p = np.asarray(pvalues, dtype=np.float64)
+    if p.size and (np.any(np.isnan(p)) or np.any(p < 0) or np.any(p > 1)):
+        raise ValueError("p-values must lie in [0, 1]")
+    m = int(p.size)
+    order = np.argsort(p, kind="stable")
+    adjusted = np.empty(m)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * float(p[i])))
+        adjusted[i] = running
+    return [float(v) for v in adjusted]
+
+
+def fmt_p(p: float) -> str:
+    """0.012, 0.340, 1.000; below 0.001 in scientific notation (3.2e-05)."""
+    return f"{p:.3f}" if p >= 0.001 else f"{p:.1e}"
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """The reference method against one other method on one row."""
+
+    row: str
+    reference: str
+    method: str
+    diff: float
+    """mean(reference) - mean(method), over seeds."""
+    n_reference: int
+    n_method: int
+    t: float | None
+    df: float | None
+    p: float | None
+    p_adj: float | None
+    """Holm-adjusted over the family (every test of the compare_methods call)."""
+    significant: bool | None
+    """p_adj <= alpha; None where not tested."""
+    label: str
+    family: int
+    """How many tests the Holm correction ran over."""
+    alpha: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def compare_methods(
+    cells: Mapping[str, Mapping[str, Sequence[float] | None]],
+    reference: str,
+    alpha: float = ALPHA,
+) -> list[Comparison]:
+    """Per row (e.g. a disturbance), `reference` against every other method of that row.
+
+    cells: row -> method -> the per-seed values (None or empty: no cell, no comparison).
+    Each pair is Welch's two-sided test of mean(reference) = mean(method); the Holm
+    correction runs over every test in `cells` (pass one row to correct per row). A pair
+    with fewer than 2 seeds on a side is not tested ("n = 1: not tested") and is not
+    counted in the family. The result follows the order of `cells` and of its rows.
+    """
+    pending: list[tuple[str, str, np.ndarray, np.ndarray]] = []
+    for row, by_method in cells.items():
+        ref = by_method.get(reference)
+        if ref is None or len(ref) == 0:
+            continue
+        for method, values in by_method.items():
+            if method == reference or values is None or len(values) == 0:
+                continue
+            pending.append((row, method, _finite(ref), _finite(values)))
+    tests = {
+        (row, method): welch_test(a, b) for row, method, a, b in pending if min(a.size, b.size) >= 2
+    }
+    keys = list(tests)
+    adjusted = dict(zip(keys, holm([tests[k].p for k in keys]), strict=True))
+    out = []
+    for row, method, a, b in pending:
+        test = tests.get((row, method))
+        p_adj = None if test is None else adjusted[(row, method)]
+        significant = None if p_adj is None else p_adj <= alpha
+        if p_adj is None:
+            label = f"n = {min(a.size, b.size)}: not tested"
+        else:
+            label = f"{'' if significant else 'not '}significant (p_adj = {fmt_p(p_adj)})"
+        out.append(
+            Comparison(
+                row=row,
+                reference=reference,
+                method=method,
+                diff=float(a.mean() - b.mean()),
+                n_reference=int(a.size),
+                n_method=int(b.size),
+                t=None if test is None else test.t,
+                df=None if test is None else test.df,
+                p=None if test is None else test.p,
+                p_adj=p_adj,
+                significant=significant,
+                label=label,
+                family=len(keys),
+                alpha=alpha,
+            )
+        )
+    return out
