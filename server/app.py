@@ -148,6 +148,22 @@ async def _method_not_allowed(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": exc.detail}, status_code=405, headers={"Allow": allow})
 
 
+class Dashboard(StaticFiles):
+    """The dashboard's files, mounted at `/` after every route.
+
+    The mount takes every path no route fully matches, so a GET of a POST-only
+    route (`/api/v1/session`) would be a file lookup and a 404: it is a 405 instead,
+    its `Allow` from _method_not_allowed.
+    """
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            routes = [r for r in scope["app"].router.routes if not isinstance(r, Mount)]
+            if any(r.matches(scope)[0] == Match.PARTIAL for r in routes):
+                raise StarletteHTTPException(405)
+        await super().__call__(scope, receive, send)
+
+
 async def _db_busy(request: Request, exc: Exception) -> JSONResponse:
     text = str(exc).lower()
     if "locked" in text or "busy" in text:
@@ -232,5 +248,5 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(HostAllowlist, allowed=allowed_hosts(settings))  # outermost
     if FRONTEND.is_dir():  # the dashboard, last: every API and live route comes first
-        app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="dashboard")
+        app.mount("/", Dashboard(directory=FRONTEND, html=True), name="dashboard")
     return app

@@ -2,7 +2,7 @@
 
 Skips, saying why, without /usr/bin/chromium or the playwright package
 (scripts/setup.sh installs both). Chromium renders WebGL through SwiftShader
-with the flags of DESIGN.md ("Live view and rendering"); `--use-gl=swiftshader`
+with the flags of CHROMIUM_ARGS below; `--use-gl=swiftshader`
 would break it. Screenshots go to $ROLAH_SCREENSHOTS (the README's are refreshed with
 `ROLAH_SCREENSHOTS=docs/img ./scripts/test.sh tests/e2e`), else to a temp folder, so a
 test run leaves the tracked images alone.
@@ -26,9 +26,14 @@ LIVE_ENV = {"ROLAH_LIVE_RENDER_EVERY": "2", "ROLAH_LIVE_STEPS": "60"}
 
 
 CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-]  # fmt: skip
+    "--headless",
+    "--no-sandbox",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 """--user-data-dir=FRESH is Playwright's `user_data_dir` (it refuses the flag itself)."""
 
 
@@ -53,9 +58,12 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
 def launch(p: Any, profile: Path) -> Any:
     """A Chromium context on a fresh profile directory."""
     return p.chromium.launch_persistent_context(
-        str(profile), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
+        str(profile),
+        executable_path=str(CHROMIUM),
+        headless=True,
+        args=CHROMIUM_ARGS,
         viewport={"width": 1400, "height": 1000},
-    )  # fmt: skip
+    )
 
 
 @pytest.fixture(scope="module")

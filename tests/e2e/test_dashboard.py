@@ -21,10 +21,16 @@ from tests.e2e.conftest import SCREENSHOTS
 
 M = 3
 FORM = {
-    "herd_size": str(M), "worst_k": "1", "iterations": "200", "batch_size": "200",
-    "adversary_batch_size": "100", "envs_per_adversary": "2", "horizon": "100",
-    "hidden_sizes": "16, 16", "checkpoint_interval": "5",
-}  # fmt: skip
+    "herd_size": str(M),
+    "worst_k": "1",
+    "iterations": "200",
+    "batch_size": "200",
+    "adversary_batch_size": "100",
+    "envs_per_adversary": "2",
+    "horizon": "100",
+    "hidden_sizes": "16, 16",
+    "checkpoint_interval": "5",
+}
 TINY = {k: (int(v) if k != "hidden_sizes" else [16, 16]) for k, v in FORM.items()}
 
 
@@ -122,13 +128,14 @@ def test_submit_watch_progress_and_the_live_view_then_cancel(page: Any, service:
     with service.client() as c:
         wait_for(
             lambda: c.get(f"/api/v1/jobs/{job_id}").json()["status"] == "cancelled",
-            60, "the job to be cancelled",
-        )  # fmt: skip
+            60,
+            "the job to be cancelled",
+        )
 
 
 def check_live_view(live: Any, service: Service, href: str) -> None:
     live.goto(service.base + href)
-    assert "token=" not in live.url  # the proxy moved it into an HttpOnly cookie
+    assert href.startswith("/jobs/") and "token=" not in href  # the cookie carries the token
     live.get_by_text("Herd ranking").wait_for(timeout=60_000)
     wait_for(lambda: len(herd_values(live)) == M, 30, f"{M} adversaries in the herd panel")
     before = herd_values(live)
@@ -148,8 +155,11 @@ def test_a_finished_job_has_its_rollout_video_and_recording(page: Any, service: 
         r = c.post("/api/v1/jobs", json={"kind": "train", "config": config})
         assert r.status_code == 201, r.text
         job_id = r.json()["id"]
-        wait_for(lambda: c.get(f"/api/v1/jobs/{job_id}").json()["status"] == "succeeded",
-                 180, "the short job to succeed")  # fmt: skip
+        wait_for(
+            lambda: c.get(f"/api/v1/jobs/{job_id}").json()["status"] == "succeeded",
+            180,
+            "the short job to succeed",
+        )
         names = {a["name"] for a in c.get(f"/api/v1/jobs/{job_id}/artifacts").json()}
         assert {"rollout.mp4", "rollout.viser"} <= names
         assert c.get(f"/jobs/{job_id}/live/").status_code == 404  # no live view once finished
