@@ -2,64 +2,95 @@
 
 Every request model forbids unknown fields, takes strict types (no "1e3"
 for an int, no `true` for a number) and finite numbers only, and bounds
-every size (PROMISES.md 14). Cross-field checks are TrainConfig.validate()'s.
+every size (docs/promises.md, promise 14). TrainSpec and EvalTests are not
+written here: they are derived from the options that TrainConfig and
+EvalSpec declare (worker/rl/options.py), the same declaration as the CLI's
+flags, so a field's bounds, default and description (in /openapi.json, which
+the dashboard builds its form from) are those of the flag. Cross-field checks
+are TrainConfig.validate()'s and EvalSpec.from_dict()'s (server/specs.py).
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
-from worker.rl.config import (
-    MAX_BATCH_SIZE,
-    MAX_HERD_SIZE,
-    MAX_HIDDEN,
-    MAX_ITERATIONS,
-    MAX_SEED,
-    METHODS,
-    OPTIMIZERS,
-)
+from worker.rl.config import TrainConfig
+from worker.rl.eval_spec import EvalSpec
+from worker.rl.options import Option, options
 
 STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
-EnvId = Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9]{0,40}-v[0-9]{1,3}$")]
-BodyName = Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")]
-Hidden = Annotated[int, Field(ge=1, le=MAX_HIDDEN)]
-Batch = Annotated[int, Field(ge=1, le=MAX_BATCH_SIZE)]
-
-MethodName = Literal[METHODS]  # type: ignore[valid-type]
-OptimizerName = Literal[OPTIMIZERS]  # type: ignore[valid-type]
+M = TypeVar("M", bound=BaseModel)
 
 
-class TrainSpec(BaseModel):
-    """A training run; omitted fields take the paper's values (TrainConfig's defaults)."""
+def api_field(o: Option) -> tuple[Any, Any]:
+    """The (annotation, Field) of an option: its type, bounds, default and doc."""
+    base, optional, is_list = o.user_shape
+    tp = _scalar(o, base)
+    if is_list:
+        tp = list[tp]  # type: ignore[valid-type]
+    if optional:
+        tp = tp | None
+    lengths = {"min_length": o.min_items, "max_length": o.max_items} if is_list else {}
+    info = Field(default=o.user_default, description=o.doc, **_given(lengths))
+    return tp, info
+
+
+def _scalar(o: Option, base: Any) -> Any:
+    """The type of one value (of each item for a list), with the option's bounds."""
+    if o.choices is not None:
+        return Literal[o.choices]  # type: ignore[valid-type]
+    kw = _given({"ge": o.low, "le": o.high, "max_length": o.max_length, "pattern": o.pattern})
+    return Annotated[base, Field(**kw)] if kw else base
+
+
+def _given(kw: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+def from_options(config_class: type) -> Callable[[type[M]], type[M]]:
+    """Class decorator: the model with one field per `api` option of `config_class`.
+
+    The decorated class gives the name (the OpenAPI component), the doc and the
+    model_config; its fields are the options', in their declared order.
+    """
+
+    def build(model: type[M]) -> type[M]:
+        fields = {o.name: api_field(o) for o in options(config_class) if o.api}
+        return create_model(  # type: ignore[call-overload, no-any-return]
+            model.__name__,
+            __config__=model.model_config,
+            __doc__=model.__doc__,
+            __module__=model.__module__,
+            **fields,
+        )
+
+    return build
+
+
+class DerivedModel(BaseModel):
+    """The base of a `from_options` model, for the type checker only (the fields are dynamic)."""
+
+    if TYPE_CHECKING:
+
+        def __getattr__(self, name: str) -> Any: ...
+
+
+@from_options(TrainConfig)
+class TrainSpec(DerivedModel):
+    """A training run; omitted fields take the paper's values (TrainConfig's defaults).
+
+    The fields are TrainConfig's options (worker/rl/config.py) but num_procs and extra.
+    """
 
     model_config = STRICT
 
-    env_id: EnvId = "Hopper-v5"
-    method: MethodName = "rolah"
-    optimizer: OptimizerName = "trpo"
-    herd_size: int = Field(default=10, ge=0, le=MAX_HERD_SIZE)
-    worst_k: int = Field(default=3, ge=1, le=MAX_HERD_SIZE)
-    iterations: int = Field(default=500, ge=1, le=MAX_ITERATIONS)
-    batch_size: Batch = 4000
-    adversary_batch_size: Batch = 4000
-    estimation_batch_size: int = Field(default=0, ge=0, le=MAX_BATCH_SIZE)
-    envs_per_adversary: int = Field(default=4, ge=1, le=256)
-    horizon: int = Field(default=1000, ge=1, le=100_000)
-    hidden_sizes: list[Hidden] = Field(default=[256, 256, 256], min_length=1, max_length=8)
-    seed: int = Field(default=0, ge=0, le=MAX_SEED)
-    checkpoint_interval: int = Field(default=10, ge=1, le=MAX_ITERATIONS)
-    adversary_bodies: list[BodyName] = Field(default=[], max_length=16)
-    max_force: float = Field(default=5.0, ge=0.0, le=1e4)
-    adv_fraction: float = Field(default=0.25, ge=0.0, le=100.0)
-    gamma: float = Field(default=0.995, ge=0.0, le=1.0)
-    gae_lambda: float = Field(default=0.97, ge=0.0, le=1.0)
-    max_kl: float = Field(default=0.01, ge=1e-6, le=1.0)
 
-
-class EvalTests(BaseModel):
+@from_options(EvalSpec)
+class EvalTests(DerivedModel):
     """The robustness tests of an evaluation: the keys of the RL core's EvalSpec, bounded.
 
     Omitted keys take EvalSpec's defaults; `grid: null` skips the mass x friction grid.
@@ -68,23 +99,6 @@ class EvalTests(BaseModel):
     """
 
     model_config = STRICT
-
-    episodes: int = Field(default=5, ge=1, le=1000)
-    grid: str | None = Field(
-        default="mass=0.5:1.5:11,friction=0.5:1.5:11",
-        max_length=200,
-        pattern=r"^[A-Za-z0-9_.:,= -]*$",
-    )
-    noise: float = Field(default=0.1, ge=0.0, le=10.0)
-    random_adversary: bool = True
-    worst_adversary_seeds: int = Field(default=0, ge=0, le=64)
-    worst_adversary_iterations: int = Field(default=50, ge=1, le=10_000)
-    worst_adversary_batch_size: int = Field(default=0, ge=0, le=MAX_BATCH_SIZE)
-    normalization: Literal["reference", "nominal"] = "reference"
-    force_bound: float = Field(default=0.0, ge=0.0, le=1e4)
-    adversary_deterministic: bool = True
-    horizon: int = Field(default=0, ge=0, le=100_000)
-    seed: int = Field(default=0, ge=0, le=MAX_SEED)
 
 
 class TrainJobCreate(BaseModel):

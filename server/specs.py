@@ -2,8 +2,9 @@
 
 A train spec is the full TrainConfig as a dict (so a job is reproducible
 whatever the defaults become); TrainConfig.validate() adds the cross-field
-checks (worst_k <= herd_size, known env and bodies), reported as 422s naming
-the field. An evaluate spec names a checkpoint row by id, never a path.
+checks (worst_k <= herd_size, the env's bodies), reported as 422s naming the
+field. An evaluate spec names a checkpoint row by id, never a path. Neither
+check loads MuJoCo (tests/unit/test_options.py holds the API process to it).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from server.db import Database
 from server.models import Checkpoint
 from server.schemas import EvaluateJobCreate, TrainSpec
 from worker.rl.config import ConfigError, TrainConfig
+from worker.rl.eval_spec import EvalSpec, SpecError
 
 
 def _invalid(loc: list[str | int], message: str) -> HTTPException:
@@ -24,18 +26,15 @@ def _invalid(loc: list[str | int], message: str) -> HTTPException:
 
 def train_config(spec: TrainSpec) -> TrainConfig:
     """The TrainConfig of a request, validated; raises a 422 naming the field."""
-    fields = spec.model_dump()
-    fields["hidden_sizes"] = tuple(fields["hidden_sizes"])
-    fields["adversary_bodies"] = tuple(fields["adversary_bodies"])
     try:
-        return TrainConfig(**fields, num_procs=1).validate()
+        return TrainConfig.from_dict({**spec.model_dump(), "num_procs": 1}).validate()
     except ConfigError as e:
         raise _invalid(["body", "config", e.field], e.message) from e
 
 
 def train_spec(spec: TrainSpec) -> dict[str, Any]:
     config = train_config(spec).to_dict()
-    config.pop("num_procs", None)  # the worker chooses
+    config.pop("num_procs", None)  # an option with api=False: the worker chooses
     return config
 
 
@@ -49,8 +48,6 @@ def _checkpoint(db: Database, checkpoint_id: int, field: str) -> Checkpoint:
 
 def evaluate_spec(db: Database, payload: EvaluateJobCreate) -> dict[str, Any]:
     """The stored spec of an evaluation; EvalSpec.from_dict checks the tests (grid syntax)."""
-    from worker.rl.eval_spec import EvalSpec, SpecError  # needs no MuJoCo
-
     row = _checkpoint(db, payload.checkpoint_id, "checkpoint_id")
     tests = payload.tests.model_dump()
     try:

@@ -11,78 +11,24 @@ import os
 import sys
 from typing import Any
 
-from worker.rl.eval_spec import DEFAULT_GRID, NORMALIZATIONS, EvalSpec, SpecError
-
-# spec key -> flag, where the flag is not the key with dashes
-FLAG_OF = {
-    "random_adversary": "--no-random-adversary",
-    "adversary_deterministic": "--adversary-sample",
-}
+from worker.rl.eval_spec import EvalSpec, SpecError
+from worker.rl.options import add_arguments, values_from_args
+from worker.rl.options import flag_of as _flag_of
 
 
 def flag_of(key: str) -> str:
-    return FLAG_OF.get(key, "--" + key.replace("_", "-"))
+    """The flag of an EvalSpec key (`--adversary-sample` for adversary_deterministic)."""
+    return _flag_of(EvalSpec, key)
 
 
 def add_spec_arguments(p: argparse.ArgumentParser) -> None:
-    """The evaluation options (shared with `rolah report`)."""
-    d = EvalSpec()
-    p.add_argument(
-        "--grid",
-        default=DEFAULT_GRID,
-        help="mass=LO:HI:N,friction=LO:HI:N[,mass-body=NAME]; 'none' skips the grid",
-    )
-    p.add_argument("--episodes", type=int, default=d.episodes, help="episodes per cell/test")
-    p.add_argument("--noise", type=float, default=d.noise, help="action-noise std; 0 skips")
-    p.add_argument("--no-random-adversary", action="store_true", help="skip the random adversary")
-    p.add_argument(
-        "--worst-adversary-seeds",
-        type=int,
-        default=d.worst_adversary_seeds,
-        help="fresh adversaries trained against the frozen agent; 0 skips",
-    )
-    p.add_argument("--worst-adversary-iterations", type=int, default=d.worst_adversary_iterations)
-    p.add_argument(
-        "--worst-adversary-batch-size",
-        type=int,
-        default=d.worst_adversary_batch_size,
-        help="env steps per adversary per iteration; 0: the run's",
-    )
-    p.add_argument("--cross-herd", default=None, help="checkpoint of another run: its herd")
-    p.add_argument("--normalization", default=d.normalization, choices=NORMALIZATIONS)
-    p.add_argument(
-        "--force-bound",
-        type=float,
-        default=d.force_bound,
-        help="adversary force bound per axis; 0: the run's max_force*adv_fraction",
-    )
-    p.add_argument(
-        "--adversary-sample",
-        action="store_true",
-        help="trained adversaries sample actions (default: their mean action)",
-    )
-    p.add_argument("--horizon", type=int, default=d.horizon, help="0: the run's horizon")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--num-procs", type=int, default=d.num_procs, help="rollout processes")
+    """The evaluation options, one flag per EvalSpec option (shared with `rolah report`)."""
+    add_arguments(p, EvalSpec)
 
 
 def spec_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    return {
-        "grid": args.grid,
-        "episodes": args.episodes,
-        "noise": args.noise,
-        "random_adversary": not args.no_random_adversary,
-        "worst_adversary_seeds": args.worst_adversary_seeds,
-        "worst_adversary_iterations": args.worst_adversary_iterations,
-        "worst_adversary_batch_size": args.worst_adversary_batch_size,
-        "cross_herd": args.cross_herd,
-        "normalization": args.normalization,
-        "force_bound": args.force_bound,
-        "adversary_deterministic": not args.adversary_sample,
-        "horizon": args.horizon,
-        "seed": args.seed,
-        "num_procs": args.num_procs,
-    }
+    """The spec of parsed flags, keyed as EvalSpec (the grid as text); not yet validated."""
+    return values_from_args(EvalSpec, args)
 
 
 def check_spec(parser: argparse.ArgumentParser, spec: dict[str, Any]) -> None:

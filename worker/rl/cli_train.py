@@ -12,53 +12,21 @@ import json
 import sys
 from pathlib import Path
 
-from worker.rl.config import METHODS, OPTIMIZERS, ConfigError, TrainConfig
-
-# TrainConfig field -> flag, where the flag is not the field with dashes.
-FLAG_OF = {"env_id": "--env"}
+from worker.rl.config import ConfigError, TrainConfig
+from worker.rl.env_catalog import ENV_SPECS
+from worker.rl.options import add_arguments, values_from_args
+from worker.rl.options import flag_of as _flag_of
 
 
 def flag_of(field_name: str) -> str:
-    return FLAG_OF.get(field_name, "--" + field_name.replace("_", "-"))
-
-
-def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in text.split(","))
-    except ValueError:
-        msg = f"expected integers separated by commas, got {text!r}"
-        raise argparse.ArgumentTypeError(msg) from None
-
-
-def _bodies(text: str) -> tuple[str, ...]:
-    return (text,) if text in ("torso", "feet") else tuple(b for b in text.split(",") if b)
+    """The flag of a TrainConfig field (`--env` for env_id), for error messages."""
+    return _flag_of(TrainConfig, field_name)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    d = TrainConfig()
+    """One flag per TrainConfig option (worker/rl/config.py), plus the run's own flags."""
     p = argparse.ArgumentParser(prog="rolah train", description=__doc__)
-    p.add_argument("--env", default=d.env_id, help="Hopper-v5, Walker2d-v5 or HalfCheetah-v5")
-    p.add_argument("--method", default=d.method, choices=METHODS)
-    p.add_argument("--optimizer", default=d.optimizer, choices=OPTIMIZERS)
-    p.add_argument("--herd-size", type=int, default=d.herd_size, help="m")
-    p.add_argument("--worst-k", type=int, default=d.worst_k, help="k")
-    p.add_argument("--iterations", type=int, default=d.iterations)
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="agent steps/iteration")
-    p.add_argument("--adversary-batch-size", type=int, default=d.adversary_batch_size)
-    p.add_argument("--estimation-batch-size", type=int, default=d.estimation_batch_size)
-    p.add_argument("--envs-per-adversary", type=int, default=d.envs_per_adversary)
-    p.add_argument("--horizon", type=int, default=d.horizon)
-    p.add_argument(
-        "--hidden-sizes", type=_int_list, default=d.hidden_sizes, help="e.g. 256,256,256"
-    )
-    p.add_argument("--adversary-bodies", type=_bodies, default=d.adversary_bodies,
-                   help="torso (default), feet, or body names separated by commas")  # fmt: skip
-    p.add_argument("--max-force", type=float, default=d.max_force)
-    p.add_argument("--adv-fraction", type=float, default=d.adv_fraction)
-    p.add_argument("--max-kl", type=float, default=d.max_kl)
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--checkpoint-interval", type=int, default=d.checkpoint_interval)
-    p.add_argument("--num-procs", type=int, default=d.num_procs, help="0: one per core")
+    add_arguments(p, TrainConfig)
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--resume", action="store_true", help="continue from DIR's latest checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -66,27 +34,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(
-        env_id=args.env,
-        method=args.method,
-        optimizer=args.optimizer,
-        herd_size=args.herd_size,
-        worst_k=args.worst_k,
-        iterations=args.iterations,
-        batch_size=args.batch_size,
-        adversary_batch_size=args.adversary_batch_size,
-        estimation_batch_size=args.estimation_batch_size,
-        envs_per_adversary=args.envs_per_adversary,
-        horizon=args.horizon,
-        hidden_sizes=args.hidden_sizes,
-        adversary_bodies=args.adversary_bodies,
-        max_force=args.max_force,
-        adv_fraction=args.adv_fraction,
-        max_kl=args.max_kl,
-        seed=args.seed,
-        checkpoint_interval=args.checkpoint_interval,
-        num_procs=args.num_procs,
-    )
+    """The TrainConfig of parsed flags (not yet validated).
+
+    `--adversary-bodies feet` names the env's feet (docs/rl-core.md), here resolved
+    to their body names so that the config stores, and validates, real bodies.
+    """
+    values = values_from_args(TrainConfig, args)
+    spec = ENV_SPECS.get(values["env_id"])
+    if spec is not None and values["adversary_bodies"] == ["feet"]:
+        values["adversary_bodies"] = list(spec.feet_bodies)
+    return TrainConfig.from_dict(values)
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:

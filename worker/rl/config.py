@@ -1,25 +1,36 @@
-"""Training configuration: one dataclass, each field documented, the paper's values as defaults.
+"""Training configuration: one dataclass, each field an option, the paper's values as defaults.
 
-`TrainConfig.validate()` raises `ConfigError(field, message)` naming the field;
-the CLI maps fields to flags and the REST API to JSON fields, so both report
-the same problem in their own words.
+Each field is declared once with `option(...)` (worker/rl/options.py): type,
+bounds, default and doc; `rolah train`'s flags and the REST API's TrainSpec
+are derived from it. `TrainConfig.validate()` raises `ConfigError(field,
+message)` naming the field; the CLI maps fields to flags and the REST API to
+JSON fields, so both report the same problem in their own words. It needs
+no MuJoCo (the env catalog is worker/rl/env_catalog.py).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
+from worker.rl.env_catalog import ENV_SPECS
+from worker.rl.options import check, option, options, stored_values
+
 METHODS = ("none", "rarl", "rap", "rolah", "rolah-all")
+HERD_METHODS = ("rap", "rolah", "rolah-all")
+"""The methods that train a herd of herd_size adversaries."""
 OPTIMIZERS = ("trpo", "ppo")
 
-# Upper bounds shared by the CLI and the API (PROMISES.md 14).
+# Bounds of the options below, which the CLI and the API derive from them
+# (docs/promises.md, promise 14: bounded requests).
 MAX_ITERATIONS = 100_000
 MAX_BATCH_SIZE = 1_000_000
 MAX_HERD_SIZE = 64
 MAX_HIDDEN = 2048
+MAX_HORIZON = 100_000
 MAX_SEED = 2**32 - 1
+BODY_PATTERN = r"^[A-Za-z_][A-Za-z0-9_]{0,63}$"
 
 
 class ConfigError(ValueError):
@@ -33,60 +44,132 @@ class ConfigError(ValueError):
 
 @dataclass
 class TrainConfig:
-    """A ROLAH training run (Algorithm 1) or one of its baselines."""
+    """A ROLAH training run (Algorithm 1) or one of its baselines.
 
-    env_id: str = "Hopper-v5"
-    """MuJoCo task: Hopper-v5, Walker2d-v5 or HalfCheetah-v5."""
-    method: str = "rolah"
-    """none (no adversary), rarl (one adversary), rap (uniform population),
-    rolah (worst-k for adversaries and agent), rolah-all (all adversaries
-    updated, agent on worst-k)."""
-    optimizer: str = "trpo"
-    """trpo (the paper's) or ppo, used for the agent and the adversaries."""
-    herd_size: int = 10
-    """m, adversaries in the herd (forced to 1 for rarl, 0 for none)."""
-    worst_k: int = 3
-    """k, the size of the worst-k set."""
-    iterations: int = 500
-    """T, training iterations."""
-    batch_size: int = 4000
-    """Agent env steps per iteration, pooled over the adversaries it trains against."""
-    adversary_batch_size: int = 4000
-    """Env steps per adversary in the adversary phase: they estimate its return
-    and, for the adversaries selected, are its update batch."""
-    estimation_batch_size: int = 0
-    """Env steps per adversary in the agent phase's re-estimation; the worst-k's
-    rollouts are the agent's batch. 0: batch_size // worst_k."""
-    envs_per_adversary: int = 4
-    """Environments stepped in parallel for each adversary (and for no adversary)."""
-    horizon: int = 1000
-    """H, the episode length limit (truncation, bootstrapped)."""
-    hidden_sizes: tuple[int, ...] = (256, 256, 256)
-    """MLP hidden layers of every policy and value network."""
-    gamma: float = 0.995
-    gae_lambda: float = 0.97
-    max_kl: float = 0.01
-    """TRPO's KL step size."""
-    ppo_clip: float = 0.2
-    ppo_epochs: int = 10
-    ppo_minibatch: int = 64
-    ppo_lr: float = 1e-4
-    """PPO's Adam step size; 1e-4 at minibatch 64 suits 3 x 256 (docs/benchmarks.md)."""
-    adversary_bodies: tuple[str, ...] = ()
-    """Bodies the adversary pushes; () takes the env's default (the torso)."""
-    max_force: float = 5.0
-    """RARL's max force per axis, before adv_fraction."""
-    adv_fraction: float = 0.25
-    """Scale on max_force: the adversary's bound is max_force * adv_fraction."""
-    track_undisturbed: bool = True
-    """Also roll out the agent with no adversary each iteration (for metrics)."""
-    seed: int = 0
-    checkpoint_interval: int = 10
-    """Iterations between checkpoints (the last iteration always writes one)."""
-    num_procs: int = 0
-    """Rollout processes; 0: one per core."""
-    extra: dict[str, Any] = field(default_factory=dict)
-    """Free-form notes stored with the run (not used by training)."""
+    Every field is an option (worker/rl/options.py): its `doc` is the `--flag`'s help
+    and the API field's description, its bounds are checked by `validate()`.
+    """
+
+    env_id: str = option(
+        "Hopper-v5",
+        choices=tuple(ENV_SPECS),
+        flag="--env",
+        doc="The task: one of gymnasium's v5 locomotion envs (worker/rl/env_catalog.py).",
+    )
+    method: str = option(
+        "rolah",
+        choices=METHODS,
+        doc="none (no adversary), rarl (one adversary), rap (uniform population), "
+        "rolah (worst-k for adversaries and agent), rolah-all (all adversaries updated, "
+        "agent on worst-k).",
+    )
+    optimizer: str = option(
+        "trpo",
+        choices=OPTIMIZERS,
+        doc="trpo (the paper's) or ppo, used for the agent and the adversaries.",
+    )
+    herd_size: int = option(
+        10,
+        low=0,
+        high=MAX_HERD_SIZE,
+        doc="m, adversaries in the herd (at least 1 for rap, rolah, rolah-all; "
+        "forced to 1 for rarl, 0 for none).",
+    )
+    worst_k: int = option(
+        3, low=1, high=MAX_HERD_SIZE, doc="k, the size of the worst-k set (at most herd_size)."
+    )
+    iterations: int = option(500, low=1, high=MAX_ITERATIONS, doc="T, training iterations.")
+    batch_size: int = option(
+        4000,
+        low=1,
+        high=MAX_BATCH_SIZE,
+        doc="Agent env steps per iteration, pooled over the adversaries it trains against.",
+    )
+    adversary_batch_size: int = option(
+        4000,
+        low=1,
+        high=MAX_BATCH_SIZE,
+        doc="Env steps per adversary in the adversary phase: they estimate its return and, "
+        "for the adversaries selected, are its update batch.",
+    )
+    estimation_batch_size: int = option(
+        0,
+        low=0,
+        high=MAX_BATCH_SIZE,
+        doc="Env steps per adversary in the agent phase's re-estimation; the worst-k's "
+        "rollouts are the agent's batch. 0: batch_size // worst_k.",
+    )
+    envs_per_adversary: int = option(
+        4,
+        low=1,
+        high=256,
+        doc="Environments stepped in parallel for each adversary (and for no adversary).",
+    )
+    horizon: int = option(
+        1000,
+        low=1,
+        high=MAX_HORIZON,
+        doc="H, the episode length limit (truncation, bootstrapped).",
+    )
+    hidden_sizes: tuple[int, ...] = option(
+        (256, 256, 256),
+        low=1,
+        high=MAX_HIDDEN,
+        min_items=1,
+        max_items=8,
+        doc="MLP hidden layers of every policy and value network.",
+    )
+    gamma: float = option(0.995, low=0.0, high=1.0, doc="Discount factor.")
+    gae_lambda: float = option(0.97, low=0.0, high=1.0, doc="GAE's lambda.")
+    max_kl: float = option(0.01, low=1e-6, high=1.0, doc="TRPO's KL step size.")
+    ppo_clip: float = option(0.2, low=1e-3, high=1.0, doc="PPO's ratio clip epsilon.")
+    ppo_epochs: int = option(10, low=1, high=1000, doc="PPO's epochs over each batch.")
+    ppo_minibatch: int = option(64, low=1, high=MAX_BATCH_SIZE, doc="PPO's minibatch size.")
+    ppo_lr: float = option(
+        1e-4,
+        low=1e-7,
+        high=1.0,
+        doc="PPO's Adam step size; 1e-4 at minibatch 64 suits 3 x 256 (docs/benchmarks.md).",
+    )
+    adversary_bodies: tuple[str, ...] = option(
+        (),
+        pattern=BODY_PATTERN,
+        max_items=16,
+        doc="Bodies the adversary pushes; none: the env's default (the torso). "
+        "`rolah train --adversary-bodies feet`: the env's feet.",
+    )
+    max_force: float = option(
+        5.0, low=0.0, high=1e4, doc="RARL's max force per axis, before adv_fraction."
+    )
+    adv_fraction: float = option(
+        0.25,
+        low=0.0,
+        high=100.0,
+        doc="Scale on max_force: the adversary's bound is max_force * adv_fraction.",
+    )
+    track_undisturbed: bool = option(
+        True, doc="Also roll out the agent with no adversary each iteration (for metrics)."
+    )
+    seed: int = option(0, low=0, high=MAX_SEED, doc="Seed of the run (networks, envs, noise).")
+    checkpoint_interval: int = option(
+        10,
+        low=1,
+        high=MAX_ITERATIONS,
+        doc="Iterations between checkpoints (the last iteration always writes one).",
+    )
+    num_procs: int = option(
+        0,
+        low=0,
+        high=256,
+        api=False,  # the service's worker chooses
+        doc="Rollout processes; 0: one per core.",
+    )
+    extra: dict[str, Any] = option(
+        factory=dict,
+        api=False,
+        cli=False,  # not a user option
+        doc="Free-form notes stored with the run (not used by training).",
+    )
 
     @property
     def n_adversaries(self) -> int:
@@ -105,43 +188,16 @@ class TrainConfig:
         return self.estimation_batch_size or max(1, self.batch_size // self.k)
 
     def validate(self) -> TrainConfig:
-        from worker.rl.envs import ENV_SPECS  # local: envs imports mujoco
-
-        if self.env_id not in ENV_SPECS:
-            raise ConfigError("env_id", f"unknown env {self.env_id!r}; one of {sorted(ENV_SPECS)}")
-        if self.method not in METHODS:
-            raise ConfigError("method", f"unknown method {self.method!r}; one of {list(METHODS)}")
-        if self.optimizer not in OPTIMIZERS:
-            raise ConfigError("optimizer", f"one of {list(OPTIMIZERS)}, got {self.optimizer!r}")
-        _int_in("iterations", self.iterations, 1, MAX_ITERATIONS)
-        _int_in("batch_size", self.batch_size, 1, MAX_BATCH_SIZE)
-        _int_in("adversary_batch_size", self.adversary_batch_size, 1, MAX_BATCH_SIZE)
-        _int_in("estimation_batch_size", self.estimation_batch_size, 0, MAX_BATCH_SIZE)
-        _int_in("envs_per_adversary", self.envs_per_adversary, 1, 256)
-        _int_in("horizon", self.horizon, 1, 100_000)
-        _int_in("seed", self.seed, 0, MAX_SEED)
-        _int_in("checkpoint_interval", self.checkpoint_interval, 1, MAX_ITERATIONS)
-        _int_in("num_procs", self.num_procs, 0, 256)
-        _int_in("ppo_epochs", self.ppo_epochs, 1, 1000)
-        _int_in("ppo_minibatch", self.ppo_minibatch, 1, MAX_BATCH_SIZE)
-        if self.method in ("rap", "rolah", "rolah-all"):
-            _int_in("herd_size", self.herd_size, 1, MAX_HERD_SIZE)
-            _int_in("worst_k", self.worst_k, 1, MAX_HERD_SIZE)
+        """Every option's type and bounds (options.check), then the cross-field checks:
+        a herd for the herd methods, worst_k <= herd_size, the env's body names."""
+        check(self, ConfigError)
+        if self.method in HERD_METHODS:
+            if self.herd_size < 1:
+                raise ConfigError("herd_size", f"at least 1 for method {self.method}, got 0")
             if self.worst_k > self.herd_size:
                 raise ConfigError(
                     "worst_k", f"must be at most herd_size ({self.herd_size}), got {self.worst_k}"
                 )
-        if not self.hidden_sizes or len(self.hidden_sizes) > 8:
-            raise ConfigError("hidden_sizes", "between 1 and 8 hidden layers")
-        for h in self.hidden_sizes:
-            _int_in("hidden_sizes", h, 1, MAX_HIDDEN)
-        for name in ("gamma", "gae_lambda"):
-            _float_in(name, getattr(self, name), 0.0, 1.0)
-        _float_in("max_kl", self.max_kl, 1e-6, 1.0)
-        _float_in("ppo_clip", self.ppo_clip, 1e-3, 1.0)
-        _float_in("ppo_lr", self.ppo_lr, 1e-7, 1.0)
-        _float_in("max_force", self.max_force, 0.0, 1e4)
-        _float_in("adv_fraction", self.adv_fraction, 0.0, 100.0)
         spec = ENV_SPECS[self.env_id]
         for body in self.adversary_bodies:
             if body not in spec.body_names:
@@ -152,9 +208,11 @@ class TrainConfig:
         return self
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: every field, each tuple as a list."""
         d = dataclasses.asdict(self)
-        d["hidden_sizes"] = list(self.hidden_sizes)
-        d["adversary_bodies"] = list(self.adversary_bodies)
+        for o in options(TrainConfig):
+            if o.is_tuple:
+                d[o.name] = list(d[o.name])
         return d
 
     @classmethod
@@ -163,23 +221,4 @@ class TrainConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ConfigError(unknown[0], "unknown field")
-        d = dict(data)
-        if "hidden_sizes" in d:
-            d["hidden_sizes"] = tuple(d["hidden_sizes"])
-        if "adversary_bodies" in d:
-            d["adversary_bodies"] = tuple(d["adversary_bodies"])
-        return cls(**d)
-
-
-def _int_in(name: str, value: object, low: int, high: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(name, f"must be an integer, got {value!r}")
-    if not low <= value <= high:
-        raise ConfigError(name, f"must be between {low} and {high}, got {value}")
-
-
-def _float_in(name: str, value: object, low: float, high: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(name, f"must be a number, got {value!r}")
-    if not low <= float(value) <= high:  # NaN fails both comparisons
-        raise ConfigError(name, f"must be between {low} and {high}, got {value}")
+        return cls(**stored_values(cls, data))

@@ -1,5 +1,7 @@
 """What an evaluation runs: the spec's keys, the grid syntax and the normalization references.
 
+`EvalSpec` declares every option once (worker/rl/options.py); `rolah
+evaluate`'s flags and the REST API's EvalTests derive from it.
 `EvalSpec.from_dict` validates a spec (the job worker's JSON, or the CLI's
 flags) and raises `SpecError(key, message)` naming the key, so the CLI can
 name the flag and the service the JSON field. Parsing needs no MuJoCo.
@@ -9,10 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from worker.rl.config import MAX_BATCH_SIZE, MAX_HORIZON, MAX_SEED
+from worker.rl.options import check, option, stored_values
 
 DEFAULT_GRID = "mass=0.5:1.5:11,friction=0.5:1.5:11"
 NORMALIZATIONS = ("reference", "nominal")
@@ -30,6 +35,7 @@ REFERENCE_SOURCE = "D4RL REF_MAX_SCORE (d4rl/infos.py), expert SAC return on the
 MAX_CELLS = 10_000
 MAX_EPISODES = 1_000
 MAX_SEEDS = 64
+MAX_WORST_ITERATIONS = 10_000
 
 
 class SpecError(ValueError):
@@ -121,33 +127,96 @@ def parse_grid(text: str) -> Grid | None:
     return grid
 
 
+def _grid_option(value: object) -> Grid | None:
+    """The grid option's parse: text (the CLI's, the API's) or an already parsed Grid."""
+    if value is None or isinstance(value, Grid):
+        return value
+    if isinstance(value, str):
+        return parse_grid(value)
+    raise SpecError("grid", f"expected a string like {DEFAULT_GRID!r}, got {value!r}")
+
+
 @dataclass
 class EvalSpec:
-    """Every option of an evaluation (the keys of `evaluate_checkpoint`'s spec)."""
+    """Every option of an evaluation (the keys of `evaluate_checkpoint`'s spec).
 
-    episodes: int = 5
-    """Episodes per grid cell and per disturbance (each a fresh env, mean action)."""
-    grid: Grid | None = field(default_factory=lambda: parse_grid(DEFAULT_GRID))
-    noise: float = 0.1
-    """Std of the Gaussian action noise; 0 skips that disturbance."""
-    random_adversary: bool = True
-    worst_adversary_seeds: int = 0
-    """Fresh adversaries trained against the frozen agent; 0 skips."""
-    worst_adversary_iterations: int = 50
-    worst_adversary_batch_size: int = 0
-    """Env steps per adversary per iteration; 0: the run's adversary_batch_size."""
-    cross_herd: str | None = None
-    """Checkpoint of another run whose herd the agent faces."""
-    normalization: str = "reference"
-    force_bound: float = 0.0
-    """Adversary force bound per axis; 0: the run's max_force * adv_fraction."""
-    adversary_deterministic: bool = True
-    """Trained adversaries (worst, cross-herd) act with their mean action, as the agent
-    does; False: they sample from their Gaussian, as in training."""
-    horizon: int = 0
-    """Episode length limit; 0: the run's horizon."""
-    seed: int = 0
-    num_procs: int = 1
+    Each field is declared once with `option(...)` (worker/rl/options.py): `rolah
+    evaluate`'s flags and the REST API's EvalTests are derived from it.
+    """
+
+    episodes: int = option(
+        5,
+        low=1,
+        high=MAX_EPISODES,
+        doc="Episodes per grid cell and per disturbance (each a fresh env, mean action).",
+    )
+    grid: Grid | None = option(
+        parse_grid(DEFAULT_GRID),
+        wire=str | None,
+        wire_default=DEFAULT_GRID,
+        parse=_grid_option,
+        metavar="SPEC",
+        max_length=200,
+        pattern=r"^[A-Za-z0-9_.:,= -]*$",
+        doc="Mass x friction grid: mass=LO:HI:N,friction=LO:HI:N[,mass-body=NAME] "
+        "(one number for a fixed axis; a missing axis is 1.0); none skips the grid.",
+    )
+    noise: float = option(
+        0.1, low=0.0, high=10.0, doc="Std of the Gaussian action noise; 0 skips that test."
+    )
+    random_adversary: bool = option(True, doc="Test against a uniformly random adversary.")
+    worst_adversary_seeds: int = option(
+        0,
+        low=0,
+        high=MAX_SEEDS,
+        doc="Fresh adversaries trained against the frozen agent; 0 skips that test.",
+    )
+    worst_adversary_iterations: int = option(
+        50, low=1, high=MAX_WORST_ITERATIONS, doc="Training iterations of each worst adversary."
+    )
+    worst_adversary_batch_size: int = option(
+        0,
+        low=0,
+        high=MAX_BATCH_SIZE,
+        doc="Env steps per adversary per iteration; 0: the run's adversary_batch_size.",
+    )
+    cross_herd: str | None = option(
+        None,
+        metavar="CHECKPOINT",
+        api=False,  # the API names another run's checkpoint by id (cross_herd_checkpoint_id)
+        doc="Checkpoint of another run whose herd the agent faces.",
+    )
+    normalization: str = option(
+        "reference",
+        choices=NORMALIZATIONS,
+        doc="reference: return / the env's expert score (D4RL); nominal: / the agent's "
+        "undisturbed return.",
+    )
+    force_bound: float = option(
+        0.0,
+        low=0.0,
+        high=1e4,
+        doc="Adversary force bound per axis; 0: the run's max_force * adv_fraction.",
+    )
+    adversary_deterministic: bool = option(
+        True,
+        flag="--adversary-sample",
+        doc="Trained adversaries (worst, cross-herd) act with their mean action, as the "
+        "agent does; false: they sample from their Gaussian, as in training.",
+    )
+    horizon: int = option(
+        0, low=0, high=MAX_HORIZON, doc="Episode length limit; 0: the run's horizon."
+    )
+    seed: int = option(
+        0, low=0, high=MAX_SEED, doc="Seed of reset noise, action noise and adversaries."
+    )
+    num_procs: int = option(
+        1,
+        low=0,
+        high=256,
+        api=False,  # the service's worker chooses
+        doc="Rollout processes; 0: one per core.",
+    )
 
     @classmethod
     def from_dict(cls, spec: dict[str, Any] | None) -> EvalSpec:
@@ -156,32 +225,11 @@ class EvalSpec:
         for key in spec:
             if key not in known:
                 raise SpecError(key, f"unknown key; one of {sorted(known)}")
-        grid = spec.pop("grid", DEFAULT_GRID)
-        out = cls(**spec)
-        if grid is None or isinstance(grid, Grid):
-            out.grid = grid
-        elif isinstance(grid, str):
-            out.grid = parse_grid(grid)
-        else:
-            raise SpecError("grid", f"expected a string like {DEFAULT_GRID!r}, got {grid!r}")
-        return out.validate()
+        return cls(**stored_values(cls, spec)).validate()
 
     def validate(self) -> EvalSpec:
-        _int_in("episodes", self.episodes, 1, MAX_EPISODES)
-        _float_in("noise", self.noise, 0.0, 10.0)
-        _bool("random_adversary", self.random_adversary)
-        _bool("adversary_deterministic", self.adversary_deterministic)
-        _int_in("worst_adversary_seeds", self.worst_adversary_seeds, 0, MAX_SEEDS)
-        _int_in("worst_adversary_iterations", self.worst_adversary_iterations, 1, 100_000)
-        _int_in("worst_adversary_batch_size", self.worst_adversary_batch_size, 0, 1_000_000)
-        _float_in("force_bound", self.force_bound, 0.0, 1e4)
-        _int_in("horizon", self.horizon, 0, 100_000)
-        _int_in("seed", self.seed, 0, 2**32 - 1)
-        _int_in("num_procs", self.num_procs, 0, 256)
-        if self.normalization not in NORMALIZATIONS:
-            raise SpecError("normalization", f"one of {list(NORMALIZATIONS)}")
-        if self.cross_herd is not None and not isinstance(self.cross_herd, str):
-            raise SpecError("cross_herd", "expected a checkpoint path")
+        """Every option's type and bounds (options.check); the grid's syntax is its parse."""
+        check(self, SpecError)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -194,22 +242,3 @@ def reference_score(env_id: str) -> float:
     if env_id not in REFERENCE_SCORES:
         raise SpecError("normalization", f"no reference score for {env_id}; use 'nominal'")
     return REFERENCE_SCORES[env_id]
-
-
-def _int_in(key: str, value: object, low: int, high: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise SpecError(key, f"must be an integer, got {value!r}")
-    if not low <= value <= high:
-        raise SpecError(key, f"must be between {low} and {high}, got {value}")
-
-
-def _float_in(key: str, value: object, low: float, high: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise SpecError(key, f"must be a number, got {value!r}")
-    if not low <= float(value) <= high:
-        raise SpecError(key, f"must be between {low} and {high}, got {value}")
-
-
-def _bool(key: str, value: object) -> None:
-    if not isinstance(value, bool):
-        raise SpecError(key, f"must be true or false, got {value!r}")
