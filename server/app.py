@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
-import math
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -30,6 +30,7 @@ from server.live_proxy import router as live_router
 from server.live_proxy import session as session_router
 from server.logs import install_redaction, quiet
 from server.settings import Settings, ensure_token
+from worker.rl.jsonsafe import json_safe
 
 log = logging.getLogger("rolah.server")
 FRONTEND = Path(__file__).resolve().parents[1] / "frontend_static"
@@ -175,28 +176,17 @@ async def _db_busy(request: Request, exc: Exception) -> JSONResponse:
     raise exc
 
 
-def _json_safe(value: Any) -> Any:
-    """Validation errors echo the input: NaN and infinities become strings, not a 500."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    return value
-
-
 async def _invalid_request(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
-    errors = _json_safe(jsonable_encoder(exc.errors()))
+    errors = json_safe(jsonable_encoder(exc.errors()), nonfinite=str)  # NaN echoed as text
     return JSONResponse({"detail": errors}, status_code=422)
 
 
-async def _reaper(db: Database, interval_s: float) -> None:
+async def _reaper(db: Database, interval_s: float, lease_s: float) -> None:
     while True:
         await asyncio.sleep(interval_s)
         try:
-            for r in await run_in_threadpool(queue.reap, db):
+            for r in await run_in_threadpool(functools.partial(queue.reap, db, lease_s=lease_s)):
                 log.warning("reaper: job %s attempt %s -> %s", r.job_id, r.attempt, r.new_status)
         except OperationalError as e:  # busy: try again next round
             log.warning("reaper: %s", e)
@@ -217,7 +207,11 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         install_redaction(app.state.token)  # again: the server may have set up its logging since
         await run_in_threadpool(migrate)
-        task = asyncio.create_task(_reaper(db, settings.reaper_interval_s)) if run_reaper else None
+        task = (
+            asyncio.create_task(_reaper(db, settings.reaper_interval_s, settings.lease_s))
+            if run_reaper
+            else None
+        )
         yield
         if task is not None:
             task.cancel()

@@ -233,8 +233,10 @@ def _raw_status(port: int, header: str) -> int:
 
 
 @pytest.mark.promise(12)
-def test_token_generated_and_printed_once(service: Service) -> None:
-    assert service.log().count(service.token) == 1
+def test_token_generated_stored_and_never_printed(service: Service) -> None:
+    log = service.log()
+    assert log.count(service.token) == 0
+    assert str(service.data_dir / "token") in log
     assert (service.data_dir / "token").stat().st_mode & 0o077 == 0
 
 

@@ -308,7 +308,9 @@ ROUTES = [
     ("GET", "/api/v1/jobs/1/artifacts"),
     ("GET", "/api/v1/jobs/1/artifacts/1"),
     ("GET", "/api/v1/workers"),
+    ("POST", "/api/v1/session"),
     ("GET", "/api/v1/jobs/1/live"),
+    ("GET", "/jobs/1/live"),
     ("GET", "/jobs/1/live/"),
     ("GET", "/jobs/1/replay/"),
     ("GET", "/jobs/1/replay/rollout.viser"),
@@ -342,19 +344,34 @@ def test_every_route_needs_the_token(client, db, method, path, case):
 @pytest.mark.promise(12)
 def test_the_auth_test_covers_every_http_route_of_the_app(client):
     """A new route must join ROUTES (and so be checked for the token) or PUBLIC_PATHS."""
-    from starlette.routing import Match, Route
+    from starlette.routing import Match
 
-    uncovered = []
-    for route in client.app.routes:
-        if not isinstance(route, Route) or route.path in PUBLIC_PATHS:
+    uncovered, checked = [], 0
+    for route in _http_routes(client.app.routes):
+        if route.path in PUBLIC_PATHS:
             continue
+        checked += 1
         for method in sorted(route.methods or ()):
             if method == "HEAD":
                 continue
             scopes = [{"type": "http", "path": p, "method": m} for m, p in ROUTES if m == method]
             if not any(route.matches(scope)[0] == Match.FULL for scope in scopes):
                 uncovered.append(f"{method} {route.path}")
+    assert checked >= len(ROUTES) - 4, "the walk found the app's routes"
     assert not uncovered, f"routes missing from ROUTES: {uncovered}"
+
+
+def _http_routes(routes):
+    """Every starlette Route, through mounts and included routers (which FastAPI nests)."""
+    from starlette.routing import Route
+
+    for route in routes:
+        if isinstance(route, Route):
+            yield route
+        elif hasattr(route, "original_router"):  # an included APIRouter
+            yield from _http_routes(route.original_router.routes)
+        elif hasattr(route, "routes"):  # a Mount
+            yield from _http_routes(route.routes)
 
 
 def test_generated_token_is_stored_and_reused(tmp_path, capsys):
@@ -366,10 +383,11 @@ def test_generated_token_is_stored_and_reused(tmp_path, capsys):
     settings = Settings(data_dir=tmp_path / "d")
     create_app(settings, run_reaper=False)
     token = (tmp_path / "d" / "token").read_text().strip()
-    assert token in capsys.readouterr().err
+    first = capsys.readouterr().err
+    assert token not in first and str(tmp_path / "d" / "token") in first  # its path, never it
     assert (tmp_path / "d" / "token").stat().st_mode & 0o077 == 0
     with TestClient(create_app(settings, run_reaper=False)) as c:
-        assert capsys.readouterr().err.count(token) == 0  # printed once, at creation
+        assert capsys.readouterr().err.count(token) == 0
         ok = c.get("/api/v1/jobs", headers={"Authorization": f"Bearer {token}"})
         assert ok.status_code == 200
 
