@@ -289,7 +289,7 @@ def _checkpoint_download(root: DataRootDep, c: Checkpoint | None, what: str) -> 
 def download_latest_checkpoint(job_id: JobId, db: DbDep, root: DataRootDep) -> FileResponse:
     """The newest checkpoint; `curl -OJ` saves it as job-ID-iter-NNNN.pt."""
     _get_job(db, job_id)
-    c = queue.latest_checkpoint(db, job_id)
+    c = queue.latest_checkpoint_row(db, job_id)
     return _checkpoint_download(root, c, f"job {job_id} has no checkpoint yet")
 
 

@@ -403,7 +403,7 @@ def record_artifact(
     return row
 
 
-def latest_checkpoint(db: Database, job_id: int) -> Checkpoint | None:
+def latest_checkpoint_row(db: Database, job_id: int) -> Checkpoint | None:
     with db.read() as s:
         return s.scalars(
             select(Checkpoint)

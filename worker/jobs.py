@@ -44,7 +44,7 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
 
     config = TrainConfig.from_dict({**ctx.job.spec, "num_procs": 1}).validate()
     remove_unregistered_checkpoints(ctx)
-    latest = queue.latest_checkpoint(ctx.db, ctx.job.id)
+    latest = queue.latest_checkpoint_row(ctx.db, ctx.job.id)
     path = None if latest is None else _verified_checkpoint(ctx, latest)
     with ctx.interrupt_window():  # importing torch and building the herd take seconds
         from worker.rl.trainer import HerdTrainer

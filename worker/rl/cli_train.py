@@ -16,6 +16,7 @@ from worker.rl.config import ConfigError, TrainConfig
 from worker.rl.env_catalog import ENV_SPECS
 from worker.rl.options import add_arguments, values_from_args
 from worker.rl.options import flag_of as _flag_of
+from worker.rl.run_dir import checkpoint_path, latest_checkpoint_file
 
 
 def flag_of(field_name: str) -> str:
@@ -46,15 +47,6 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig.from_dict(values)
 
 
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    found = sorted((run_dir / "checkpoints").glob("iter-*.pt"))
-    return found[-1] if found else None
-
-
-def checkpoint_path(run_dir: Path, iteration: int) -> Path:
-    return run_dir / "checkpoints" / f"iter-{iteration:06d}.pt"
-
-
 def _trim_metrics(path: Path, last_iteration: int) -> None:
     """Drop metric lines past the checkpoint we resume from (no duplicates)."""
     if not path.exists():
@@ -75,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     from worker.rl.trainer import HerdTrainer  # after validation: imports torch and mujoco
 
-    resume_from = latest_checkpoint(run_dir) if args.resume else None
+    resume_from = latest_checkpoint_file(run_dir) if args.resume else None
     if args.resume and resume_from is None:
         parser.error(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
     if resume_from is not None:

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from worker.rl.config import METHODS
+from worker.rl.run_dir import latest_checkpoint_file
 from worker.rl.stats import LEVEL, compare_methods, fmt_p, mean_interval
 
 FORMAT = "rolah-report"
@@ -49,18 +50,13 @@ ROW_LABELS = {
 # -- inputs -------------------------------------------------------------------
 
 
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    found = sorted((run_dir / "checkpoints").glob("iter-*.pt"))
-    return found[-1] if found else None
-
-
 def classify(path: str) -> tuple[str, Path]:
     """("results", results.json) or ("checkpoint", file); ValueError for anything else."""
     p = Path(path)
     if p.is_dir() and (p / "results.json").is_file():
         return "results", p / "results.json"
     if p.is_dir():
-        ck = latest_checkpoint(p)
+        ck = latest_checkpoint_file(p)
         if ck is None:
             raise ValueError(
                 f"{path}: neither an evaluation (results.json) nor a run (checkpoints/)"
