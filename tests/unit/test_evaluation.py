@@ -17,7 +17,7 @@ from worker.rl.config import TrainConfig
 from worker.rl.envs import Physics, build_model
 from worker.rl.eval_spec import EvalSpec, parse_grid
 from worker.rl.evaluation import evaluate_checkpoint, renormalized, run_grid
-from worker.rl.evaluator import Evaluator, Normalization, make_normalization
+from worker.rl.evaluator import Evaluator, Normalization, make_normalization, score_adversaries
 from worker.rl.networks import RunningNormalizer
 from worker.rl.rollout import LocalEngine
 from worker.rl.trainer import HerdTrainer
@@ -145,7 +145,14 @@ def test_normalization_is_applied_as_recorded(trained: str, tmp_path: Path) -> N
         on_disk = json.loads((out / "results.json").read_text())
         assert on_disk["normalization"] == results["normalization"]
         assert on_disk["grid"]["normalized"] == grid["normalized"]
-        for png in ("heatmap.png", "histogram.png"):
+        assert results["files"] == [
+            "results.json",
+            "heatmap.png",
+            "histogram.png",
+            "worst_adversary.png",
+        ]
+        assert results["herd_gap"]["value"] is None  # no herd of its own
+        for png in ("heatmap.png", "histogram.png", "worst_adversary.png"):
             assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         fractions = [f for f, _ in calls]
         assert fractions == sorted(fractions) and fractions[-1] == 1.0
@@ -153,27 +160,37 @@ def test_normalization_is_applied_as_recorded(trained: str, tmp_path: Path) -> N
 
 
 def test_worst_adversary_training_lowers_the_agents_return(trained: str) -> None:
-    spec = EvalSpec.from_dict({"episodes": 4, "grid": None, "force_bound": 50.0})
+    # 1,000 N: this briefly trained agent barely notices 50 N on its torso
+    spec = EvalSpec.from_dict({"episodes": 4, "grid": None, "force_bound": 1000.0})
     ev = Evaluator(load_agent(trained), spec)
     try:
         undisturbed = ev.episodes(np.full(4, NO_ADVERSARY)).mean()
         trainer = WorstAdversaryTrainer(ev, n_seeds=2, batch_size=1000)
-        before = trainer.final_returns().mean()
+        before = score_adversaries(ev, trainer.weights(), 2)
         with torch_threads(1):
             for _ in range(6):
                 trainer.iteration()
-        after = trainer.final_returns()
+        after = score_adversaries(ev, trainer.weights(), 2)
+        deterministic = trainer.final_returns()
     finally:
         ev.close()
-    assert after.shape == (2, 4)
-    assert after.mean() < before
-    assert after.mean() < undisturbed
+    assert deterministic.shape == (2, 4)
+    assert deterministic.mean(axis=1).tolist() == after["deterministic_returns"]
+    assert max(after["returns"]) < min(before["returns"])
+    assert max(after["returns"]) < 0.5 * undisturbed
     assert all(len(c) == 6 for c in trainer.curves)
+    assert trainer.stopped == [None, None]  # 6 < worst_adversary_min_iterations
 
 
 def test_cross_herd_takes_the_herds_worst_member(trained: str, tmp_path: Path) -> None:
     config = TrainConfig(
-        method="rolah", herd_size=3, worst_k=1, hidden_sizes=(64, 64), num_procs=1, max_force=40.0
+        method="rolah",
+        herd_size=3,
+        worst_k=1,
+        hidden_sizes=(64, 64),
+        num_procs=1,
+        max_force=40.0,
+        adv_fraction=0.25,
     )
     with HerdTrainer(config) as other:
         other.normalizer.update(np.random.default_rng(0).normal(size=(100, 11)))
@@ -187,7 +204,10 @@ def test_cross_herd_takes_the_herds_worst_member(trained: str, tmp_path: Path) -
     assert cross["worst_member"] == int(np.argmin(cross["members"]))
     assert cross["mean"] == pytest.approx(min(cross["members"]))
     assert cross["force_bound"] == 10.0  # the other run's bound: 40 * 0.25
-    assert cross["source_method"] == "rolah"
+    assert cross["source_method"] == "rolah" and cross["herd_size"] == 3
+    lower = np.minimum(cross["deterministic_members"], cross["stochastic_members"])
+    np.testing.assert_allclose(cross["members"], lower)  # each member scored as the worst is
+    assert "own_herd" not in results["disturbances"]  # a method-none run has no herd
 
 
 def test_a_herd_reads_another_normalizer_through_its_first_layer() -> None:

@@ -1,7 +1,8 @@
 """`rolah evaluate CHECKPOINT --out DIR`: the robustness tests of Section 4 on one checkpoint.
 
-Writes DIR/results.json, DIR/heatmap.png and DIR/histogram.png; see
-docs/evaluation.md for every number in them.
+Writes DIR/results.json, DIR/heatmap.png and DIR/histogram.png (with a grid) and
+DIR/worst_adversary.png (with a worst-adversary test); see docs/evaluation.md for
+every number in them.
 """
 
 from __future__ import annotations
@@ -102,6 +103,13 @@ def summary(results: dict[str, Any]) -> str:
         n = d["normalized_mean"]
         shown = "n/a" if n is None else f"{n:.3f}"
         lines.append(f"  {name:<17} return {d['mean']:9.1f} +- {d['std']:7.1f}  normalized {shown}")
+    gap = results.get("herd_gap") or {}
+    if gap.get("value") is not None:
+        lines.append(
+            f"  herd gap          {gap['value']:9.1f} (own herd's worst member "
+            f"{gap['own_herd_min']:.1f} - strongest fresh adversary "
+            f"{gap['worst_adversary_min']:.1f})"
+        )
     if results.get("grid"):
         g = results["grid"]
         flat = [v for row in g["returns"] for v in row]

@@ -1,4 +1,5 @@
-"""Figures of the evaluation suite: grid heatmaps (Figure 3) and histograms (Figure 4).
+"""Figures of the evaluation suite: grid heatmaps (Figure 3), histograms (Figure 4), and
+the worst adversary's training curves, scores and herd gap.
 
 Matplotlib runs on the Agg backend (no display). A heatmap puts the mass
 coefficient on x and the friction coefficient on y, red for high normalized
@@ -144,5 +145,70 @@ def figure_rows(
             axes[r][c].axis("off")
         if image is not None:
             fig.colorbar(image, ax=list(axes[r][: len(panels)]), label="normalized return")
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def worst_adversary_plot(
+    worst: dict[str, Any],
+    own_herd: dict[str, Any] | None,
+    gap: dict[str, Any] | None,
+    path: str,
+    title: str,
+) -> None:
+    """Left: each seed's training curve (raw, thin; smoothed, thick; x where it stopped).
+    Right: each seed's score with mean and with sampled actions, the own herd's members,
+    and the herd gap between the own herd's worst member and the strongest seed."""
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10.0, 3.8), layout="constrained")
+    for s, (raw, smooth) in enumerate(
+        zip(worst["training_curves"], worst["smoothed_curves"], strict=True)
+    ):
+        color = f"C{s % 10}"
+        x = np.arange(1, len(raw) + 1)
+        left.plot(x, raw, color=color, alpha=0.3, linewidth=0.8)
+        left.plot(x, smooth, color=color, linewidth=1.6, label=f"seed {worst['seeds'][s]}")
+        if len(raw):
+            left.plot(x[-1], smooth[-1], "x", color=color)
+    if own_herd is not None:
+        left.axhline(own_herd["worst_return"], color="k", linestyle="--", linewidth=1.0)
+    left.set_xlabel("worst-adversary iteration")
+    left.set_ylabel("agent's return under the adversary (R-hat)")
+    rule = worst.get("stop_rule", {})
+    left.set_title(
+        f"training (x: stopped; window {rule.get('window')}, patience {rule.get('patience')})",
+        fontsize=8,
+    )
+    if len(worst["seeds"]) <= 10:
+        left.legend(fontsize=6, ncol=2)
+    seeds = np.arange(len(worst["seed_returns"]))
+    for key, marker, label in (
+        ("deterministic_returns", "o", "mean action"),
+        ("stochastic_returns", "^", "sampled action"),
+    ):
+        if worst.get(key) is not None:
+            right.plot(seeds, worst[key], marker, linestyle="", label=f"seed, {label}")
+    right.plot(seeds, worst["seed_returns"], "k_", markersize=14, label="seed score (lower)")
+    right.axhline(worst["worst_return"], color="C3", linewidth=1.0, label="strongest seed")
+    ticks = [str(v) for v in worst["seeds"]]
+    if own_herd is not None:
+        x0 = len(seeds) + 1
+        members = np.asarray(own_herd["members"])
+        right.plot(np.full(len(members), x0), members, "s", color="C7", label="own herd members")
+        right.axhline(own_herd["worst_return"], color="k", linestyle="--", label="own herd's worst")
+        right.set_xticks([*seeds, x0], [*ticks, "herd"])
+    else:
+        right.set_xticks(seeds, ticks)
+    right.set_xlabel("worst-adversary seed")
+    right.set_ylabel("return")
+    heading = "scores"
+    if gap is not None and gap.get("value") is not None:
+        heading += f"; herd gap {gap['value']:.1f}"
+        if gap.get("normalized") is not None:
+            heading += f" ({gap['normalized']:.3f} normalized)"
+    elif gap is not None and gap.get("reason"):
+        heading += f"; no herd gap: {gap['reason']}"[:90]
+    right.set_title(heading, fontsize=8)
+    right.legend(fontsize=6)
+    fig.suptitle(title, fontsize=9)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)

@@ -172,13 +172,47 @@ class EvalSpec:
         doc="Fresh adversaries trained against the frozen agent; 0 skips that test.",
     )
     worst_adversary_iterations: int = option(
-        50, low=1, high=MAX_WORST_ITERATIONS, doc="Training iterations of each worst adversary."
+        200,
+        low=1,
+        high=MAX_WORST_ITERATIONS,
+        doc="The budget: most training iterations of each worst adversary (it stops "
+        "earlier once its curve stops falling).",
+    )
+    worst_adversary_min_iterations: int = option(
+        50,
+        low=1,
+        high=MAX_WORST_ITERATIONS,
+        doc="No worst adversary stops training before this many iterations.",
+    )
+    worst_adversary_patience: int = option(
+        20,
+        low=0,
+        high=MAX_WORST_ITERATIONS,
+        doc="A worst adversary stops after this many iterations without a new low of its "
+        "smoothed curve; 0: it trains the whole budget.",
+    )
+    worst_adversary_window: int = option(
+        10,
+        low=1,
+        high=1000,
+        doc="Width of the moving average that smooths a worst adversary's curve.",
+    )
+    worst_adversary_min_delta: float = option(
+        0.01,
+        low=0.0,
+        high=1.0,
+        doc="A new low must undercut the last by this fraction of the curve's start.",
     )
     worst_adversary_batch_size: int = option(
-        0,
+        4000,
         low=0,
         high=MAX_BATCH_SIZE,
-        doc="Env steps per adversary per iteration; 0: the run's adversary_batch_size.",
+        doc="Env steps per worst adversary per iteration; 0: the run's adversary_batch_size.",
+    )
+    own_herd: bool = option(
+        True,
+        doc="Self-cross-validation: test against every member of the checkpoint's own "
+        "herd (runs with a herd); also the herd gap's side.",
     )
     cross_herd: str | None = option(
         None,
@@ -198,11 +232,17 @@ class EvalSpec:
         high=1e4,
         doc="Adversary force bound per axis; 0: the run's max_force * adv_fraction.",
     )
+    adversary_lower: bool = option(
+        True,
+        doc="Score each trained adversary (worst, own herd, cross herd) with its mean "
+        "action and sampling, and take the lower; false: one way, as "
+        "adversary_deterministic says.",
+    )
     adversary_deterministic: bool = option(
         True,
         flag="--adversary-sample",
-        doc="Trained adversaries (worst, cross-herd) act with their mean action, as the "
-        "agent does; false: they sample from their Gaussian, as in training.",
+        doc="Where trained adversaries are scored one way (adversary_lower false): with "
+        "their mean action; false: sampling from their Gaussian, as in training.",
     )
     horizon: int = option(
         0, low=0, high=MAX_HORIZON, doc="Episode length limit; 0: the run's horizon."
@@ -231,6 +271,13 @@ class EvalSpec:
         """Every option's type and bounds (options.check); the grid's syntax is its parse."""
         check(self, SpecError)
         return self
+
+    @property
+    def adversary_action(self) -> str:
+        """How trained adversaries are scored: "lower" (of both), "mean" or "sample"."""
+        if self.adversary_lower:
+            return "lower"
+        return "mean" if self.adversary_deterministic else "sample"
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -7,7 +7,10 @@ runs, each as batched rollouts of the engine with the agent's mean action:
 - action_noise: Gaussian noise of std `noise` added to the agent's actions;
 - random_adversary: forces drawn uniformly in [-bound, bound] each step;
 - worst_adversary: fresh adversaries trained against the frozen agent
-  (`worst_adversary.py`), one per seed, all seeds in one collection;
+  (`worst_adversary.py`), one per seed, all seeds in one collection, each
+  until its curve stops falling; scored with the lower of mean and sampled
+  action;
+- own_herd: every member of the checkpoint's own herd (self-cross-validation);
 - cross_herd: every member of another run's herd; the worst one counts;
 - grid: mass x friction coefficients, all cells x episodes in one collection.
 
@@ -15,6 +18,8 @@ Every env of an evaluation draws its reset noise from (seed, episode index):
 episode j of every cell and disturbance starts from the same state (common
 random numbers), so a cell with coefficients 1.0 repeats the undisturbed
 evaluation exactly. Every result records its normalization and reference.
+`herd_gap` (the own herd's worst member minus the strongest fresh adversary)
+is Theorem 1's approximation error, measured.
 docs/evaluation.md defines each number.
 """
 
@@ -29,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from worker.rl.checkpoint import Agent, load_agent, load_checkpoint, load_herd
+from worker.rl.config import TrainConfig
 from worker.rl.envs import ENV_SPECS, Physics
 from worker.rl.eval_spec import EvalSpec, Grid, SpecError
 from worker.rl.evaluator import (
@@ -37,13 +43,14 @@ from worker.rl.evaluator import (
     Progress,
     ProgressFn,
     make_normalization,
+    score_adversaries,
     summarize,
 )
 from worker.rl.jsonsafe import json_safe
 from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
 from worker.rl.rollout import RolloutEngine
 from worker.rl.trajectories import NO_ADVERSARY, RANDOM_ADVERSARY, HerdWeights
-from worker.rl.worst_adversary import run_worst_adversary
+from worker.rl.worst_adversary import StopRule, run_worst_adversary
 
 FORMAT = "rolah-evaluation"
 VERSION = 1
@@ -99,6 +106,43 @@ def renormalized(
     return out
 
 
+def herd_test(
+    ev: Evaluator, herd: list[GaussianMLPPolicy], source: TrainConfig, norm: Normalization
+) -> dict[str, Any]:
+    """The agent against every member of a trained herd, with the herd's bodies and bound.
+
+    Every member is scored as the worst adversary is (`score_adversaries`); the
+    worst member (lowest return) is the result, `members` lists every member's.
+    """
+    bodies = ENV_SPECS[source.env_id].resolve_bodies(source.adversary_bodies)
+    bound = source.max_force * source.adv_fraction
+    same = bodies == ev.bodies and bound == ev.force_bound
+    engine = ev.engine if same else RolloutEngine(source.env_id, bodies, bound, ev.spec.num_procs)
+    try:
+        weights = HerdWeights.pack(ev.agent.normalizer, ev.agent.policy, herd)
+        scores = score_adversaries(ev, weights, len(herd), engine, ev.spec.adversary_action)
+    finally:
+        if not same:
+            engine.close()
+    members = np.asarray(scores["returns"])
+    worst = int(np.argmin(members))
+    return {
+        **summarize(scores["episode_returns"][worst], norm),
+        "source_method": source.method,
+        "source_seed": source.seed,
+        "herd_size": len(herd),
+        "members": members.tolist(),
+        "worst_member": worst,
+        "worst_return": float(members[worst]),
+        "scored_with": scores["scored_with"],
+        "scoring": scores["scoring"],
+        "deterministic_members": scores["deterministic_returns"],
+        "stochastic_members": scores["stochastic_returns"],
+        "force_bound": bound,
+        "bodies": list(bodies),
+    }
+
+
 def run_cross_herd(ev: Evaluator, path: str, norm: Normalization) -> dict[str, Any]:
     """The agent against every member of another run's herd; the worst member is the result."""
     archive = load_checkpoint(path)
@@ -111,40 +155,78 @@ def run_cross_herd(ev: Evaluator, path: str, norm: Normalization) -> dict[str, A
     src = RunningNormalizer(herd[0].obs_dim)
     src.load_state_dict(archive["normalizer"])
     herd = [renormalized(p, src, ev.agent.normalizer) for p in herd]
-    bodies = ENV_SPECS[other.env_id].resolve_bodies(other.adversary_bodies)
-    bound = other.max_force * other.adv_fraction
-    same = bodies == ev.bodies and bound == ev.force_bound
-    engine = ev.engine if same else RolloutEngine(other.env_id, bodies, bound, ev.spec.num_procs)
-    try:
-        weights = HerdWeights.pack(ev.agent.normalizer, ev.agent.policy, herd)
-        adversary = np.arange(len(herd)).repeat(ev.spec.episodes)
-        returns = ev.per_group(ev.episodes(adversary, weights=weights, engine=engine))
-    finally:
-        if not same:
-            engine.close()
-    members = returns.mean(axis=1)
-    worst = int(np.argmin(members))
+    return {**herd_test(ev, herd, other, norm), "source": path}
+
+
+def run_own_herd(ev: Evaluator, path: str, norm: Normalization) -> dict[str, Any]:
+    """Self-cross-validation: the agent against every member of its own run's herd.
+
+    The herd trained against this agent with this normalizer (the checkpoint's),
+    so no re-expression is needed; the appendix's "ROLAH-all cannot survive its
+    own adversary" is this test.
+    """
+    herd = load_herd(path)
+    return {**herd_test(ev, herd, ev.config, norm), "source": path, "self": True}
+
+
+def herd_gap(
+    own: dict[str, Any] | None, worst: dict[str, Any] | None, norm: Normalization
+) -> dict[str, Any]:
+    """min_i R(theta, phi_i of the run's herd) minus the worst fresh adversary's return.
+
+    The empirical counterpart of Theorem 1's approximation error R(theta, phi-hat) -
+    R(theta, phi*): phi* is approximated by the strongest of the freshly trained
+    seeds. Both sides are scored alike (same episodes, initial states and scoring).
+    Positive: the fresh adversary found a stronger push than any herd member; negative:
+    the herd holds a stronger adversary than the fresh training found. None (with a
+    reason) where a side is missing or the two faced different bodies or bounds.
+    """
+    base: dict[str, Any] = {
+        "definition": "min_i R(theta, phi_i of the run's own herd) - min_s R(theta, "
+        "worst-adversary seed s)",
+        "value": None,
+        "normalized": None,
+        **norm.to_dict(),
+    }
+    if own is None or worst is None:
+        missing = [n for n, r in (("own_herd", own), ("worst_adversary", worst)) if r is None]
+        return {**base, "reason": f"needs the {' and '.join(missing)} test"}
+    if own["force_bound"] != worst["force_bound"] or own["bodies"] != worst["bodies"]:
+        return {
+            **base,
+            "reason": f"the herd pushed {own['bodies']} at {own['force_bound']}, the worst "
+            f"adversary {worst['bodies']} at {worst['force_bound']}",
+        }
+    value = float(own["worst_return"] - worst["worst_return"])
     return {
-        **summarize(returns[worst], norm),
-        "source": path,
-        "source_method": other.method,
-        "source_seed": other.seed,
-        "members": members.tolist(),
-        "worst_member": worst,
-        "force_bound": bound,
-        "bodies": list(bodies),
+        **base,
+        "value": value,
+        "normalized": norm.apply(value),
+        "own_herd_min": own["worst_return"],
+        "own_worst_member": own["worst_member"],
+        "herd_size": own["herd_size"],
+        "worst_adversary_min": worst["worst_return"],
+        "worst_seed": worst["worst_seed"],
+        "seeds": len(worst["seed_returns"]),
+        "gap_to_seed_mean": float(own["worst_return"] - worst["mean"]),
+        "episodes": len(own["returns"]),
+        "scoring": own["scoring"],
+        "force_bound": own["force_bound"],
+        "bodies": own["bodies"],
     }
 
 
-def _plan_units(ev: Evaluator) -> dict[str, float]:
+def _plan_units(ev: Evaluator, herd_size: int) -> dict[str, float]:
     """Work per stage in env steps (an episode counts as a full horizon)."""
     s, per_eval = ev.spec, ev.spec.episodes * ev.horizon
     batch = s.worst_adversary_batch_size or ev.config.adversary_batch_size
     units = {"none": per_eval, "action_noise": per_eval if s.noise > 0 else 0.0}
     units["random_adversary"] = per_eval if s.random_adversary else 0.0
+    scoring = 1 if s.adversary_action != "lower" else 2
     n_seeds = s.worst_adversary_seeds
-    units["worst_adversary"] = n_seeds * (s.worst_adversary_iterations * batch + per_eval)
-    units["cross_herd"] = 10 * per_eval if s.cross_herd else 0.0
+    units["worst_adversary"] = n_seeds * (s.worst_adversary_iterations * batch + scoring * per_eval)
+    units["own_herd"] = herd_size * scoring * per_eval
+    units["cross_herd"] = 10 * scoring * per_eval if s.cross_herd else 0.0
     units["grid"] = s.grid.n_cells * per_eval if s.grid is not None else 0.0
     return units
 
@@ -160,7 +242,13 @@ def _random_stage(ev: Evaluator, norm: Normalization) -> dict[str, Any]:
     return {**summarize(returns, norm), "force_bound": ev.force_bound}
 
 
-def _stages(ev: Evaluator, norm: Normalization, progress: Progress, units: dict[str, float]):
+def _stages(
+    ev: Evaluator,
+    path: str,
+    norm: Normalization,
+    progress: Progress,
+    units: dict[str, float],
+):
     s = ev.spec
     stages: list[tuple[str, Callable[[], dict[str, Any]]]] = []
     if s.noise > 0:
@@ -168,14 +256,20 @@ def _stages(ev: Evaluator, norm: Normalization, progress: Progress, units: dict[
     if s.random_adversary:
         stages.append(("random_adversary", lambda: _random_stage(ev, norm)))
     if s.worst_adversary_seeds > 0:
-        share = units["worst_adversary"]
-        stages.append(("worst_adversary", lambda: run_worst_adversary(ev, norm, progress, share)))
+        share, rule = units["worst_adversary"], StopRule.from_spec(s)
+        stages.append(
+            ("worst_adversary", lambda: run_worst_adversary(ev, norm, progress, share, rule))
+        )
+    if units["own_herd"] > 0:
+        stages.append(("own_herd", lambda: run_own_herd(ev, path, norm)))
     if s.cross_herd:
         stages.append(("cross_herd", lambda: run_cross_herd(ev, str(s.cross_herd), norm)))
     return stages
 
 
-def run_all(ev: Evaluator, progress: Progress, units: dict[str, float]) -> dict[str, Any]:
+def run_all(
+    ev: Evaluator, path: str, progress: Progress, units: dict[str, float]
+) -> dict[str, Any]:
     """Every stage the spec asks for, in order; returns the results dict (without files)."""
     s, timing = ev.spec, {}
     t = time.perf_counter()
@@ -184,7 +278,7 @@ def run_all(ev: Evaluator, progress: Progress, units: dict[str, float]) -> dict[
     disturbances: dict[str, Any] = {"none": summarize(none, norm)}
     timing["none"] = time.perf_counter() - t
     progress.report(f"undisturbed return {none.mean():.1f}", units["none"])
-    for name, stage in _stages(ev, norm, progress, units):
+    for name, stage in _stages(ev, path, norm, progress, units):
         progress.report(f"{name} ...")
         t = time.perf_counter()
         disturbances[name] = stage()
@@ -198,9 +292,11 @@ def run_all(ev: Evaluator, progress: Progress, units: dict[str, float]) -> dict[
         grid = run_grid(ev, s.grid, norm)
         timing["grid"] = time.perf_counter() - t
         progress.report("grid done", units["grid"])
+    gap = herd_gap(disturbances.get("own_herd"), disturbances.get("worst_adversary"), norm)
     return {
         "normalization": norm.to_dict(),
         "disturbances": disturbances,
+        "herd_gap": gap,
         "grid": grid,
         "timing_s": timing,
     }
@@ -249,12 +345,13 @@ def evaluate_checkpoint(
             )
     os.makedirs(out_dir, exist_ok=True)
     start = time.perf_counter()
+    herd_size = len(load_checkpoint(path)["herd"]) if s.own_herd else 0
     ev = Evaluator(agent, s)
     try:
-        units = _plan_units(ev)
+        units = _plan_units(ev, herd_size)
         prog = Progress(sum(units.values()), progress)
         prog.report(f"evaluating {agent.config.method} on {agent.config.env_id}")
-        body = run_all(ev, prog, units)
+        body = run_all(ev, path, prog, units)
     finally:
         ev.close()
     results = {**_header(path, agent, ev), **body, "wall_time_s": time.perf_counter() - start}
@@ -264,15 +361,26 @@ def evaluate_checkpoint(
 
 
 def write_outputs(results: dict[str, Any], out_dir: str) -> list[str]:
-    """results.json plus heatmap.png and histogram.png (when there is a grid)."""
-    from worker.rl.eval_plots import grid_heatmap, grid_histogram
+    """results.json, heatmap.png and histogram.png (with a grid), worst_adversary.png (with
+    a worst-adversary test: its training curves, the scores and the herd gap)."""
+    from worker.rl.eval_plots import grid_heatmap, grid_histogram, worst_adversary_plot
 
     files = ["results.json"]
+    title = f"{results['env_id']} {results['method']} (iteration {results['iteration']})"
     if results.get("grid") is not None:
-        title = f"{results['env_id']} {results['method']} (iteration {results['iteration']})"
         grid_heatmap(results["grid"], os.path.join(out_dir, "heatmap.png"), title)
         grid_histogram(results["grid"], os.path.join(out_dir, "histogram.png"), title)
         files += ["heatmap.png", "histogram.png"]
+    disturbances = results.get("disturbances", {})
+    if "worst_adversary" in disturbances:
+        worst_adversary_plot(
+            disturbances["worst_adversary"],
+            disturbances.get("own_herd"),
+            results.get("herd_gap"),
+            os.path.join(out_dir, "worst_adversary.png"),
+            title,
+        )
+        files.append("worst_adversary.png")
     results["files"] = files
     with open(os.path.join(out_dir, "results.json"), "w") as f:
         json.dump(json_safe(results), f, indent=1)

@@ -89,8 +89,13 @@ class Evaluator:
         action_noise: float = 0.0,
         weights: HerdWeights | None = None,
         engine: RolloutEngine | None = None,
+        adversary_deterministic: bool = True,
     ) -> np.ndarray:
-        """One whole episode per env, in one collection; env i starts as episode i % episodes."""
+        """One whole episode per env, in one collection; env i starts as episode i % episodes.
+
+        Trained adversaries act with their mean action, or sample from their Gaussian
+        (`adversary_deterministic=False`; the sampling noise is drawn from the env's
+        generator, so it is reproducible)."""
         n = len(adversary)
         req = CollectRequest(
             adversary=np.asarray(adversary, dtype=np.int64),
@@ -98,7 +103,7 @@ class Evaluator:
             n_episodes=1,
             horizon=self.horizon,
             deterministic=True,
-            adversary_deterministic=self.spec.adversary_deterministic,
+            adversary_deterministic=adversary_deterministic,
             action_noise=action_noise,
             physics=physics,
             record=False,
@@ -113,6 +118,53 @@ class Evaluator:
 
     def close(self) -> None:
         self.engine.close()
+
+
+_KINDS = ("deterministic", "stochastic")
+ADVERSARY_ACTIONS = ("lower", "mean", "sample")
+"""How a trained adversary is scored: the lower of both, its mean action, or sampling."""
+
+
+def score_adversaries(
+    ev: Evaluator,
+    weights: HerdWeights,
+    n_members: int,
+    engine: RolloutEngine | None = None,
+    mode: str = "lower",
+) -> dict[str, Any]:
+    """The agent's return under each of a herd's `n_members` trained adversaries.
+
+    Each member runs `episodes` episodes with its mean action and (mode "lower")
+    again sampling from its Gaussian, on the same initial states; a member's
+    return is the lower of its two means (`scored_with` names which), so an
+    adversary whose std is still wide is not scored weaker than it trained.
+    """
+    adversary = np.arange(n_members).repeat(ev.spec.episodes)
+    runs: dict[str, np.ndarray] = {}
+    for name, deterministic in (("deterministic", True), ("stochastic", False)):
+        if mode == ("sample" if deterministic else "mean"):
+            continue
+        returns = ev.episodes(
+            adversary, weights=weights, engine=engine, adversary_deterministic=deterministic
+        )
+        runs[name] = ev.per_group(returns)
+    means = {name: r.mean(axis=1) for name, r in runs.items()}
+    names = list(runs)
+    pick = np.argmin(np.stack([means[k] for k in names]), axis=0)  # ties: deterministic
+    chosen = [names[int(i)] for i in pick]
+    episode_returns = [runs[k][m].tolist() for m, k in enumerate(chosen)]
+    return {
+        "returns": [float(means[k][m]) for m, k in enumerate(chosen)],
+        "scored_with": chosen,
+        "scoring": {
+            "lower": "the lower of the mean-action and the sampled-action mean return",
+            "mean": "the mean action",
+            "sample": "actions sampled from the adversary's Gaussian",
+        }[mode],
+        "episode_returns": episode_returns,
+        **{f"{k}_returns": means[k].tolist() if k in means else None for k in _KINDS},
+        **{f"{k}_episode_returns": runs[k].tolist() if k in runs else None for k in _KINDS},
+    }
 
 
 def make_normalization(kind: str, env_id: str, undisturbed_mean: float) -> Normalization:
