@@ -116,7 +116,7 @@ def bench_api(clients: int, duration: float) -> None:
 def _claimer(url: str, worker: str, out: mp.Queue) -> None:  # type: ignore[type-arg]
     from sqlalchemy.exc import OperationalError
 
-    from server import queue
+    from server import jobqueue
     from server.db import Database
     from server.models import JobStatus
 
@@ -124,10 +124,10 @@ def _claimer(url: str, worker: str, out: mp.Queue) -> None:  # type: ignore[type
     done = locked = 0
     while True:
         try:
-            claimed = queue.claim(db, worker, 30.0)
+            claimed = jobqueue.claim(db, worker, 30.0)
             if claimed is None:
                 break
-            queue.finish(db, claimed[0], JobStatus.succeeded)
+            jobqueue.finish(db, claimed[0], JobStatus.succeeded)
             done += 1
         except OperationalError:
             locked += 1
@@ -135,7 +135,7 @@ def _claimer(url: str, worker: str, out: mp.Queue) -> None:  # type: ignore[type
 
 
 def bench_claims(procs: int, jobs: int) -> None:
-    from server import queue
+    from server import jobqueue
     from server.db import Database, upgrade
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -143,7 +143,7 @@ def bench_claims(procs: int, jobs: int) -> None:
         db = Database(url)
         upgrade(db)
         for i in range(jobs):
-            queue.enqueue(db, "train", {"i": i})
+            jobqueue.enqueue(db, "train", {"i": i})
         db.dispose()
         ctx = mp.get_context("spawn")
         out = ctx.Queue()

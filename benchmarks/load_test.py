@@ -88,7 +88,7 @@ def worker_loop(url: str, name: str, until: float, out: mp.Queue) -> None:  # ty
     """Claim, heartbeat, record metrics, finish: the writes a real worker makes, no training."""
     from sqlalchemy.exc import OperationalError
 
-    from server import queue
+    from server import jobqueue
     from server.db import Database
     from server.models import JobStatus
 
@@ -97,7 +97,7 @@ def worker_loop(url: str, name: str, until: float, out: mp.Queue) -> None:  # ty
     locked: list[str] = []
     while time.monotonic() < until:
         try:
-            claimed = queue.claim(db, name, 30.0)
+            claimed = jobqueue.claim(db, name, 30.0)
             ops["claim"] += 1
             if claimed is None:
                 time.sleep(0.05)
@@ -105,12 +105,12 @@ def worker_loop(url: str, name: str, until: float, out: mp.Queue) -> None:  # ty
             lease = claimed[0]
             for i in range(max(HEARTBEATS_PER_JOB, METRICS_PER_JOB)):
                 if i < HEARTBEATS_PER_JOB:
-                    queue.heartbeat(db, lease, 30.0)
+                    jobqueue.heartbeat(db, lease, 30.0)
                     ops["heartbeat"] += 1
                 if i < METRICS_PER_JOB:
-                    queue.record_metric(db, lease, i + 1, {"iteration": i + 1})
+                    jobqueue.record_metric(db, lease, i + 1, {"iteration": i + 1})
                     ops["metric"] += 1
-            queue.finish(db, lease, JobStatus.succeeded, result={"load": True})
+            jobqueue.finish(db, lease, JobStatus.succeeded, result={"load": True})
             ops["finish"] += 1
         except OperationalError as e:
             locked.append(str(e)[:200])

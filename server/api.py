@@ -12,7 +12,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict
 from sqlalchemy import func, select, text
 
-from server import queue
+from server import jobqueue
 from server.db import Database
 from server.deps import DataRootDep, DbDep, SettingsDep, require_token
 from server.files import FileMismatch, UnsafePath, verified_file
@@ -145,15 +145,15 @@ def submit_job(
         spec, total = evaluate_spec(db, payload), None
     body = json.dumps(payload.model_dump(mode="json"), sort_keys=True)
     try:
-        job, created = queue.enqueue(
+        job, created = jobqueue.enqueue(
             db, payload.kind, spec, name=payload.name, total_iterations=total,
             max_retries=settings.max_retries, idempotency_key=idempotency_key,
             request_hash=hashlib.sha256(body.encode()).hexdigest(),
             max_queued=settings.max_queued_jobs,
         )  # fmt: skip
-    except queue.QueueFull as e:
+    except jobqueue.QueueFull as e:
         raise HTTPException(429, detail=str(e), headers={"Retry-After": "30"}) from e
-    except queue.IdempotencyConflict as e:
+    except jobqueue.IdempotencyConflict as e:
         raise HTTPException(422, detail=str(e)) from e
     if not created:
         response.status_code = status.HTTP_200_OK
@@ -196,10 +196,10 @@ def get_job(job_id: JobId, db: DbDep) -> JobPublic:
 def cancel_job(job_id: JobId, db: DbDep) -> JobPublic:
     """Cancel: a queued job at once, a running one within an iteration. 409 if finished."""
     try:
-        return job_public(queue.request_cancel(db, job_id))
-    except queue.JobNotFound as e:
+        return job_public(jobqueue.request_cancel(db, job_id))
+    except jobqueue.JobNotFound as e:
         raise HTTPException(404, detail=str(e)) from e
-    except queue.JobFinished as e:
+    except jobqueue.JobFinished as e:
         raise HTTPException(409, detail=str(e)) from e
 
 
@@ -289,7 +289,7 @@ def _checkpoint_download(root: DataRootDep, c: Checkpoint | None, what: str) -> 
 def download_latest_checkpoint(job_id: JobId, db: DbDep, root: DataRootDep) -> FileResponse:
     """The newest checkpoint; `curl -OJ` saves it as job-ID-iter-NNNN.pt."""
     _get_job(db, job_id)
-    c = queue.latest_checkpoint_row(db, job_id)
+    c = jobqueue.latest_checkpoint_row(db, job_id)
     return _checkpoint_download(root, c, f"job {job_id} has no checkpoint yet")
 
 
@@ -356,7 +356,7 @@ def list_workers(db: DbDep, settings: SettingsDep) -> list[WorkerPublic]:
 
 
 def _worker_public(w: Worker, now: float, lease_s: float) -> WorkerPublic:
-    alive = queue.worker_alive(w, now, lease_s)
+    alive = jobqueue.worker_alive(w, now, lease_s)
     data: dict[str, Any] = {c: getattr(w, c) for c in WorkerPublic.model_fields if c != "alive"}
     return WorkerPublic(**data, alive=alive)
 

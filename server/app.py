@@ -23,7 +23,7 @@ from starlette.routing import Match, Mount
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocketClose
 
-from server import __version__, queue
+from server import __version__, jobqueue
 from server.api import errors, public, router
 from server.db import Database, upgrade
 from server.live_proxy import router as live_router
@@ -186,7 +186,7 @@ async def _reaper(db: Database, interval_s: float, lease_s: float) -> None:
     while True:
         await asyncio.sleep(interval_s)
         try:
-            for r in await run_in_threadpool(functools.partial(queue.reap, db, lease_s=lease_s)):
+            for r in await run_in_threadpool(functools.partial(jobqueue.reap, db, lease_s=lease_s)):
                 log.warning("reaper: job %s attempt %s -> %s", r.job_id, r.attempt, r.new_status)
         except OperationalError as e:  # busy: try again next round
             log.warning("reaper: %s", e)

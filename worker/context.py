@@ -21,7 +21,7 @@ from typing import ParamSpec, TypeVar
 
 from sqlalchemy.exc import OperationalError
 
-from server import queue
+from server import jobqueue
 from server.db import Database
 from server.files import sha256_file
 from server.models import Job
@@ -65,7 +65,7 @@ class JobContext:
     db: Database
     settings: Settings
     root: Path
-    lease: queue.Lease
+    lease: jobqueue.Lease
     job: Job
     cancel: threading.Event = field(default_factory=threading.Event)
     lost: threading.Event = field(default_factory=threading.Event)
@@ -74,7 +74,7 @@ class JobContext:
 
     def check(self) -> None:
         if self.lost.is_set():
-            raise queue.LeaseLost(f"job {self.lease.job_id}: lease lost")
+            raise jobqueue.LeaseLost(f"job {self.lease.job_id}: lease lost")
         if self.cancel.is_set():
             raise Cancelled()
         if self.stop.is_set():
@@ -100,7 +100,7 @@ def check_quota(ctx: JobContext, incoming: int, what: str) -> None:
     quota_mb = ctx.settings.data_quota_mb
     if quota_mb <= 0:
         return
-    used = retry_while_busy(queue.registered_bytes, ctx.db)
+    used = retry_while_busy(jobqueue.registered_bytes, ctx.db)
     if used + incoming > quota_mb * 2**20:
         raise DiskFull(
             f"data-dir quota of {quota_mb} MB (ROLAH_DATA_QUOTA_MB) reached: {used / 2**20:.1f} MB "
@@ -123,7 +123,7 @@ def register_artifacts(ctx: JobContext, out_dir: Path) -> int:
         name, relative = path.relative_to(out_dir).as_posix(), str(path.relative_to(ctx.root))
         size, digest = path.stat().st_size, sha256_file(path)
         retry_while_busy(
-            queue.record_artifact, ctx.db, ctx.lease, name, relative, size, digest, kind
+            jobqueue.record_artifact, ctx.db, ctx.lease, name, relative, size, digest, kind
         )
         count += 1
     return count

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import worker.live  # noqa: F401  (MUJOCO_GL=egl by default, before MuJoCo loads)
-from server import queue
+from server import jobqueue
 from server.files import FileMismatch, UnsafePath, sha256_file, verified_file
 from server.models import Checkpoint, JobKind
 from worker.context import DiskFull, JobContext, check_quota, register_artifacts, retry_while_busy
@@ -44,7 +44,7 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
 
     config = TrainConfig.from_dict({**ctx.job.spec, "num_procs": 1}).validate()
     remove_unregistered_checkpoints(ctx)
-    latest = queue.latest_checkpoint_row(ctx.db, ctx.job.id)
+    latest = jobqueue.latest_checkpoint_row(ctx.db, ctx.job.id)
     path = None if latest is None else _verified_checkpoint(ctx, latest)
     with ctx.interrupt_window():  # importing torch and building the herd take seconds
         from worker.rl.trainer import HerdTrainer
@@ -64,7 +64,7 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
                 metrics = trainer.run_iteration()
             last = json_safe(metrics.to_dict())
             iteration = int(last["iteration"])
-            retry_while_busy(queue.record_metric, ctx.db, ctx.lease, iteration, last)
+            retry_while_busy(jobqueue.record_metric, ctx.db, ctx.lease, iteration, last)
             live.on_iteration(last, trainer)
             if iteration % config.checkpoint_interval == 0 or iteration >= config.iterations:
                 save_checkpoint(ctx, trainer.save_checkpoint, iteration)
@@ -76,7 +76,7 @@ def remove_unregistered_checkpoints(ctx: JobContext) -> list[str]:
     """Files a killed attempt left in the job's checkpoint folder: temp files of a torn save
     and files renamed but never committed. Never served; removed so retention bounds disk."""
     folder = ctx.job_dir("checkpoints")
-    registered = retry_while_busy(queue.checkpoint_paths, ctx.db, ctx.job.id)
+    registered = retry_while_busy(jobqueue.checkpoint_paths, ctx.db, ctx.job.id)
     removed = []
     for path in folder.iterdir():
         if path.is_file() and str(path.relative_to(ctx.root)) not in registered:
@@ -115,10 +115,10 @@ def save_checkpoint(ctx: JobContext, save: Callable[[str], None], iteration: int
     relative = str(path.relative_to(ctx.root))
     size, digest = path.stat().st_size, sha256_file(path)
     row, replaced = retry_while_busy(
-        queue.record_checkpoint, ctx.db, ctx.lease, iteration, relative, size, digest
+        jobqueue.record_checkpoint, ctx.db, ctx.lease, iteration, relative, size, digest
     )
     stale = retry_while_busy(
-        queue.prune_checkpoints, ctx.db, ctx.lease, ctx.settings.keep_checkpoints
+        jobqueue.prune_checkpoints, ctx.db, ctx.lease, ctx.settings.keep_checkpoints
     )
     for old in [p for p in [replaced, *stale] if p]:
         with contextlib.suppress(FileNotFoundError):

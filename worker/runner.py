@@ -25,7 +25,7 @@ from typing import Any
 
 from sqlalchemy.exc import OperationalError
 
-from server import queue
+from server import jobqueue
 from server.db import Database
 from server.models import JobStatus, WorkerState
 from server.settings import Settings, add_setting_flags, parse_command
@@ -90,7 +90,7 @@ class Runner:
             return 0
         self.last_reap = now
         try:
-            reaped = queue.reap(self.db, lease_s=self.settings.lease_s)
+            reaped = jobqueue.reap(self.db, lease_s=self.settings.lease_s)
         except OperationalError as e:  # busy: the next idle round tries again
             log.warning("reap: %s", e)
             return 0
@@ -98,14 +98,14 @@ class Runner:
             log.warning("reaped job %s attempt %s -> %s", r.job_id, r.attempt, r.new_status)
         return sum(r.new_status == JobStatus.queued for r in reaped)
 
-    def _claim(self) -> tuple[queue.Lease, Any] | None:
+    def _claim(self) -> tuple[jobqueue.Lease, Any] | None:
         try:
-            return queue.claim(self.db, self.id, self.settings.lease_s)
+            return jobqueue.claim(self.db, self.id, self.settings.lease_s)
         except OperationalError as e:  # database busy past busy_timeout: try again later
             log.warning("claim: %s", e)
             return None
 
-    def execute(self, lease: queue.Lease, job: Any) -> None:
+    def execute(self, lease: jobqueue.Lease, job: Any) -> None:
         """Run one claimed job to a final state (or give it back when stopping)."""
         ctx = JobContext(self.db, self.settings, self.root, lease, job)
         self.current = ctx
@@ -120,7 +120,7 @@ class Runner:
                 self._finish(ctx, JobStatus.cancelled, error="cancelled by request")
             else:
                 self._give_back(ctx)
-        except queue.LeaseLost as e:
+        except jobqueue.LeaseLost as e:
             log.warning("job %s: %s; stopping it without further writes", job.id, e)
         except Exception as e:  # the job failed: record why, never retry a deterministic error
             log.error("job %s failed:\n%s", job.id, traceback.format_exc())
@@ -131,14 +131,14 @@ class Runner:
 
     def _finish(self, ctx: JobContext, status: JobStatus, **kw: Any) -> None:
         try:
-            retry_while_busy(queue.finish, self.db, ctx.lease, status, **kw)
+            retry_while_busy(jobqueue.finish, self.db, ctx.lease, status, **kw)
             log.info("job %s: %s", ctx.lease.job_id, status)
-        except queue.LeaseLost as e:
+        except jobqueue.LeaseLost as e:
             log.warning("job %s: cannot finish as %s: %s", ctx.lease.job_id, status, e)
 
     def _give_back(self, ctx: JobContext) -> None:
-        with contextlib.suppress(queue.LeaseLost):
-            retry_while_busy(queue.release, self.db, ctx.lease, f"worker {self.id} stopping")
+        with contextlib.suppress(jobqueue.LeaseLost):
+            retry_while_busy(jobqueue.release, self.db, ctx.lease, f"worker {self.id} stopping")
 
     # --- heartbeat thread ---------------------------------------------------------------
 
@@ -166,9 +166,9 @@ class Runner:
 
     def _renew(self, ctx: JobContext) -> None:
         try:
-            if queue.heartbeat(self.db, ctx.lease, self.settings.lease_s):
+            if jobqueue.heartbeat(self.db, ctx.lease, self.settings.lease_s):
                 ctx.cancel.set()
-        except queue.LeaseLost:
+        except jobqueue.LeaseLost:
             ctx.lost.set()
         except OperationalError as e:
             log.warning("heartbeat: %s", e)
@@ -186,7 +186,7 @@ class Runner:
 
     def _seen(self, state: WorkerState, job_id: int | None = None) -> None:
         try:
-            queue.worker_seen(
+            jobqueue.worker_seen(
                 self.db,
                 self.id,
                 hostname=socket.gethostname(),

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from server import queue
+from server import jobqueue
 from server.db import Database, upgrade
 from server.models import Job
 from tests.acceptance.conftest import wait_for
@@ -38,7 +38,7 @@ def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(tmp_path: Pat
     config["hidden_sizes"] = tuple(config["hidden_sizes"])
     spec = TrainConfig(**config).to_dict()
     spec.pop("num_procs")
-    job_id = queue.enqueue(db, "train", spec)[0].id
+    job_id = jobqueue.enqueue(db, "train", spec)[0].id
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
     cmd = [
         sys.executable, "-m", "worker.runner", "--data-dir", str(data), "--once",
@@ -49,7 +49,7 @@ def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(tmp_path: Pat
     try:
         wait_for(lambda: _job(db, job_id).status == "running", 60, "the claim")
         time.sleep(3)  # well inside the first (long) iteration
-        queue.request_cancel(db, job_id)
+        jobqueue.request_cancel(db, job_id)
         asked = time.monotonic()
         wait_for(lambda: _job(db, job_id).status == "cancelled", 20, "the forced cancel")
         assert time.monotonic() - asked < 4 + 3  # grace / 2, plus a heartbeat and slack
@@ -60,5 +60,5 @@ def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(tmp_path: Pat
             proc.wait()
     job = _job(db, job_id)
     assert job.attempt == 1 and job.iteration == 0
-    assert queue.claim(db, "other", 3.0) is None
+    assert jobqueue.claim(db, "other", 3.0) is None
     db.dispose()

@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 from sqlalchemy import insert
 
-from server import queue
+from server import jobqueue
 from server.db import Database
 from server.models import Metric
 from tests.acceptance.conftest import Service, start_service, stop_service
@@ -49,7 +49,7 @@ def jobs(service: Service) -> dict[str, int]:
     ids: dict[str, int] = {}
     try:
         for name, n in ITERATIONS.items():
-            job, _ = queue.enqueue(db, "train", {"iterations": n}, name=f"job {name}")
+            job, _ = jobqueue.enqueue(db, "train", {"iterations": n}, name=f"job {name}")
             ids[name] = job.id
             now = time.time()
             rows = [

@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from server import queue
+from server import jobqueue
 from server.app import create_app
 from server.db import Database, upgrade
 from server.files import sha256_file
@@ -81,9 +81,9 @@ def submit_train(client: TestClient, **overrides: Any) -> dict[str, Any]:
 
 def fake_checkpoint(
     db: Database, settings: Settings, job_id: int, iteration: int, content: bytes = b"ckpt"
-) -> tuple[queue.Lease, int]:
+) -> tuple[jobqueue.Lease, int]:
     """Claim `job_id` (must be the oldest queued) and register a file as its checkpoint."""
-    claimed = queue.claim(db, "test-worker", 60.0)
+    claimed = jobqueue.claim(db, "test-worker", 60.0)
     assert claimed is not None and claimed[0].job_id == job_id
     lease = claimed[0]
     root = settings.ensure_data_dir()
@@ -91,7 +91,7 @@ def fake_checkpoint(
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"iter-{iteration:04d}-attempt-{lease.attempt}.pt"
     path.write_bytes(content)
-    row, _ = queue.record_checkpoint(
+    row, _ = jobqueue.record_checkpoint(
         db, lease, iteration, str(path.relative_to(root)), len(content), sha256_file(path)
     )
     return lease, row.id

@@ -8,7 +8,7 @@ import os
 import pytest
 from sqlalchemy import update
 
-from server import queue
+from server import jobqueue
 from server.files import sha256_file
 from server.models import Checkpoint
 from tests.integration.conftest import fake_checkpoint, submit_train
@@ -23,7 +23,7 @@ def job_with_checkpoints(client, db, settings):
     root = settings.ensure_data_dir()
     path = root / "jobs" / str(job["id"]) / "checkpoints" / "iter-0010-attempt-1.pt"
     path.write_bytes(b"ten" * 100)
-    queue.record_checkpoint(
+    jobqueue.record_checkpoint(
         db, lease, 10, str(path.relative_to(root)), path.stat().st_size, sha256_file(path)
     )
     return job["id"], lease
@@ -137,7 +137,7 @@ def test_artifacts_list_and_download(client, db, settings, job_with_checkpoints)
     path = root / "jobs" / str(job_id) / "artifacts" / "results.json"
     path.parent.mkdir(parents=True)
     path.write_text('{"ok": true}')
-    artifact = queue.record_artifact(
+    artifact = jobqueue.record_artifact(
         db, lease, "results.json", str(path.relative_to(root)), path.stat().st_size,
         sha256_file(path), "application/json",
     )  # fmt: skip

@@ -33,7 +33,7 @@ from schemathesis.specs.openapi.checks import (
     unsupported_method,
 )
 
-from server import queue
+from server import jobqueue
 from server.app import create_app
 from server.db import Database
 from server.files import sha256_file
@@ -61,23 +61,23 @@ EXAMPLES = 50
 def seed(db: Database, settings: Settings) -> None:
     """Job 1 running with checkpoints 1 and 2, a metric, two artifacts (one the replay's
     recording); job 2 queued; a worker."""
-    queue.enqueue(db, "train", TINY_TRAIN, total_iterations=4)
+    jobqueue.enqueue(db, "train", TINY_TRAIN, total_iterations=4)
     lease, _ = fake_checkpoint(db, settings, 1, 1)
     root = settings.ensure_data_dir()
     path = root / "jobs" / "1" / "checkpoints" / "iter-0002.pt"
     path.write_bytes(b"ckpt-2")
-    queue.record_checkpoint(db, lease, 2, str(path.relative_to(root)), 6, sha256_file(path))
-    queue.record_metric(db, lease, 1, {"reward": 1.5})
+    jobqueue.record_checkpoint(db, lease, 2, str(path.relative_to(root)), 6, sha256_file(path))
+    jobqueue.record_metric(db, lease, 1, {"reward": 1.5})
     for name, content in [("results.json", b'{"ok": true}'), (RECORDING, b"viser")]:
         art = root / "jobs" / "1" / "artifacts" / name
         art.parent.mkdir(parents=True, exist_ok=True)
         art.write_bytes(content)
-        queue.record_artifact(
+        jobqueue.record_artifact(
             db, lease, name, str(art.relative_to(root)), len(content), sha256_file(art),
             "application/octet-stream",
         )  # fmt: skip
-    queue.worker_seen(db, "w-1", hostname="h", pid=1, state="busy", job_id=1)
-    queue.enqueue(db, "train", TINY_TRAIN, total_iterations=4)
+    jobqueue.worker_seen(db, "w-1", hostname="h", pid=1, state="busy", job_id=1)
+    jobqueue.enqueue(db, "train", TINY_TRAIN, total_iterations=4)
 
 
 DATA = tempfile.TemporaryDirectory(prefix="rolah-fuzz-")  # removed at exit

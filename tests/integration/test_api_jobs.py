@@ -7,7 +7,7 @@ import json
 import pytest
 from sqlalchemy import func, select
 
-from server import queue
+from server import jobqueue
 from server.models import Job
 from tests.integration.conftest import TINY_TRAIN, TOKEN, fake_checkpoint, submit_train
 
@@ -217,7 +217,7 @@ def test_get_job_and_404(client):
 
 def test_list_filters_and_paginates(client, db):
     ids = [submit_train(client)["id"] for _ in range(5)]
-    queue.request_cancel(db, ids[0])
+    jobqueue.request_cancel(db, ids[0])
     r = client.get(JOBS, params={"limit": 2, "offset": 1})
     page = r.json()
     assert page["count"] == 5 and [j["id"] for j in page["items"]] == [ids[3], ids[2]]
@@ -237,7 +237,7 @@ def test_cancel_queued_job(client):
 @pytest.mark.promise(6)
 def test_cancel_running_job_sets_the_flag(client, db):
     job = submit_train(client)
-    queue.claim(db, "w", 60.0)
+    jobqueue.claim(db, "w", 60.0)
     r = client.post(f"{JOBS}/{job['id']}/cancel")
     assert r.status_code == 200
     assert r.json()["status"] == "running" and r.json()["cancel_requested"] is True
@@ -261,9 +261,9 @@ def test_events_list_transitions(client):
 
 def test_metrics_after_step(client, db):
     job = submit_train(client)
-    lease, _ = queue.claim(db, "w", 60.0)
+    lease, _ = jobqueue.claim(db, "w", 60.0)
     for i in range(1, 6):
-        queue.record_metric(db, lease, i, {"iteration": i, "undisturbed_return": float(i)})
+        jobqueue.record_metric(db, lease, i, {"iteration": i, "undisturbed_return": float(i)})
     r = client.get(f"{JOBS}/{job['id']}/metrics", params={"after": 2, "limit": 2})
     body = r.json()
     assert [m["iteration"] for m in body["items"]] == [3, 4] and body["next_after"] == 4
@@ -276,8 +276,8 @@ def test_metrics_after_step(client, db):
 
 def test_progress_follows_metrics(client, db):
     job = submit_train(client)
-    lease, _ = queue.claim(db, "w", 60.0)
-    queue.record_metric(db, lease, 1, {})
+    lease, _ = jobqueue.claim(db, "w", 60.0)
+    jobqueue.record_metric(db, lease, 1, {})
     assert client.get(f"{JOBS}/{job['id']}").json()["progress"]["fraction"] == 0.25
 
 
@@ -290,7 +290,7 @@ def test_health_needs_no_token(client):
 
 
 def test_workers_lists_heartbeats(client, db):
-    queue.worker_seen(db, "w1", hostname="h", pid=123, state="idle", job_id=None)
+    jobqueue.worker_seen(db, "w1", hostname="h", pid=123, state="idle", job_id=None)
     (w,) = client.get("/api/v1/workers").json()
     assert (w["id"], w["pid"], w["alive"]) == ("w1", 123, True)
 

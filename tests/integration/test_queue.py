@@ -9,7 +9,7 @@ import time
 import pytest
 from sqlalchemy import func, select
 
-from server import queue
+from server import jobqueue
 from server.db import Database
 from server.models import Job, JobEvent, JobStatus, Metric, Worker, WorkerState
 
@@ -18,11 +18,11 @@ LEASE = 10.0
 
 
 def _enqueue(db, n=1, **kw):
-    return [queue.enqueue(db, "train", {"i": i}, now=T0, **kw)[0].id for i in range(n)]
+    return [jobqueue.enqueue(db, "train", {"i": i}, now=T0, **kw)[0].id for i in range(n)]
 
 
-def _claim(db: Database, worker_id: str, **kw: float) -> tuple[queue.Lease, Job]:
-    claimed = queue.claim(db, worker_id, LEASE, **kw)
+def _claim(db: Database, worker_id: str, **kw: float) -> tuple[jobqueue.Lease, Job]:
+    claimed = jobqueue.claim(db, worker_id, LEASE, **kw)
     assert claimed is not None, "nothing to claim"
     return claimed
 
@@ -42,7 +42,7 @@ def test_claim_takes_the_oldest_and_sets_the_lease(db):
 
 
 def test_claim_on_an_empty_queue_returns_none(db):
-    assert queue.claim(db, "w1", LEASE) is None
+    assert jobqueue.claim(db, "w1", LEASE) is None
 
 
 @pytest.mark.promise(3, 8)
@@ -52,7 +52,7 @@ def test_concurrent_claims_never_share_a_job(db):
     lock = threading.Lock()
 
     def claimer(name: str) -> None:
-        while (c := queue.claim(db, name, LEASE)) is not None:
+        while (c := jobqueue.claim(db, name, LEASE)) is not None:
             with lock:
                 got.append(c[0].job_id)
 
@@ -67,19 +67,19 @@ def test_concurrent_claims_never_share_a_job(db):
 def test_heartbeat_extends_the_lease_and_reports_cancel(db):
     (job_id,) = _enqueue(db)
     lease, _ = _claim(db, "w1", now=T0)
-    assert queue.heartbeat(db, lease, LEASE, now=T0 + 5) is False
+    assert jobqueue.heartbeat(db, lease, LEASE, now=T0 + 5) is False
     assert _job(db, job_id).lease_expires_at == T0 + 5 + LEASE
-    assert queue.reap(db, now=T0 + 12) == []  # renewed: not expired
-    queue.request_cancel(db, job_id, now=T0 + 6)
-    assert queue.heartbeat(db, lease, LEASE, now=T0 + 7) is True
+    assert jobqueue.reap(db, now=T0 + 12) == []  # renewed: not expired
+    jobqueue.request_cancel(db, job_id, now=T0 + 6)
+    assert jobqueue.heartbeat(db, lease, LEASE, now=T0 + 7) is True
 
 
 @pytest.mark.promise(2)
 def test_expired_lease_is_requeued_then_reclaimed_with_attempt_plus_one(db):
     (job_id,) = _enqueue(db)
-    queue.claim(db, "w1", LEASE, now=T0)
-    reaped = queue.reap(db, now=T0 + LEASE + 0.1)
-    assert reaped == [queue.Reaped(job_id, 1, JobStatus.queued)]
+    jobqueue.claim(db, "w1", LEASE, now=T0)
+    reaped = jobqueue.reap(db, now=T0 + LEASE + 0.1)
+    assert reaped == [jobqueue.Reaped(job_id, 1, JobStatus.queued)]
     lease, job = _claim(db, "w2", now=T0 + 12)
     assert (lease.attempt, job.crash_count, job.worker_id) == (2, 1, "w2")
 
@@ -89,32 +89,32 @@ def test_retries_are_capped_and_the_job_fails_with_the_reason(db):
     (job_id,) = _enqueue(db, max_retries=2)
     t = T0
     for _ in range(3):
-        assert queue.claim(db, "w", LEASE, now=t) is not None
+        assert jobqueue.claim(db, "w", LEASE, now=t) is not None
         t += LEASE + 1
-        queue.reap(db, now=t)
+        jobqueue.reap(db, now=t)
     job = _job(db, job_id)
     assert job.status == "failed" and job.crash_count == 3
     assert "retry limit 2" in (job.error or "")
-    assert queue.claim(db, "w", LEASE, now=t) is None
+    assert jobqueue.claim(db, "w", LEASE, now=t) is None
 
 
 @pytest.mark.promise(3)
 def test_fenced_out_worker_cannot_write(db, settings):
     (job_id,) = _enqueue(db)
     old, _ = _claim(db, "w1", now=T0)
-    queue.reap(db, now=T0 + LEASE + 1)
+    jobqueue.reap(db, now=T0 + LEASE + 1)
     new, _ = _claim(db, "w2", now=T0 + LEASE + 2)
     for write in (
-        lambda: queue.heartbeat(db, old, LEASE),
-        lambda: queue.record_metric(db, old, 1, {"x": 1}),
-        lambda: queue.record_checkpoint(db, old, 1, "jobs/1/x.pt", 1, "0" * 64),
-        lambda: queue.record_artifact(db, old, "a", "jobs/1/a", 1, "0" * 64, "text/plain"),
-        lambda: queue.finish(db, old, JobStatus.succeeded),
-        lambda: queue.release(db, old, "bye"),
+        lambda: jobqueue.heartbeat(db, old, LEASE),
+        lambda: jobqueue.record_metric(db, old, 1, {"x": 1}),
+        lambda: jobqueue.record_checkpoint(db, old, 1, "jobs/1/x.pt", 1, "0" * 64),
+        lambda: jobqueue.record_artifact(db, old, "a", "jobs/1/a", 1, "0" * 64, "text/plain"),
+        lambda: jobqueue.finish(db, old, JobStatus.succeeded),
+        lambda: jobqueue.release(db, old, "bye"),
     ):
-        with pytest.raises(queue.LeaseLost):
+        with pytest.raises(jobqueue.LeaseLost):
             write()
-    assert queue.heartbeat(db, new, LEASE) is False
+    assert jobqueue.heartbeat(db, new, LEASE) is False
     assert _job(db, job_id).status == "running"
 
 
@@ -122,12 +122,12 @@ def test_fenced_out_worker_cannot_write(db, settings):
 def test_metrics_are_one_row_per_iteration_across_attempts(db):
     (job_id,) = _enqueue(db)
     a1, _ = _claim(db, "w1", now=T0)
-    assert queue.record_metric(db, a1, 1, {"r": 1.0}, now=T0)
-    assert queue.record_metric(db, a1, 2, {"r": 2.0}, now=T0)
-    queue.reap(db, now=T0 + LEASE + 1)
+    assert jobqueue.record_metric(db, a1, 1, {"r": 1.0}, now=T0)
+    assert jobqueue.record_metric(db, a1, 2, {"r": 2.0}, now=T0)
+    jobqueue.reap(db, now=T0 + LEASE + 1)
     a2, _ = _claim(db, "w2", now=T0 + LEASE + 2)
-    assert not queue.record_metric(db, a2, 2, {"r": 2.5})  # replayed iteration: ignored
-    assert queue.record_metric(db, a2, 3, {"r": 3.0})
+    assert not jobqueue.record_metric(db, a2, 2, {"r": 2.5})  # replayed iteration: ignored
+    assert jobqueue.record_metric(db, a2, 3, {"r": 3.0})
     with db.read() as s:
         rows = s.execute(select(Metric.iteration, Metric.attempt).order_by(Metric.iteration)).all()
     assert [tuple(r) for r in rows] == [(1, 1), (2, 1), (3, 2)]
@@ -137,24 +137,24 @@ def test_metrics_are_one_row_per_iteration_across_attempts(db):
 @pytest.mark.promise(6)
 def test_cancel_queued_is_immediate_and_never_claimed(db):
     (job_id,) = _enqueue(db)
-    job = queue.request_cancel(db, job_id)
+    job = jobqueue.request_cancel(db, job_id)
     assert job.status == "cancelled" and job.finished_at is not None
-    assert queue.claim(db, "w", LEASE) is None
+    assert jobqueue.claim(db, "w", LEASE) is None
 
 
 @pytest.mark.promise(6)
 def test_cancel_running_sets_the_flag_and_a_lost_worker_is_never_retried(db):
     (job_id,) = _enqueue(db)
-    queue.claim(db, "w1", LEASE, now=T0)
-    assert queue.request_cancel(db, job_id, now=T0 + 1).cancel_requested
-    assert queue.reap(db, now=T0 + LEASE + 1)[0].new_status == JobStatus.cancelled
-    assert queue.claim(db, "w2", LEASE) is None
+    jobqueue.claim(db, "w1", LEASE, now=T0)
+    assert jobqueue.request_cancel(db, job_id, now=T0 + 1).cancel_requested
+    assert jobqueue.reap(db, now=T0 + LEASE + 1)[0].new_status == JobStatus.cancelled
+    assert jobqueue.claim(db, "w2", LEASE) is None
 
 
 def _claim_on_cue(url: str, barrier: threading.Barrier, out: list[object]) -> None:
     other = Database(url)
     barrier.wait()
-    out.append(queue.claim(other, "racer", LEASE))
+    out.append(jobqueue.claim(other, "racer", LEASE))
     other.dispose()
 
 
@@ -175,7 +175,7 @@ def test_cancel_racing_a_claim_is_never_lost(db, tmp_path, figures):
         thread.start()
         barrier.wait()
         time.sleep(0.0 if i % 2 else jitter.uniform(0.0, 0.03))  # so both sides win at times
-        queue.request_cancel(db, job_id)
+        jobqueue.request_cancel(db, job_id)
         thread.join()
         with db.read() as s:
             job = s.get(Job, job_id)
@@ -186,8 +186,8 @@ def test_cancel_racing_a_claim_is_never_lost(db, tmp_path, figures):
         else:
             lease = claimed[0][0]  # type: ignore[index]
             assert job.status == JobStatus.running
-            assert queue.heartbeat(db, lease, LEASE) is True  # the worker sees the cancel
-            queue.finish(db, lease, JobStatus.cancelled, error="cancelled by request")
+            assert jobqueue.heartbeat(db, lease, LEASE) is True  # the worker sees the cancel
+            jobqueue.finish(db, lease, JobStatus.cancelled, error="cancelled by request")
             outcomes["claim first"] += 1
     assert min(outcomes.values()) > 0, outcomes  # the race went both ways
     figures.record("races", 30)
@@ -198,18 +198,18 @@ def test_cancel_racing_a_claim_is_never_lost(db, tmp_path, figures):
 def test_cancel_finished_or_missing_raises(db):
     (job_id,) = _enqueue(db)
     lease, _ = _claim(db, "w1")
-    queue.finish(db, lease, JobStatus.succeeded)
-    with pytest.raises(queue.JobFinished):
-        queue.request_cancel(db, job_id)
-    with pytest.raises(queue.JobNotFound):
-        queue.request_cancel(db, 999)
+    jobqueue.finish(db, lease, JobStatus.succeeded)
+    with pytest.raises(jobqueue.JobFinished):
+        jobqueue.request_cancel(db, job_id)
+    with pytest.raises(jobqueue.JobNotFound):
+        jobqueue.request_cancel(db, 999)
 
 
 @pytest.mark.promise(5)
 def test_release_requeues_without_counting_a_crash(db):
     (job_id,) = _enqueue(db)
     lease, _ = _claim(db, "w1")
-    queue.release(db, lease, "stopping")
+    jobqueue.release(db, lease, "stopping")
     job = _job(db, job_id)
     assert (job.status, job.crash_count, job.lease_token) == ("queued", 0, None)
 
@@ -217,7 +217,7 @@ def test_release_requeues_without_counting_a_crash(db):
 def test_every_transition_is_an_event(db):
     (job_id,) = _enqueue(db)
     lease, _ = _claim(db, "w1")
-    queue.finish(db, lease, JobStatus.failed, error="boom")
+    jobqueue.finish(db, lease, JobStatus.failed, error="boom")
     with db.read() as s:
         events = s.scalars(select(JobEvent).where(JobEvent.job_id == job_id).order_by(JobEvent.id))
         steps = [(e.from_status, e.to_status) for e in events]
@@ -227,8 +227,8 @@ def test_every_transition_is_an_event(db):
 @pytest.mark.promise(14)
 def test_queue_cap(db):
     _enqueue(db, 3, max_queued=3)
-    with pytest.raises(queue.QueueFull):
-        queue.enqueue(db, "train", {}, max_queued=3)
+    with pytest.raises(jobqueue.QueueFull):
+        jobqueue.enqueue(db, "train", {}, max_queued=3)
 
 
 @pytest.mark.promise(7)
@@ -238,7 +238,7 @@ def test_fifty_concurrent_identical_submissions_create_one_job(db):
 
     def submit() -> None:
         barrier.wait()
-        job, _ = queue.enqueue(db, "train", {"a": 1}, idempotency_key="k1", request_hash="h")
+        job, _ = jobqueue.enqueue(db, "train", {"a": 1}, idempotency_key="k1", request_hash="h")
         results.append(job.id)
 
     threads = [threading.Thread(target=submit) for _ in range(50)]
@@ -249,8 +249,8 @@ def test_fifty_concurrent_identical_submissions_create_one_job(db):
     with db.read() as s:
         assert s.scalar(select(func.count()).select_from(Job)) == 1
     assert len(set(results)) == 1 and len(results) == 50
-    with pytest.raises(queue.IdempotencyConflict):
-        queue.enqueue(db, "train", {"a": 2}, idempotency_key="k1", request_hash="other")
+    with pytest.raises(jobqueue.IdempotencyConflict):
+        jobqueue.enqueue(db, "train", {"a": 2}, idempotency_key="k1", request_hash="other")
 
 
 def _worker(db: Database, worker_id: str) -> Worker:
@@ -262,17 +262,21 @@ def _worker(db: Database, worker_id: str) -> Worker:
 
 def test_a_worker_is_lost_exactly_when_it_is_no_longer_alive(db):
     """One definition: alive while seen within a lease; the reaper marks the others lost."""
-    queue.worker_seen(db, "w1", hostname="h", pid=1, state=WorkerState.busy, job_id=None, now=0.0)
-    queue.worker_seen(db, "w2", hostname="h", pid=2, state=WorkerState.stopped, job_id=None, now=0)
-    queue.reap(db, now=LEASE, lease_s=LEASE)
+    jobqueue.worker_seen(
+        db, "w1", hostname="h", pid=1, state=WorkerState.busy, job_id=None, now=0.0
+    )
+    jobqueue.worker_seen(
+        db, "w2", hostname="h", pid=2, state=WorkerState.stopped, job_id=None, now=0
+    )
+    jobqueue.reap(db, now=LEASE, lease_s=LEASE)
     w1 = _worker(db, "w1")
-    assert w1.state == WorkerState.busy and queue.worker_alive(w1, LEASE, LEASE)
-    queue.reap(db, now=LEASE + 0.5, lease_s=LEASE)
+    assert w1.state == WorkerState.busy and jobqueue.worker_alive(w1, LEASE, LEASE)
+    jobqueue.reap(db, now=LEASE + 0.5, lease_s=LEASE)
     w1 = _worker(db, "w1")
-    assert w1.state == WorkerState.lost and not queue.worker_alive(w1, LEASE + 0.5, LEASE)
+    assert w1.state == WorkerState.lost and not jobqueue.worker_alive(w1, LEASE + 0.5, LEASE)
     assert _worker(db, "w2").state == WorkerState.stopped  # a clean exit is never "lost"
-    queue.worker_seen(db, "w1", hostname="h", pid=1, state="idle", job_id=None, now=LEASE + 1)
+    jobqueue.worker_seen(db, "w1", hostname="h", pid=1, state="idle", job_id=None, now=LEASE + 1)
     w1 = _worker(db, "w1")
-    assert w1.state == WorkerState.idle and queue.worker_alive(w1, LEASE + 1, LEASE)
+    assert w1.state == WorkerState.idle and jobqueue.worker_alive(w1, LEASE + 1, LEASE)
     with pytest.raises(ValueError):
-        queue.worker_seen(db, "w1", hostname="h", pid=1, state="asleep", job_id=None)
+        jobqueue.worker_seen(db, "w1", hostname="h", pid=1, state="asleep", job_id=None)

@@ -21,7 +21,7 @@ from hypothesis.stateful import (
 )
 from sqlalchemy import func, select
 
-from server import queue
+from server import jobqueue
 from server.db import Database, upgrade
 from server.models import TERMINAL, Job, JobStatus, Metric
 
@@ -36,7 +36,7 @@ class QueueMachine(RuleBasedStateMachine):
         self.db = Database(f"sqlite:///{Path(self.tmp.name) / 'q.db'}")
         upgrade(self.db)
         self.now = 1_000.0
-        self.leases: list[queue.Lease] = []  # every lease ever handed out
+        self.leases: list[jobqueue.Lease] = []  # every lease ever handed out
         self.finished: set[int] = set()  # jobs we saw reach a terminal state
         self.submitted = 0
         self.cancel_attempt: dict[int, int] = {}  # job -> its attempt when a cancel was seen
@@ -51,12 +51,12 @@ class QueueMachine(RuleBasedStateMachine):
 
     @rule()
     def submit(self) -> None:
-        queue.enqueue(self.db, "train", {}, max_retries=MAX_RETRIES, now=self.now)
+        jobqueue.enqueue(self.db, "train", {}, max_retries=MAX_RETRIES, now=self.now)
         self.submitted += 1
 
     @rule()
     def claim(self) -> None:
-        claimed = queue.claim(self.db, "w", LEASE, now=self.now)
+        claimed = jobqueue.claim(self.db, "w", LEASE, now=self.now)
         if claimed is not None:
             self.leases.append(claimed[0])
 
@@ -66,7 +66,7 @@ class QueueMachine(RuleBasedStateMachine):
 
     @rule()
     def reap(self) -> None:
-        queue.reap(self.db, now=self.now)
+        jobqueue.reap(self.db, now=self.now)
 
     @precondition(lambda self: self.leases)
     @rule(i=st.integers(min_value=0), step=st.integers(min_value=1, max_value=5))
@@ -75,10 +75,10 @@ class QueueMachine(RuleBasedStateMachine):
         lease = self.leases[i % len(self.leases)]
         current = self._holds(lease)
         try:
-            queue.heartbeat(self.db, lease, LEASE, now=self.now)
-            queue.record_metric(self.db, lease, step, {"s": step}, now=self.now)
+            jobqueue.heartbeat(self.db, lease, LEASE, now=self.now)
+            jobqueue.record_metric(self.db, lease, step, {"s": step}, now=self.now)
             assert current, f"stale lease {lease} wrote"
-        except queue.LeaseLost:
+        except jobqueue.LeaseLost:
             assert not current, f"current lease {lease} was refused"
 
     @precondition(lambda self: self.leases)
@@ -87,16 +87,16 @@ class QueueMachine(RuleBasedStateMachine):
         lease = self.leases[i % len(self.leases)]
         status = JobStatus.succeeded if ok else JobStatus.failed
         try:
-            queue.finish(self.db, lease, status, now=self.now)
-        except queue.LeaseLost:
+            jobqueue.finish(self.db, lease, status, now=self.now)
+        except jobqueue.LeaseLost:
             assert not self._holds(lease)
 
     @rule(job=st.integers(min_value=1, max_value=8))
     def cancel(self, job: int) -> None:
-        with contextlib.suppress(queue.JobNotFound, queue.JobFinished):
-            queue.request_cancel(self.db, job, now=self.now)
+        with contextlib.suppress(jobqueue.JobNotFound, jobqueue.JobFinished):
+            jobqueue.request_cancel(self.db, job, now=self.now)
 
-    def _holds(self, lease: queue.Lease) -> bool:
+    def _holds(self, lease: jobqueue.Lease) -> bool:
         with self.db.read() as s:
             job = s.get(Job, lease.job_id)
         return bool(

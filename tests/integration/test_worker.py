@@ -11,7 +11,7 @@ import time
 import pytest
 from sqlalchemy import select
 
-from server import queue
+from server import jobqueue
 from server.files import sha256_file
 from server.models import Checkpoint, Job, JobStatus, Metric
 from tests.integration.conftest import TINY_TRAIN, fake_checkpoint
@@ -33,7 +33,7 @@ def _train_spec(**overrides):
 
 def _enqueue_train(db, **overrides) -> int:
     spec = _train_spec(**overrides)
-    return queue.enqueue(db, "train", spec, total_iterations=spec["iterations"])[0].id
+    return jobqueue.enqueue(db, "train", spec, total_iterations=spec["iterations"])[0].id
 
 
 def _job(db, job_id) -> Job:
@@ -84,7 +84,7 @@ def test_train_job_runs_to_success_with_metrics_and_checkpoints(db, settings):
 def test_requeued_job_resumes_from_its_last_checkpoint(db, settings):
     """Attempt 1 dies after iteration 3's metric, before its checkpoint; attempt 2 resumes at 2."""
     job_id = _enqueue_train(db)
-    claimed = queue.claim(db, "ghost", 60.0)
+    claimed = jobqueue.claim(db, "ghost", 60.0)
     assert claimed is not None
     lease, job = claimed
     ctx = JobContext(db, settings, settings.ensure_data_dir(), lease, job)
@@ -92,10 +92,10 @@ def test_requeued_job_resumes_from_its_last_checkpoint(db, settings):
     with HerdTrainer(config) as trainer:
         for _ in range(3):
             m = trainer.run_iteration().to_dict()
-            queue.record_metric(db, lease, m["iteration"], m)
+            jobqueue.record_metric(db, lease, m["iteration"], m)
             if m["iteration"] == 2:
                 save_checkpoint(ctx, trainer.save_checkpoint, 2)
-    queue.reap(db, now=time.time() + 120)  # the ghost's lease expires
+    jobqueue.reap(db, now=time.time() + 120)  # the ghost's lease expires
     assert _job(db, job_id).status == "queued"
     Runner(settings, "w2").run(once=True)
     job = _job(db, job_id)
@@ -110,7 +110,7 @@ def test_requeued_job_resumes_from_its_last_checkpoint(db, settings):
 def test_a_registered_file_that_is_no_checkpoint_fails_the_job(db, settings):
     job_id = _enqueue_train(db)
     fake_checkpoint(db, settings, job_id, 2, b"not a torch archive")
-    queue.reap(db, now=time.time() + 120)
+    jobqueue.reap(db, now=time.time() + 120)
     Runner(settings, "w").run(once=True)
     job = _job(db, job_id)
     assert job.status == "failed" and job.error
@@ -123,7 +123,7 @@ def test_sha_mismatch_fails_the_resume_with_a_clear_error(db, settings):
     root = settings.ensure_data_dir()
     (row,) = _checkpoints(db, job_id)
     (root / row.path).write_bytes(b"evil bytes")
-    queue.reap(db, now=time.time() + 120)
+    jobqueue.reap(db, now=time.time() + 120)
     Runner(settings, "w").run(once=True)
     job = _job(db, job_id)
     assert job.status == "failed"
@@ -178,7 +178,7 @@ def test_the_data_dir_quota_fails_the_job_and_keeps_what_is_stored(db, settings)
     folder = settings.ensure_data_dir() / "jobs" / str(job_id) / "checkpoints"
     assert list(folder.iterdir()) == []  # the refused file is removed, not left orphaned
     assert [c.id for c in _checkpoints(db, other)] == [kept]
-    assert queue.registered_bytes(db) == 2**20 - 2048
+    assert jobqueue.registered_bytes(db) == 2**20 - 2048
 
 
 @pytest.mark.promise(14)
@@ -191,7 +191,7 @@ def test_retention_keeps_a_long_run_under_the_quota(db, settings):
     rows = _checkpoints(db, job_id)
     assert [c.iteration for c in rows] == [16]  # the final checkpoint is the one kept
     assert 16 * rows[0].size > 2**20  # all 16 would not fit: retention keeps it under
-    assert queue.registered_bytes(db) <= 2**20
+    assert jobqueue.registered_bytes(db) <= 2**20
 
 
 @pytest.mark.promise(9, 14)
@@ -203,8 +203,8 @@ def test_a_new_attempt_removes_what_a_killed_one_left(db, settings):
     folder = settings.ensure_data_dir() / "jobs" / str(job_id) / "checkpoints"
     (folder / ".tmp-abc.pt").write_bytes(b"torn")
     (folder / "iter-0002-attempt-1.pt").write_bytes(b"renamed, row never committed")
-    queue.reap(db, now=time.time() + 120)
-    claimed = queue.claim(db, "w", 60.0)
+    jobqueue.reap(db, now=time.time() + 120)
+    claimed = jobqueue.claim(db, "w", 60.0)
     assert claimed is not None
     ctx = JobContext(db, settings, settings.ensure_data_dir(), claimed[0], claimed[1])
     removed = remove_unregistered_checkpoints(ctx)
@@ -216,7 +216,7 @@ def test_a_new_attempt_removes_what_a_killed_one_left(db, settings):
 @pytest.mark.promise(2)
 def test_an_idle_worker_reaps_a_lost_workers_job_without_the_api(db, settings):
     job_id = _enqueue_train(db, iterations=1)
-    assert queue.claim(db, "lost", 0.01) is not None  # a worker that dies at once
+    assert jobqueue.claim(db, "lost", 0.01) is not None  # a worker that dies at once
     time.sleep(0.05)
     Runner(settings, "w").run(once=True)  # no API process, so no reaper but the worker's
     job = _job(db, job_id)
@@ -226,7 +226,7 @@ def test_an_idle_worker_reaps_a_lost_workers_job_without_the_api(db, settings):
 
 @pytest.mark.promise(5)
 def test_a_bad_spec_fails_without_retry(db, settings):
-    job_id = queue.enqueue(db, "train", {**_train_spec(), "worst_k": 5})[0].id
+    job_id = jobqueue.enqueue(db, "train", {**_train_spec(), "worst_k": 5})[0].id
     Runner(settings, "w").run(once=True)
     job = _job(db, job_id)
     assert job.status == "failed" and "worst_k" in (job.error or "")
@@ -244,7 +244,7 @@ def test_cancel_of_a_running_job_is_seen_within_an_iteration(db, settings):
         deadline = time.time() + 60
         while not _metric_rows(db, job_id) and time.time() < deadline:
             time.sleep(0.1)
-        queue.request_cancel(db, job_id)
+        jobqueue.request_cancel(db, job_id)
         cancelled_at = time.time()
         thread.join(timeout=30)
     finally:
@@ -254,7 +254,7 @@ def test_cancel_of_a_running_job_is_seen_within_an_iteration(db, settings):
     assert job.status == "cancelled" and job.attempt == 1
     assert time.time() - cancelled_at < 10
     assert len(_metric_rows(db, job_id)) < 20
-    assert queue.claim(db, "w2", 10.0) is None  # never retried
+    assert jobqueue.claim(db, "w2", 10.0) is None  # never retried
 
 
 @pytest.mark.promise(5)
@@ -317,7 +317,7 @@ def test_worker_writes_outlast_a_lock_held_past_the_busy_timeout(tmp_path):
     release = threading.Timer(1.0, lambda: holder.execute("ROLLBACK"))
     release.start()
     try:
-        job, created = retry_while_busy(queue.enqueue, db, "train", {"a": 1})
+        job, created = retry_while_busy(jobqueue.enqueue, db, "train", {"a": 1})
     finally:
         release.join()
         holder.close()

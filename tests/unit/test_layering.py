@@ -33,7 +33,7 @@ RL_CORE_MAY_NOT_IMPORT = (
     "uvicorn",
     "viser",
 )
-STORE = ("server.db", "server.models", "server.queue", "server.files", "server.settings")
+STORE = ("server.db", "server.models", "server.jobqueue", "server.files", "server.settings")
 STORE_MAY_NOT_IMPORT = ("worker", "fastapi", "starlette", "uvicorn", "viser")
 """Besides every module of `server` outside the store."""
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from server import queue
+from server import jobqueue
 from server.db import Database, upgrade
 from server.models import Job
 from server.settings import Settings
@@ -31,8 +31,8 @@ def ctx(tmp_path: Path) -> Iterator[JobContext]:
     settings = Settings(data_dir=tmp_path / "data", token="t" * 20)
     db = Database(settings.resolved_database_url)
     upgrade(db)
-    queue.enqueue(db, "train", TINY.to_dict())
-    claimed = queue.claim(db, "test", 60.0)
+    jobqueue.enqueue(db, "train", TINY.to_dict())
+    claimed = jobqueue.claim(db, "test", 60.0)
     assert claimed is not None
     yield JobContext(db, settings, settings.ensure_data_dir(), claimed[0], claimed[1])
     db.dispose()
@@ -47,11 +47,11 @@ def port_of(ctx: JobContext) -> int | None:
 
 @pytest.mark.promise(3)
 def test_the_port_write_is_fenced(ctx: JobContext) -> None:
-    queue.set_live_port(ctx.db, ctx.lease, 4321)
+    jobqueue.set_live_port(ctx.db, ctx.lease, 4321)
     assert port_of(ctx) == 4321
-    stale = queue.Lease(ctx.job.id, ctx.lease.attempt, "other")
-    with pytest.raises(queue.LeaseLost):
-        queue.set_live_port(ctx.db, stale, None)
+    stale = jobqueue.Lease(ctx.job.id, ctx.lease.attempt, "other")
+    with pytest.raises(jobqueue.LeaseLost):
+        jobqueue.set_live_port(ctx.db, stale, None)
     assert port_of(ctx) == 4321
 
 

@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import update
 from starlette.websockets import WebSocketDisconnect
 
-from server import queue
+from server import jobqueue
 from server.app import create_app
 from server.db import Database
 from server.models import Job
@@ -45,8 +45,8 @@ def app_client(tmp_path: Path) -> Iterator[tuple[TestClient, Database]]:
 
 
 def running_job(db: Database, port: int | None) -> int:
-    job, _ = queue.enqueue(db, "train", {"iterations": 1})
-    claimed = queue.claim(db, "test", 60.0)
+    job, _ = jobqueue.enqueue(db, "train", {"iterations": 1})
+    claimed = jobqueue.claim(db, "test", 60.0)
     assert claimed is not None
     with db.write() as s:
         s.execute(update(Job).where(Job.id == job.id).values(live_port=port))
@@ -164,7 +164,7 @@ def test_no_live_view_unless_running_with_a_port(app_client: Any, viser_port: in
     job = running_job(db, None)
     assert client.get(f"/jobs/{job}/live/", headers=bearer()).status_code == 404
     assert client.get("/jobs/999/live/", headers=bearer()).status_code == 404
-    queued, _ = queue.enqueue(db, "train", {})
+    queued, _ = jobqueue.enqueue(db, "train", {})
     assert client.get(f"/jobs/{queued.id}/live/", headers=bearer()).status_code == 404
 
 

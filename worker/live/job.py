@@ -2,7 +2,7 @@
 
 `live_view(ctx, trainer)` starts the live view's child process; once it has
 reported its viser port, the port goes on the job row through
-`queue.set_live_port`, fenced like every other write of the job (job id,
+`jobqueue.set_live_port`, fenced like every other write of the job (job id,
 attempt, lease token, running); it is cleared at the end. `save_artifacts`
 registers the last rollout's MP4 and .viser recording as the job's artifacts.
 Neither may fail the job: a live view that cannot start (no OpenGL, say) is
@@ -19,7 +19,7 @@ from typing import Any
 
 from sqlalchemy.exc import OperationalError
 
-from server import queue
+from server import jobqueue
 from worker.context import DiskFull, JobContext, register_artifacts
 
 log = logging.getLogger("rolah.live")
@@ -46,7 +46,7 @@ class JobLiveView:
     def on_iteration(self, metrics: dict[str, Any], trainer: Any) -> None:
         self.view.on_iteration(metrics, trainer)
         if not self.stored and self.view.poll_port() is not None:
-            queue.set_live_port(self.ctx.db, self.ctx.lease, self.view.port)
+            jobqueue.set_live_port(self.ctx.db, self.ctx.lease, self.view.port)
             self.stored = True
             log.info("job %s: live view on 127.0.0.1:%s", self.ctx.job.id, self.view.port)
 
@@ -82,8 +82,8 @@ def live_view(ctx: JobContext, trainer: Any) -> Iterator[Any]:
         yield live
     finally:
         if live.stored:
-            with contextlib.suppress(queue.LeaseLost, OperationalError):
-                queue.set_live_port(ctx.db, ctx.lease, None)
+            with contextlib.suppress(jobqueue.LeaseLost, OperationalError):
+                jobqueue.set_live_port(ctx.db, ctx.lease, None)
         view.close()
 
 
