@@ -11,11 +11,13 @@ from worker.rl import stepping
 from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
 from worker.rl.rollout import LocalEngine, ProcessEngine, RolloutEngine, plan_slices
 from worker.rl.trajectories import (
+    DRAW_MEMBER,
     NO_ADVERSARY,
     RANDOM_ADVERSARY,
     CollectRequest,
     HerdWeights,
     Rollout,
+    concat_rollouts,
     estimate_return,
 )
 
@@ -134,6 +136,44 @@ def test_estimate_return_is_reward_per_ended_episode() -> None:
     assert estimate_return(r, np.array([0, 1]), horizon=100) == pytest.approx(12.0)
     # env 1 alone: no episode ended in 4 steps -> reward rate 2.0 times H
     assert estimate_return(r, np.array([1]), horizon=100) == pytest.approx(200.0)
+
+
+def test_members_travel_through_select_and_concat() -> None:
+    a = _toy(np.ones((3, 2)), np.zeros((3, 2), bool), np.zeros((3, 2), bool))
+    b = _toy(np.ones((2, 1)), np.zeros((2, 1), bool), np.zeros((2, 1), bool))
+    a.members = np.array([[0, 2], [0, 2], [1, 2]])
+    b.members = np.array([[1], [1]])
+    joined = concat_rollouts([a, b])
+    assert joined.members is not None
+    # the shorter part is padded with NO_ADVERSARY, never with a member's index
+    np.testing.assert_array_equal(joined.members[:, 2], [1, 1, NO_ADVERSARY])
+    picked = joined.select(np.array([2, 0]))
+    assert picked.members is not None
+    np.testing.assert_array_equal(picked.members, [[1, 0], [1, 0], [NO_ADVERSARY, 1]])
+
+
+def test_fixed_envs_record_their_adversary_code_as_member() -> None:
+    _, _, w = _weights()
+    adversary = np.array([0, 1, 2, RANDOM_ADVERSARY, NO_ADVERSARY])
+    with RolloutEngine("Hopper-v5", num_procs=1) as engine:
+        r = engine.collect(CollectRequest(adversary=adversary, seed=0, n_steps=4), w)
+    assert r.members is not None
+    np.testing.assert_array_equal(r.members, np.tile(adversary, (4, 1)))
+
+
+@pytest.mark.slow
+def test_member_draws_are_the_same_however_the_envs_are_split() -> None:
+    """Draws are seeded per env id: two processes draw the members as one does, and the
+    process engine's concat carries the members back in request order."""
+    _, _, w = _weights()
+    adversary = np.full(6, DRAW_MEMBER)
+    req = CollectRequest(adversary=adversary, seed=3, n_steps=5, horizon=3)
+    with RolloutEngine("Hopper-v5", num_procs=1) as one:
+        a = one.collect(req, w)
+    with RolloutEngine("Hopper-v5", num_procs=2) as two:
+        b = two.collect(req, w)
+    assert a.members is not None and b.members is not None
+    np.testing.assert_array_equal(a.members, b.members)  # episodes of 3 steps: cut at H alike
 
 
 def test_plan_slices_deals_every_adversary_evenly() -> None:

@@ -42,8 +42,10 @@ def flat_params(trainer: HerdTrainer) -> torch.Tensor:
     [
         ("rolah", 1),
         ("rap", 1),
+        ("rap-slots", 1),
         ("ppo-rarl", 1),
         pytest.param("rolah", 2, marks=pytest.mark.slow, id="rolah-2-processes"),
+        pytest.param("rap", 2, marks=pytest.mark.slow, id="rap-2-processes"),
     ],
 )
 @pytest.mark.promise(10)
@@ -52,7 +54,8 @@ def test_stop_and_resume_equals_an_uninterrupted_run(
 ) -> None:
     optimizer = "ppo" if method.startswith("ppo-") else "trpo"
     config = tiny(
-        method.removeprefix("ppo-"),
+        method.removeprefix("ppo-").removesuffix("-slots"),
+        rap_batch="slots" if method.endswith("-slots") else "shared",
         optimizer=optimizer,
         ppo_epochs=2,
         num_procs=procs,
@@ -112,6 +115,17 @@ def test_rolah_metrics_follow_the_worst_k(tmp_path: Path) -> None:
     assert 1 <= m.herd["near_min"] <= 4
     assert len(m.adversary_return_errors) == 4
     json.dumps(m.to_dict())  # a plain record
+
+
+def test_rap_slots_keeps_the_old_two_phases() -> None:
+    """rap_batch="slots" (the default before RAP's shared batch): every member on its own
+    adversary-phase rollouts, the agent on batch_size samples of the re-estimation."""
+    with HerdTrainer(tiny("rap", rap_batch="slots")) as trainer:
+        m = trainer.run_iteration()
+    assert m.updated_adversaries == [0, 1, 2] and m.agent_adversaries == [0, 1, 2]
+    assert m.env_steps == 3 * 150 + 4 * 300  # m x adversary_batch_size, then m + 1 groups
+    assert m.agent_steps == trainer.config.batch_size and m.extra == {}
+    assert m.herd["rank_correlation"] is not None
 
 
 def test_none_has_no_herd_and_rarl_one_adversary() -> None:

@@ -170,6 +170,15 @@ class TrainConfig:
         cli=False,  # not a user option
         doc="Free-form notes stored with the run (not used by training).",
     )
+    rap_batch: str = option(
+        "shared",
+        choices=("shared", "slots"),
+        doc="rap only. shared (RAP's own): one batch of batch_size steps, each env drawing "
+        "its member uniformly per episode; each member learns from its episodes' steps, "
+        "the agent from the whole batch. slots (the old default): fixed env slots per "
+        "member, an adversary phase of adversary_batch_size steps each, the agent's batch "
+        "subsampled from the re-estimation rollouts (docs/rl-core.md).",
+    )
 
     @property
     def n_adversaries(self) -> int:

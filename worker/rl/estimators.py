@@ -203,3 +203,75 @@ def renewal_ratio(rollout: Rollout, envs: np.ndarray, horizon: int) -> float:
     if ends == 0:
         return float(rewards.mean() * horizon)
     return float(rewards.sum() / ends)
+
+
+def member_return(
+    rollout: Rollout,
+    member: int,
+    horizon: int,
+    prior: HazardPrior | None = None,
+    ages: np.ndarray | None = None,
+) -> float | None:
+    """R-hat of one herd member from the steps it acted on (`rollout.members == member`).
+
+    For RAP's shared batch, where each env draws its member per episode: the
+    member's steps are whole segments of its own episodes, each at its true
+    age, so reward per step x Kaplan-Meier E[L] over them is the same
+    renewal-reward estimate as `estimate_return` over a member's fixed envs.
+    None when the member acted on no step. `ages`: `step_ages(rollout)`, all
+    columns, when already computed.
+    """
+    assert rollout.rewards is not None and rollout.terminated is not None
+    assert rollout.members is not None
+    mask = rollout.members == member
+    if not mask.any():
+        return None
+    ages = step_ages(rollout) if ages is None else ages
+    return _masked_estimate(
+        rollout.rewards[mask], ages[mask], rollout.terminated[mask], horizon, prior
+    )
+
+
+def member_jackknife_error(
+    rollout: Rollout,
+    member: int,
+    horizon: int,
+    prior: HazardPrior | None = None,
+    ages: np.ndarray | None = None,
+) -> float | None:
+    """Leave-one-env-out jackknife error of `member_return`, over the envs that drew the
+    member (None: fewer than two)."""
+    assert rollout.rewards is not None and rollout.terminated is not None
+    assert rollout.members is not None
+    mask = rollout.members == member
+    envs = np.flatnonzero(mask.any(axis=0))
+    if len(envs) < 2:
+        return None
+    ages = step_ages(rollout) if ages is None else ages
+    values = []
+    for e in envs:
+        keep = mask.copy()
+        keep[:, e] = False
+        values.append(
+            _masked_estimate(
+                rollout.rewards[keep], ages[keep], rollout.terminated[keep], horizon, prior
+            )
+        )
+    v, n = np.asarray(values), len(envs)
+    return float(np.sqrt((n - 1) / n * ((v - v.mean()) ** 2).sum()))
+
+
+def _masked_estimate(
+    rewards: np.ndarray,
+    ages: np.ndarray,
+    terminated: np.ndarray,
+    horizon: int,
+    prior: HazardPrior | None,
+) -> float:
+    at_risk, events = hazard_counts(ages, terminated, horizon)
+    if prior is None:
+        prior = HazardPrior(horizon, decay=0.0)
+        prior.observe(ages, terminated)
+    kappa = float(bin_width(horizon))
+    hazard = (events + kappa * prior.hazard()) / (at_risk + kappa)
+    return float(rewards.mean() * expected_length(hazard, horizon))

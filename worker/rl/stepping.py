@@ -9,6 +9,11 @@ collections use fresh slots that start with a reset and are dropped after.
 The steps' random numbers are drawn from each env's generator a window of
 `NOISE_WINDOW` steps at a time: a collection no longer than that draws all
 of them up front, and a longer one draws the next window when it gets there.
+
+A `DRAW_MEMBER` env (RAP's population) draws its herd member uniformly at
+every episode start from a second generator of its own (seeded by the run
+seed and env id, spawn key 1), so the draws leave the noise streams as they
+are; the member in play is part of the slot's state (and of checkpoints).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import torch
 
 from worker.rl.envs import ENV_SPECS, NOMINAL, Physics, Task, body_ids, build_model, reset_data
 from worker.rl.trajectories import (
+    DRAW_MEMBER,
     NO_ADVERSARY,
     RANDOM_ADVERSARY,
     CollectRequest,
@@ -30,6 +36,8 @@ from worker.rl.trajectories import (
 )
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+_MEMBER_STREAM = 1
+"""Spawn key of an env's member-draw generator (its noise generator has none)."""
 NOISE_WINDOW = 100_000
 """Steps of noise per env drawn at a time (bounds its memory, whatever the collection's length)."""
 
@@ -57,11 +65,17 @@ class _HerdForward:
 
     Envs are grouped by adversary. When the herd's envs are contiguous groups
     of one size c, the slice runs one baddbmm per layer on (groups, c, in);
-    otherwise it loops over groups.
+    otherwise it loops over groups. DRAW_MEMBER envs change member between
+    episodes, so they are regrouped every step: each env's row goes to its
+    member's place in an (m, c, in) stack, c the most envs any member has that
+    step (the other places zero), and one baddbmm per layer runs all m.
     """
 
     def __init__(self, weights: _Torchified, adversary: np.ndarray) -> None:
         self.n_envs = len(adversary)
+        self.draw = np.flatnonzero(adversary == DRAW_MEMBER)
+        self.all_layers = weights.herd
+        self.m = len(weights.herd_std)
         herd_envs = np.flatnonzero(adversary >= 0)
         members = adversary[herd_envs]
         self.groups = list(dict.fromkeys(members.tolist()))
@@ -74,11 +88,16 @@ class _HerdForward:
         sel = torch.as_tensor(self.groups, dtype=torch.long)
         self.layers = [(W[sel], b[sel]) for W, b in weights.herd] if self.groups else []
 
-    def __call__(self, x: torch.Tensor) -> np.ndarray | None:
-        if not self.groups:
+    def __call__(self, x: torch.Tensor, member: np.ndarray) -> np.ndarray | None:
+        """Mean actions (E, out); `member` is each env's member this step (read at draw envs)."""
+        if not self.groups and not len(self.draw):
             return None
-        out_dim = self.layers[-1][0].shape[-1]
+        out_dim = self.all_layers[-1][0].shape[-1]
         full = np.zeros((self.n_envs, out_dim), np.float32)
+        if len(self.draw):
+            full[self.draw] = self._drawn(x[torch.from_numpy(self.draw)], member[self.draw])
+        if not self.groups:
+            return full
         if self.stacked:
             lo, c, g = int(self.index[0][0]), len(self.index[0]), len(self.groups)
             h = x[lo : lo + c * g].reshape(g, c, -1)
@@ -95,6 +114,20 @@ class _HerdForward:
             full[ix] = torch.addmm(b[g, 0], h, W[g]).numpy()
         return full
 
+    def _drawn(self, x: torch.Tensor, members: np.ndarray) -> np.ndarray:
+        """Each row's member's mean action: rows placed by member in one (m, c, in) stack."""
+        counts = np.bincount(members, minlength=self.m)
+        order = np.argsort(members, kind="stable")
+        place = np.empty(len(members), np.int64)
+        place[order] = np.arange(len(members)) - (np.cumsum(counts) - counts)[members[order]]
+        who, where = torch.from_numpy(members.astype(np.int64)), torch.from_numpy(place)
+        h = x.new_zeros((self.m, int(counts.max()), x.shape[1]))
+        h[who, where] = x
+        for W, b in self.all_layers[:-1]:
+            h = torch.tanh(torch.baddbmm(b, h, W))
+        W, b = self.all_layers[-1]
+        return torch.baddbmm(b, h, W)[who, where].numpy()
+
 
 @dataclass
 class _Slot:
@@ -105,6 +138,10 @@ class _Slot:
     rng: np.random.Generator
     ep_return: float = 0.0
     ep_len: int = 0
+    member: int = -1
+    """The herd member of the episode in progress, for DRAW_MEMBER requests (-1: none drawn)."""
+    member_rng: np.random.Generator | None = None
+    """Draws `member` at episode starts; made at the slot's first DRAW_MEMBER collection."""
 
 
 class EnvSlice:
@@ -150,7 +187,8 @@ class EnvSlice:
         return _SliceRun(self, req, _Torchified(weights), self._slots(req)).loop()
 
     def state_dict(self) -> dict[int, str]:
-        """Every persistent slot's full integration state, generator and episode counters."""
+        """Every persistent slot's full integration state, generators, episode counters and
+        drawn member."""
         out = {}
         for env_id, s in self.slots.items():
             size = mujoco.mj_stateSize(s.model, _STATE_SPEC)
@@ -162,6 +200,10 @@ class EnvSlice:
                     "rng": s.rng.bit_generator.state,
                     "ep_return": s.ep_return,
                     "ep_len": s.ep_len,
+                    "member": s.member,
+                    "member_rng": None
+                    if s.member_rng is None
+                    else s.member_rng.bit_generator.state,
                 }
             )
         return out
@@ -173,6 +215,10 @@ class EnvSlice:
             rng = np.random.Generator(np.random.PCG64())
             rng.bit_generator.state = d["rng"]
             slot = _Slot(model, mujoco.MjData(model), rng, d["ep_return"], d["ep_len"])
+            slot.member = int(d.get("member", -1))  # absent before RAP's per-episode draws
+            if d.get("member_rng") is not None:
+                slot.member_rng = np.random.Generator(np.random.PCG64())
+                slot.member_rng.bit_generator.state = d["member_rng"]
             mujoco.mj_setState(model, slot.data, np.array(d["state"]), _STATE_SPEC)
             mujoco.mj_forward(model, slot.data)
             self.slots[int(env_id)] = slot
@@ -192,6 +238,7 @@ class _SliceRun:
         self.qpos = np.array(self.qpos_views, dtype=np.float64).reshape(n, task.nq)
         self.qvel = np.array(self.qvel_views, dtype=np.float64).reshape(n, task.nv)
         self.herd = _HerdForward(w, req.adversary)
+        self.member = self._members()
         self.pushed = req.adversary != NO_ADVERSARY
         self.adv_dim = 2 * len(owner.bodies)
         self.T = req.n_steps if req.n_steps > 0 else req.horizon * req.n_episodes
@@ -201,6 +248,35 @@ class _SliceRun:
         self.returns: list[list[float]] = [[] for _ in range(n)]
         self.lengths: list[list[int]] = [[] for _ in range(n)]
         self._draw_noise(0)
+
+    def _members(self) -> np.ndarray:
+        """Each env's member now: its adversary code, or for a DRAW_MEMBER env the member of
+        its episode in progress (drawn now if it has none)."""
+        member = np.array(self.req.adversary, np.int64)
+        draw = np.flatnonzero(member == DRAW_MEMBER)
+        m = len(self.w.herd_std)
+        if len(draw) and m == 0:
+            raise ValueError("DRAW_MEMBER needs a herd")
+        ids = self.req.ids()
+        for i in draw:
+            slot = self.slots[i]
+            if slot.member_rng is None:
+                seq = np.random.SeedSequence(
+                    [self.req.seed, int(ids[i])], spawn_key=(_MEMBER_STREAM,)
+                )
+                slot.member_rng = np.random.Generator(np.random.PCG64(seq))
+            if not 0 <= slot.member < m:
+                slot.member = int(slot.member_rng.integers(m))
+            member[i] = slot.member
+        return member
+
+    def _redraw(self, i: int) -> None:
+        """A new episode starts on env i: a DRAW_MEMBER env draws its member anew."""
+        if self.req.adversary[i] == DRAW_MEMBER:
+            slot = self.slots[i]
+            assert slot.member_rng is not None
+            slot.member = int(slot.member_rng.integers(len(self.w.herd_std)))
+            self.member[i] = slot.member
 
     def _draw_noise(self, start: int) -> None:
         """The random numbers of steps start .. start + NOISE_WINDOW - 1 (at most to the end),
@@ -217,6 +293,9 @@ class _SliceRun:
             a = req.adversary[i]
             if a == RANDOM_ADVERSARY:
                 self.adv_noise[:, i] = slot.rng.uniform(-1.0, 1.0, (T, self.adv_dim))
+            elif a == DRAW_MEMBER and not req.adversary_deterministic:
+                # unit normals: scaled each step by the std of the member in play
+                self.adv_noise[:, i] = slot.rng.standard_normal((T, self.adv_dim), np.float32)
             elif a >= 0 and not req.adversary_deterministic:
                 std = self.w.herd_std[a]
                 self.adv_noise[:, i] = std * slot.rng.standard_normal((T, self.adv_dim), np.float32)
@@ -232,14 +311,19 @@ class _SliceRun:
         x = torch.from_numpy(np.clip((obs - w.mean) * w.inv_std, -w.clip, w.clip))
         with torch.inference_mode():
             mean = _agent_mean(w.agent, x).numpy()
-            herd_mean = self.herd(x)
+            herd_mean = self.herd(x, self.member)
         sample = mean + w.agent_std * self.agent_noise[k]
         ctrl = np.clip(sample, -1.0, 1.0).astype(np.float64)
         if self.req.action_noise > 0:
             ctrl = np.clip(ctrl + self.extra_noise[k], -1.0, 1.0)
         if not self.pushed.any():
             return sample, ctrl, None
-        adv = self.adv_noise[k] if herd_mean is None else herd_mean + self.adv_noise[k]
+        noise = self.adv_noise[k]
+        draw = self.herd.draw
+        if len(draw) and not self.req.adversary_deterministic:
+            noise = noise.copy()
+            noise[draw] = self.w.herd_std[self.member[draw]] * noise[draw]
+        adv = noise if herd_mean is None else herd_mean + noise
         return sample, ctrl, adv
 
     def _physics(self, active: np.ndarray, ctrl: np.ndarray, adv: np.ndarray | None) -> None:
@@ -276,7 +360,7 @@ class _SliceRun:
             next_obs = task.observe(self.qpos, self.qvel).astype(np.float32)
             truncated = (self.ep_len >= req.horizon) & ~terminated
             if rec is not None:
-                rec.add(t, obs, sample, adv, reward, terminated, truncated, next_obs)
+                rec.add(t, obs, sample, adv, reward, terminated, truncated, next_obs, self.member)
             ended = np.flatnonzero(terminated | truncated)
             obs = self._end_episodes(ended if training else np.intersect1d(ended, active), next_obs)
             steps = t + 1
@@ -297,6 +381,7 @@ class _SliceRun:
                 self.qpos[i] = self.qpos_views[i]
                 self.qvel[i] = self.qvel_views[i]
                 obs[i] = self.o.task.observe(self.qpos[i : i + 1], self.qvel[i : i + 1])[0]
+                self._redraw(i)
             self.ep_return[i], self.ep_len[i] = 0.0, 0
         return obs
 
@@ -328,10 +413,12 @@ class _Recorder:
         self.terminated = np.zeros((T, n), bool)
         self.truncated = np.zeros((T, n), bool)
         self.final_obs = np.zeros((T, n, obs_dim), np.float32)
+        self.members = np.zeros((T, n), np.int64)
         self.has_adv = False
 
-    def add(self, t, obs, sample, adv, reward, terminated, truncated, next_obs) -> None:
+    def add(self, t, obs, sample, adv, reward, terminated, truncated, next_obs, member) -> None:
         self.obs[t] = obs
+        self.members[t] = member
         self.actions[t] = sample
         if adv is not None:
             self.adv[t] = adv
@@ -350,3 +437,4 @@ class _Recorder:
         out.terminated = self.terminated[:steps]
         out.truncated = self.truncated[:steps]
         out.final_obs = self.final_obs[:steps]
+        out.members = self.members[:steps]

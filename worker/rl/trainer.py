@@ -25,11 +25,19 @@ herd's pooled one (`herd_prior`, kept in checkpoints).
 Env slots are fixed per adversary (group g owns env ids g*e .. g*e+e-1, the
 agent alone owns the last group), so each adversary's episodes run on across
 collections and iterations.
+
+RAP (`rap_batch="shared"`, its default) runs as Vinitsky et al. do instead:
+one collection of `batch_size` steps over m*e envs, each drawing its member
+uniformly at every episode start (`DRAW_MEMBER`); each member learns from
+the steps of its own episodes, the agent from the whole batch, and there is
+no separate adversary phase (`_rap_iteration`). `rap_batch="slots"` keeps
+the fixed slots and the two phases above.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import time
@@ -44,12 +52,20 @@ from worker.rl.advantages import compute_gae
 from worker.rl.checkpoint import build_policy, load_checkpoint, save_checkpoint
 from worker.rl.config import TrainConfig
 from worker.rl.envs import ENV_SPECS, Task
-from worker.rl.estimators import HazardPrior, estimate_return, jackknife_error, step_ages
+from worker.rl.estimators import (
+    HazardPrior,
+    estimate_return,
+    jackknife_error,
+    member_jackknife_error,
+    member_return,
+    step_ages,
+)
 from worker.rl.herd import adversaries_for_agent, adversaries_to_update, herd_diagnostics
 from worker.rl.networks import RunningNormalizer, ValueMLP
 from worker.rl.optim import PolicyBatch, UpdateStats, make_optimizer
 from worker.rl.rollout import RolloutEngine, plan_slices
 from worker.rl.trajectories import (
+    DRAW_MEMBER,
     NO_ADVERSARY,
     CollectRequest,
     HerdWeights,
@@ -143,6 +159,26 @@ def policy_batch(
     )
 
 
+def member_batch(
+    rollout: Rollout, member: int, value_fn: ValueMLP, gamma: float, lam: float
+) -> PolicyBatch:
+    """A herd member's update batch from a shared RAP batch: the steps it acted on.
+
+    GAE runs with the member's value function over every env that drew it, then
+    keeps the member's steps. That equals GAE over the member's episodes alone
+    because members change only where an episode ends (checked by the trainer):
+    GAE's recursion stops at every episode end, and an episode's bootstrap value
+    V(s') is taken with the same member's critic.
+    """
+    assert rollout.members is not None and rollout.adversary_actions is not None
+    mine = rollout.members == member
+    part = rollout.select(np.flatnonzero(mine.any(axis=0)))
+    assert part.members is not None and part.adversary_actions is not None
+    batch = policy_batch(part, part.adversary_actions, value_fn, -1.0, gamma, lam)
+    keep = torch.from_numpy(np.flatnonzero((part.members == member).reshape(-1)))
+    return PolicyBatch(*(t[keep] for t in batch))
+
+
 @contextlib.contextmanager
 def torch_threads(n: int) -> Iterator[None]:
     """Run the block with n torch threads (restored after)."""
@@ -159,6 +195,24 @@ def _subsample(batch: PolicyBatch, n: int, rng: np.random.Generator) -> PolicyBa
         return batch
     idx = torch.from_numpy(np.sort(rng.choice(len(batch.obs), size=n, replace=False)))
     return PolicyBatch(*(t[idx] for t in batch))
+
+
+def _before_member_draws(archive: dict[str, Any]) -> bool:
+    """A rap checkpoint written before per-episode draws (no env state knows a member):
+    its run used fixed slots, the default then."""
+    config = archive["config"]
+    states = archive["engine"].values()
+    return config.method == "rap" and not any('"member"' in text for text in states)
+
+
+def _check_draws(rollout: Rollout) -> None:
+    """Members change only where an episode ends (what `member_batch`'s GAE relies on)."""
+    assert rollout.members is not None and rollout.terminated is not None
+    assert rollout.truncated is not None
+    changed = rollout.members[1:] != rollout.members[:-1]
+    ends = rollout.terminated[:-1] | rollout.truncated[:-1]
+    if (changed & ~ends).any():
+        raise RuntimeError("a herd member changed inside an episode")
 
 
 class HerdTrainer:
@@ -226,6 +280,8 @@ class HerdTrainer:
         return groups
 
     def _layout(self) -> list[np.ndarray]:
+        if self._rap_shared():
+            return self._rap_layout()
         req = self._request(self._agent_phase_groups(), 1)
         return [req.ids()[s] for s in plan_slices(req.adversary, self.engine.num_procs)]
 
@@ -239,8 +295,11 @@ class HerdTrainer:
         start = time.perf_counter()
         timings = {"collect": 0.0, "update": 0.0}
         observations: list[np.ndarray] = []
-        before, updated, adv_stats = self._adversary_phase(timings, observations)
-        metrics = self._agent_phase(timings, observations, before, updated, adv_stats)
+        if self._rap_shared():
+            metrics = self._rap_iteration(timings, observations)
+        else:
+            before, updated, adv_stats = self._adversary_phase(timings, observations)
+            metrics = self._agent_phase(timings, observations, before, updated, adv_stats)
         for obs in observations:
             self.normalizer.update(obs)
         self.iteration += 1
@@ -395,6 +454,122 @@ class HerdTrainer:
         timings["update"] += time.perf_counter() - t
         return stats, len(batch.obs)
 
+    # -- RAP's shared batch -----------------------------------------------------
+
+    def _rap_shared(self) -> bool:
+        """RAP as RAP does it: one shared batch, each env's member drawn per episode."""
+        c = self.config
+        return c.method == "rap" and c.rap_batch == "shared"
+
+    def _rap_request(self) -> CollectRequest:
+        """m*e envs (ids 0 .. m*e-1), each drawing its member per episode: `batch_size` steps
+        in all (rounded up to a multiple of m*e)."""
+        c = self.config
+        n = self.m * c.envs_per_adversary
+        return CollectRequest(
+            adversary=np.full(n, DRAW_MEMBER),
+            seed=c.seed,
+            n_steps=math.ceil(c.batch_size / n),
+            horizon=c.horizon,
+            env_ids=np.arange(n),
+        )
+
+    def _rap_layout(self) -> list[np.ndarray]:
+        """Env ids per process as the engine deals them: the shared batch's, then the agent
+        alone's (its own collection)."""
+        reqs = [self._rap_request()]
+        if self.config.track_undisturbed:
+            reqs.append(self._request([self.m], 1))
+        slices: list[list[int]] = [[] for _ in range(self.engine.num_procs)]
+        for req in reqs:
+            for p, envs in enumerate(plan_slices(req.adversary, self.engine.num_procs)):
+                slices[p].extend(int(i) for i in req.ids()[envs])
+        return [np.array(s, np.int64) for s in slices]
+
+    def _rap_iteration(
+        self, timings: dict[str, float], observations: list[np.ndarray]
+    ) -> IterationMetrics:
+        """One RAP iteration: collect the shared batch (and the agent alone, when tracked),
+        estimate each member on its steps, update every member that acted on its steps and
+        the agent on the whole batch."""
+        c = self.config
+        rollout = self._collect(self._rap_request(), timings)
+        assert rollout.obs is not None and rollout.members is not None
+        assert rollout.agent_actions is not None
+        observations.append(rollout.obs.reshape(-1, self.task.obs_dim))
+        _check_draws(rollout)
+        undisturbed = None
+        if c.track_undisturbed:
+            alone = self._collect(self._request([self.m], c.estimation_steps), timings)
+            assert alone.obs is not None
+            observations.append(alone.obs.reshape(-1, self.task.obs_dim))
+            undisturbed = self._alone_estimate(alone, np.arange(len(alone.adversary)))
+        returns, errors = self._member_estimates(rollout)
+        counts = np.bincount(rollout.members.reshape(-1), minlength=self.m)
+        acted = [int(j) for j in np.flatnonzero(counts)]
+        t = time.perf_counter()
+        with torch_threads(self.update_threads):
+            adv_stats = [
+                self.herd_opts[j].update(
+                    member_batch(rollout, j, self.herd_values[j], c.gamma, c.gae_lambda)
+                )
+                for j in acted
+            ]
+            batch = policy_batch(
+                rollout, rollout.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda
+            )
+            stats = self.agent_opt.update(batch)
+        timings["update"] += time.perf_counter() - t
+        self.agent_steps += len(batch.obs)
+        ended = rollout.completed_returns()
+        return IterationMetrics(
+            iteration=self.iteration + 1,
+            env_steps=self.env_steps,
+            agent_steps=self.agent_steps,
+            wall_time_s=0.0,
+            elapsed_s=0.0,
+            undisturbed_return=undisturbed,
+            episode_return=float(np.mean(ended)) if ended else None,
+            adversary_returns=returns,
+            adversary_returns_before=list(returns),  # one batch: taken before the updates
+            adversary_return_errors=errors,
+            herd=herd_diagnostics([], returns, c.k),  # one ranking: no rank stability
+            agent_batch="none",
+            worst_k=[],
+            worst_k_mean=None,
+            updated_adversaries=acted,
+            agent_adversaries=list(range(self.m)),
+            kl=stats.kl,
+            entropy=stats.entropy,
+            policy_loss=stats.policy_loss,
+            value_loss=stats.value_loss,
+            surrogate_gain=stats.surrogate_gain,
+            adversary_kl=float(np.mean([s.kl for s in adv_stats])) if adv_stats else None,
+            collect_s=timings["collect"],
+            update_s=timings["update"],
+            extra={"rap_batch": "shared", "member_steps": counts.tolist()},
+        )
+
+    def _member_estimates(self, rollout: Rollout) -> tuple[list[float], list[float | None]]:
+        """Each member's R-hat on the steps it acted on (`estimators.member_return`), shrunk
+        toward the herd prior, which takes the batch first. A member that acted on no step
+        gets the whole batch's estimate (what the shrinkage gives with no data of its own)
+        and no error."""
+        assert rollout.terminated is not None
+        H, prior = self.config.horizon, self.herd_prior
+        ages = step_ages(rollout)
+        prior.observe(ages, rollout.terminated)
+        pooled = estimate_return(rollout, np.arange(len(rollout.adversary)), H, prior, ages)
+        values: list[float] = []
+        errors: list[float | None] = []
+        for j in range(self.m):
+            value = member_return(rollout, j, H, prior, ages)
+            values.append(pooled if value is None else value)
+            errors.append(
+                None if value is None else member_jackknife_error(rollout, j, H, prior, ages)
+            )
+        return values, errors
+
     # -- checkpoints ------------------------------------------------------------
 
     def state(self) -> dict[str, Any]:
@@ -424,6 +599,8 @@ class HerdTrainer:
     @classmethod
     def from_checkpoint(cls, path: str, *, num_procs: int | None = None) -> HerdTrainer:
         archive = load_checkpoint(path)
+        if _before_member_draws(archive):  # rap ran on fixed slots then: go on so
+            archive["config"] = dataclasses.replace(archive["config"], rap_batch="slots")
         trainer = cls(archive["config"], num_procs=num_procs)
         trainer.load_state(archive)
         return trainer

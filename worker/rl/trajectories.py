@@ -23,6 +23,9 @@ if TYPE_CHECKING:
 NO_ADVERSARY = -1
 RANDOM_ADVERSARY = -2
 """A uniformly random adversary: actions drawn from U[-1, 1] each step."""
+DRAW_MEMBER = -3
+"""RAP's population: at every episode start the env draws its herd member uniformly
+from its own generator, and keeps it for the whole episode (`Rollout.members`)."""
 
 
 @dataclass
@@ -73,7 +76,7 @@ class CollectRequest:
     """What to collect: E envs, each with its adversary, for n_steps steps or n episodes."""
 
     adversary: np.ndarray
-    """(E,) int: herd index per env, NO_ADVERSARY or RANDOM_ADVERSARY."""
+    """(E,) int: herd index per env, NO_ADVERSARY, RANDOM_ADVERSARY or DRAW_MEMBER."""
     seed: int
     """Seeds each new env's generator, with its env id."""
     n_steps: int = 0
@@ -118,6 +121,7 @@ _TRAJECTORY_FIELDS = (
     "terminated",
     "truncated",
     "final_obs",
+    "members",
 )
 
 
@@ -145,6 +149,10 @@ class Rollout:
     terminated: np.ndarray | None = None
     truncated: np.ndarray | None = None
     final_obs: np.ndarray | None = None
+    members: np.ndarray | None = None
+    """(T, E) int: the herd member behind each step; for an env without draws
+    (not DRAW_MEMBER), its adversary code every step. A DRAW_MEMBER env's member
+    changes only where an episode ends."""
     norm: tuple[np.ndarray, np.ndarray, float] | None = None
     """(mean, inv_std, clip) the policies normalized observations with."""
 
@@ -206,7 +214,11 @@ def concat_rollouts(parts: list[Rollout]) -> Rollout:
             arrays[f] = None
             continue
         T = max(a.shape[0] for a in items)
-        padded = [np.pad(a, [(0, T - a.shape[0])] + [(0, 0)] * (a.ndim - 1)) for a in items]
+        fill = NO_ADVERSARY if f == "members" else 0
+        padded = [
+            np.pad(a, [(0, T - a.shape[0])] + [(0, 0)] * (a.ndim - 1), constant_values=fill)
+            for a in items
+        ]
         arrays[f] = np.concatenate(padded, axis=1)
     return Rollout(
         adversary=np.concatenate([p.adversary for p in parts]),
