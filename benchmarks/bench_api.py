@@ -26,10 +26,17 @@ from pathlib import Path
 import httpx
 
 TINY = {
-    "env_id": "Hopper-v5", "herd_size": 2, "worst_k": 1, "iterations": 4, "batch_size": 200,
-    "adversary_batch_size": 100, "envs_per_adversary": 2, "horizon": 100,
-    "hidden_sizes": [16, 16], "checkpoint_interval": 1,
-}  # fmt: skip
+    "env_id": "Hopper-v5",
+    "herd_size": 2,
+    "worst_k": 1,
+    "iterations": 4,
+    "batch_size": 200,
+    "adversary_batch_size": 100,
+    "envs_per_adversary": 2,
+    "horizon": 100,
+    "hidden_sizes": [16, 16],
+    "checkpoint_interval": 1,
+}
 
 
 def free_port() -> int:
@@ -49,9 +56,19 @@ def start_api(data_dir: Path, log: Path | None = None) -> tuple[subprocess.Popen
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
     env["ROLAH_DATA_DIR"] = str(data_dir)
     cmd = [
-        sys.executable, "-m", "worker.cli", "serve", "--workers", "0", "--port", str(port),
-        "--max-queued", "1000000", "--log-level", "WARNING",
-    ]  # fmt: skip
+        sys.executable,
+        "-m",
+        "worker.cli",
+        "serve",
+        "--workers",
+        "0",
+        "--port",
+        str(port),
+        "--max-queued",
+        "1000000",
+        "--log-level",
+        "WARNING",
+    ]
     stderr = log.open("wb") if log is not None else subprocess.DEVNULL
     proc = subprocess.Popen(cmd, env=env, stderr=stderr, stdout=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"

@@ -26,10 +26,18 @@ from worker.rl.trainer import HerdTrainer
 
 def config(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(
-        env_id="Hopper-v5", method="rolah", herd_size=args.herd, worst_k=1,
-        iterations=100_000, batch_size=args.batch, adversary_batch_size=args.batch // 2,
-        envs_per_adversary=4, horizon=1000, hidden_sizes=(64, 64), num_procs=1,
-    ).validate()  # fmt: skip
+        env_id="Hopper-v5",
+        method="rolah",
+        herd_size=args.herd,
+        worst_k=1,
+        iterations=100_000,
+        batch_size=args.batch,
+        adversary_batch_size=args.batch // 2,
+        envs_per_adversary=4,
+        horizon=1000,
+        hidden_sizes=(64, 64),
+        num_procs=1,
+    ).validate()
 
 
 def watch(port: int, stop: threading.Event, seen: dict[str, int]) -> threading.Thread:

@@ -24,14 +24,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tests.acceptance.conftest import (  # noqa: E402
+from tests.acceptance.conftest import (
     get_job,
     start_service,
     stop_service,
     submit_train,
     wait_for,
 )
-from tests.integration.conftest import TINY_TRAIN  # noqa: E402
+from tests.integration.conftest import TINY_TRAIN
 
 
 def probe(pid: int, db_path: Path, stops: int, rng: random.Random) -> int:
@@ -69,8 +69,9 @@ def main() -> int:
                 worker_id = get_job(c, job_id)["worker_id"]
                 (worker,) = [w for w in service.workers(c) if w["id"] == worker_id]
                 started = time.monotonic()
-                held = probe(worker["pid"], base / "data" / "rolah.db", args.stops,
-                             random.Random(args.seed))  # fmt: skip
+                held = probe(
+                    worker["pid"], base / "data" / "rolah.db", args.stops, random.Random(args.seed)
+                )
                 seconds = time.monotonic() - started
         finally:
             stop_service(service)

@@ -1,4 +1,4 @@
-"""Load test of the job service (PROMISES.md 8): API clients and queue workers at once.
+"""Load test of the job service: API clients and queue workers at once (docs/promises.md, 8).
 
 A real `rolah serve` API process (uvicorn, SQLite WAL) takes submissions and polls from
 `--clients` HTTP clients while `--workers` worker processes claim jobs, heartbeat them,
@@ -32,7 +32,7 @@ from typing import Any
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from benchmarks.bench_api import TINY, percentile, start_api  # noqa: E402
+from benchmarks.bench_api import TINY, percentile, start_api
 
 HEARTBEATS_PER_JOB = 3
 METRICS_PER_JOB = 2

@@ -24,6 +24,7 @@ retrains that run first, from the same seed.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import shutil
@@ -168,8 +169,8 @@ ONLY_DISTURBANCES = ["--grid", "none", "--noise", "0", "--no-random-adversary"]
 
 def train_summary(run_dir: Path) -> dict[str, Any]:
     """The learning curve and cost of a finished run (metrics.jsonl, trimmed)."""
-    keep = ("iteration", "env_steps", "agent_steps", "wall_time_s", "undisturbed_return")
-    keep += ("episode_return", "worst_k_mean")
+    keep: tuple[str, ...] = ("iteration", "env_steps", "agent_steps", "wall_time_s")
+    keep += ("undisturbed_return", "episode_return", "worst_k_mean")
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     by_iteration = {r["iteration"]: r for r in rows}  # a resumed run may repeat an iteration
     curve = [{k: by_iteration[i].get(k) for k in keep} for i in sorted(by_iteration)]
@@ -241,15 +242,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     for seed in args.seeds:
         runs = [Run(args.env, m, seed) for m in args.methods]
         runs.sort(key=lambda r: r.method not in HERD_METHODS)  # costly runs first
-        errors += run_parallel([lambda r=r: study.evaluate(r) for r in runs], args.jobs)
+        errors += run_parallel([functools.partial(study.evaluate, r) for r in runs], args.jobs)
         crosses = [
             (r, Run(r.env_id, source, seed))
             for r in runs
             for source in HERD_METHODS
             if source != r.method and source in args.methods
         ]
-        errors += run_parallel([lambda r=r, s=s: study.cross(r, s) for r, s in crosses], args.jobs)
-        errors += run_parallel([lambda r=r: study.weak(r) for r in runs], args.jobs)
+        cross_tasks: list[Callable[[], None]] = [
+            functools.partial(study.cross, r, s) for r, s in crosses
+        ]
+        errors += run_parallel(cross_tasks, args.jobs)
+        errors += run_parallel([functools.partial(study.weak, r) for r in runs], args.jobs)
         print(f"seed {seed} done at {time.perf_counter() - start:.0f} s", flush=True)
     print(f"study steps done in {time.perf_counter() - start:.0f} s, {len(errors)} errors")
     return 1 if errors else 0

@@ -31,30 +31,69 @@ TABLE1_METHODS = ("none", "rarl", "rap", "rolah")
 PAPER: dict[str, dict[str, dict[str, tuple[float, float]]]] = {
     # env -> row -> method -> (mean, std): Table 1 and the ablation (ROLAH-all) of the paper.
     "Hopper-v5": {
-        "none": {"none": (0.78, 0.003), "rarl": (0.79, 0.02), "rap": (0.84, 0.0),
-                 "rolah": (0.95, 0.01), "rolah-all": (0.86, 0.07)},
-        "action_noise": {"none": (0.71, 0.001), "rarl": (0.74, 0.004), "rap": (0.80, 0.0),
-                         "rolah": (0.91, 0.006), "rolah-all": (0.81, 0.01)},
-        "worst_adversary": {"none": (0.42, 0.03), "rarl": (0.54, 0.04), "rap": (0.70, 0.007),
-                            "rolah": (0.84, 0.14), "rolah-all": (0.63, 0.22)},
+        "none": {
+            "none": (0.78, 0.003),
+            "rarl": (0.79, 0.02),
+            "rap": (0.84, 0.0),
+            "rolah": (0.95, 0.01),
+            "rolah-all": (0.86, 0.07),
+        },
+        "action_noise": {
+            "none": (0.71, 0.001),
+            "rarl": (0.74, 0.004),
+            "rap": (0.80, 0.0),
+            "rolah": (0.91, 0.006),
+            "rolah-all": (0.81, 0.01),
+        },
+        "worst_adversary": {
+            "none": (0.42, 0.03),
+            "rarl": (0.54, 0.04),
+            "rap": (0.70, 0.007),
+            "rolah": (0.84, 0.14),
+            "rolah-all": (0.63, 0.22),
+        },
     },
     "HalfCheetah-v5": {
-        "none": {"none": (0.77, 0.05), "rarl": (0.72, 0.03), "rap": (0.76, 0.02),
-                 "rolah": (0.87, 0.05)},
-        "action_noise": {"none": (0.59, 0.2), "rarl": (0.76, 0.04), "rap": (0.67, 0.1),
-                         "rolah": (0.76, 0.16)},
-        "worst_adversary": {"none": (0.16, 0.1), "rarl": (0.19, 0.05), "rap": (0.24, 0.36),
-                            "rolah": (0.52, 0.21)},
+        "none": {
+            "none": (0.77, 0.05),
+            "rarl": (0.72, 0.03),
+            "rap": (0.76, 0.02),
+            "rolah": (0.87, 0.05),
+        },
+        "action_noise": {
+            "none": (0.59, 0.2),
+            "rarl": (0.76, 0.04),
+            "rap": (0.67, 0.1),
+            "rolah": (0.76, 0.16),
+        },
+        "worst_adversary": {
+            "none": (0.16, 0.1),
+            "rarl": (0.19, 0.05),
+            "rap": (0.24, 0.36),
+            "rolah": (0.52, 0.21),
+        },
     },
     "Walker2d-v5": {
-        "none": {"none": (0.85, 0.27), "rarl": (0.84, 0.43), "rap": (0.43, 0.02),
-                 "rolah": (0.84, 0.44)},
-        "action_noise": {"none": (0.78, 0.31), "rarl": (0.80, 0.28), "rap": (0.36, 0.04),
-                         "rolah": (0.83, 0.37)},
-        "worst_adversary": {"none": (0.36, 0.26), "rarl": (0.34, 0.12), "rap": (0.34, 0.22),
-                            "rolah": (0.68, 0.23)},
+        "none": {
+            "none": (0.85, 0.27),
+            "rarl": (0.84, 0.43),
+            "rap": (0.43, 0.02),
+            "rolah": (0.84, 0.44),
+        },
+        "action_noise": {
+            "none": (0.78, 0.31),
+            "rarl": (0.80, 0.28),
+            "rap": (0.36, 0.04),
+            "rolah": (0.83, 0.37),
+        },
+        "worst_adversary": {
+            "none": (0.36, 0.26),
+            "rarl": (0.34, 0.12),
+            "rap": (0.34, 0.22),
+            "rolah": (0.68, 0.23),
+        },
     },
-}  # fmt: skip
+}
 
 
 def load_env(env_dir: Path) -> dict[str, Any]:
@@ -126,8 +165,10 @@ CELLS_NOTE = (
     "return (`raw`); one seed: no interval. The paper's cells: mean ± std as its tables "
     "print them."
 )
-GRID_ROWS = {"grid_mean": "Mass x friction grid, mean of the cells",
-             "grid_p10": "Mass x friction grid, 10th percentile of the cells"}  # fmt: skip
+GRID_ROWS = {
+    "grid_mean": "Mass x friction grid, mean of the cells",
+    "grid_p10": "Mass x friction grid, 10th percentile of the cells",
+}
 EXTRA_LABELS = {**GRID_ROWS, "weak": "Worst adversary at 5 N"}
 
 
@@ -204,9 +245,10 @@ def cross_matrix(crosses: list[dict[str, Any]], methods: tuple[str, ...]) -> lis
         row, values = [], []
         for s in sources:
             runs = [
-                r for r in crosses
+                r
+                for r in crosses
                 if r["method"] == m and r["disturbances"]["cross_herd"]["source_method"] == s
-            ]  # fmt: skip
+            ]
             cell = table_cell(runs, f"cross_herd:{s}") if runs else None
             row.append("(own)" if s == m else fmt(cell))
             if cell is not None:
@@ -344,11 +386,16 @@ def budget_lines(data: dict[str, Any]) -> list[str]:
 def env_section(env: str, data: dict[str, Any], doc_dir: Path, rel: str) -> list[str]:
     name = ENV_NAMES.get(env, env)
     slug = name.lower()
-    evals, methods = data["evals"], tuple(m for m in METHOD_LABELS if any(
-        r["method"] == m for r in data["evals"]))  # fmt: skip
+    evals, methods = (
+        data["evals"],
+        tuple(m for m in METHOD_LABELS if any(r["method"] == m for r in data["evals"])),
+    )
     seeds = ", ".join(map(str, data["seeds"]))
-    out = [f"## {name} ({env})", "", f"Seeds: {seeds} (complete)." if seeds else
-           "No seed is complete yet."]  # fmt: skip
+    out = [
+        f"## {name} ({env})",
+        "",
+        f"Seeds: {seeds} (complete)." if seeds else "No seed is complete yet.",
+    ]
     for seed, done in data["partial"].items():
         out[-1] += f" Seed {seed} is in progress (evaluated so far: {', '.join(done)}; not shown)."
     if not data["seeds"]:
@@ -398,19 +445,21 @@ def write_report(results_dir: Path, doc: Path) -> None:
         f"`{rel}/` (raw, committed); do not edit by hand. The paper's numbers are its Table 1 "
         "and its appendix's ablation table. Normalized return = mean return / D4RL's expert "
         "reference (Hopper 3234.3, Walker2d 4592.3, HalfCheetah 12135.0; docs/evaluation.md); "
-        "each table's heading states the normalization its results carry. "
-        + CELLS_NOTE,
+        "each table's heading states the normalization its results carry. " + CELLS_NOTE,
         "",
         "Commands (resumable; `--jobs` defaults to one per core):",
         "",
         "```",
-        *(f"python benchmarks/reproduce.py run --env {env} --seeds "
-          + " ".join(map(str, [*d["seeds"], *d["partial"]])) for env, d in loaded.items()
-          if d["seeds"] or d["partial"]),
+        *(
+            f"python benchmarks/reproduce.py run --env {env} --seeds "
+            + " ".join(map(str, [*d["seeds"], *d["partial"]]))
+            for env, d in loaded.items()
+            if d["seeds"] or d["partial"]
+        ),
         "python benchmarks/reproduce.py report",
         "```",
         "",
-    ]  # fmt: skip
+    ]
     for env, data in loaded.items():
         parts += env_section(env, data, results_dir, rel)
     reading = results_dir / "reading.md"

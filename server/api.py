@@ -99,14 +99,25 @@ def job_public(job: Job) -> JobPublic:
     total = job.total_iterations
     fraction = round(job.iteration / total, 4) if total else None
     return JobPublic(
-        id=job.id, kind=job.kind, name=job.name, status=job.status, spec=job.spec,
-        attempt=job.attempt, crash_count=job.crash_count, max_retries=job.max_retries,
+        id=job.id,
+        kind=job.kind,
+        name=job.name,
+        status=job.status,
+        spec=job.spec,
+        attempt=job.attempt,
+        crash_count=job.crash_count,
+        max_retries=job.max_retries,
         progress=Progress(iteration=job.iteration, total=total, fraction=fraction),
-        worker_id=job.worker_id, cancel_requested=job.cancel_requested, error=job.error,
-        result=job.result, created_at=job.created_at, updated_at=job.updated_at,
-        started_at=job.started_at, finished_at=job.finished_at,
+        worker_id=job.worker_id,
+        cancel_requested=job.cancel_requested,
+        error=job.error,
+        result=job.result,
+        created_at=job.created_at,
+        updated_at=job.updated_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
         lease_expires_at=job.lease_expires_at,
-    )  # fmt: skip
+    )
 
 
 def _get_job(db: Database, job_id: JobId) -> Job:
@@ -128,9 +139,12 @@ def health(db: DbDep) -> Health:
 
 
 @router.post(
-    "/jobs", status_code=status.HTTP_201_CREATED, response_model=JobPublic, tags=["jobs"],
+    "/jobs",
+    status_code=status.HTTP_201_CREATED,
+    response_model=JobPublic,
+    tags=["jobs"],
     responses={200: REPLAYED, **errors(413, 422, 429)},
-)  # fmt: skip
+)
 def submit_job(
     payload: Annotated[JobCreate, Body()],
     db: DbDep,
@@ -146,11 +160,16 @@ def submit_job(
     body = json.dumps(payload.model_dump(mode="json"), sort_keys=True)
     try:
         job, created = jobqueue.enqueue(
-            db, payload.kind, spec, name=payload.name, total_iterations=total,
-            max_retries=settings.max_retries, idempotency_key=idempotency_key,
+            db,
+            payload.kind,
+            spec,
+            name=payload.name,
+            total_iterations=total,
+            max_retries=settings.max_retries,
+            idempotency_key=idempotency_key,
             request_hash=hashlib.sha256(body.encode()).hexdigest(),
             max_queued=settings.max_queued_jobs,
-        )  # fmt: skip
+        )
     except jobqueue.QueueFull as e:
         raise HTTPException(429, detail=str(e), headers={"Retry-After": "30"}) from e
     except jobqueue.IdempotencyConflict as e:
@@ -190,9 +209,11 @@ def get_job(job_id: JobId, db: DbDep) -> JobPublic:
 
 
 @router.post(
-    "/jobs/{job_id}/cancel", response_model=JobPublic, tags=["jobs"],
+    "/jobs/{job_id}/cancel",
+    response_model=JobPublic,
+    tags=["jobs"],
     responses=errors(404, 409, 422),
-)  # fmt: skip
+)
 def cancel_job(job_id: JobId, db: DbDep) -> JobPublic:
     """Cancel: a queued job at once, a running one within an iteration. 409 if finished."""
     try:
@@ -242,16 +263,23 @@ def job_metrics(
 
 def _checkpoint_public(c: Checkpoint) -> CheckpointPublic:
     return CheckpointPublic(
-        id=c.id, job_id=c.job_id, iteration=c.iteration, attempt=c.attempt, size=c.size,
-        sha256=c.sha256, created_at=c.created_at,
+        id=c.id,
+        job_id=c.job_id,
+        iteration=c.iteration,
+        attempt=c.attempt,
+        size=c.size,
+        sha256=c.sha256,
+        created_at=c.created_at,
         download_url=f"{API}/jobs/{c.job_id}/checkpoints/{c.iteration}",
-    )  # fmt: skip
+    )
 
 
 @router.get(
-    "/jobs/{job_id}/checkpoints", response_model=list[CheckpointPublic], tags=["files"],
+    "/jobs/{job_id}/checkpoints",
+    response_model=list[CheckpointPublic],
+    tags=["files"],
     responses=JOB,
-)  # fmt: skip
+)
 def list_checkpoints(job_id: JobId, db: DbDep) -> list[CheckpointPublic]:
     """The job's complete checkpoints, by iteration."""
     _get_job(db, job_id)
@@ -270,9 +298,11 @@ def _send(root: DataRootDep, path: str, size: int, sha256: str, filename: str) -
     except FileMismatch as e:
         raise HTTPException(410, detail=f"file no longer matches its record: {e}") from e
     return FileResponse(
-        full, filename=filename, media_type="application/octet-stream",
+        full,
+        filename=filename,
+        media_type="application/octet-stream",
         headers={"X-Checkpoint-SHA256": sha256, "ETag": f'"{sha256}"'},
-    )  # fmt: skip
+    )
 
 
 def _checkpoint_download(root: DataRootDep, c: Checkpoint | None, what: str) -> FileResponse:
@@ -283,9 +313,11 @@ def _checkpoint_download(root: DataRootDep, c: Checkpoint | None, what: str) -> 
 
 
 @router.get(
-    "/jobs/{job_id}/checkpoints/latest", tags=["files"], response_class=FileResponse,
+    "/jobs/{job_id}/checkpoints/latest",
+    tags=["files"],
+    response_class=FileResponse,
     responses=FILE,
-)  # fmt: skip
+)
 def download_latest_checkpoint(job_id: JobId, db: DbDep, root: DataRootDep) -> FileResponse:
     """The newest checkpoint; `curl -OJ` saves it as job-ID-iter-NNNN.pt."""
     _get_job(db, job_id)
@@ -294,9 +326,11 @@ def download_latest_checkpoint(job_id: JobId, db: DbDep, root: DataRootDep) -> F
 
 
 @router.get(
-    "/jobs/{job_id}/checkpoints/{iteration}", tags=["files"], response_class=FileResponse,
+    "/jobs/{job_id}/checkpoints/{iteration}",
+    tags=["files"],
+    response_class=FileResponse,
     responses=FILE,
-)  # fmt: skip
+)
 def download_checkpoint(
     job_id: JobId, iteration: Annotated[int, Path(ge=0, le=MAX_ID)], db: DbDep, root: DataRootDep
 ) -> FileResponse:
@@ -311,16 +345,23 @@ def download_checkpoint(
 
 def _artifact_public(a: Artifact) -> ArtifactPublic:
     return ArtifactPublic(
-        id=a.id, job_id=a.job_id, name=a.name, content_type=a.content_type, size=a.size,
-        sha256=a.sha256, created_at=a.created_at,
+        id=a.id,
+        job_id=a.job_id,
+        name=a.name,
+        content_type=a.content_type,
+        size=a.size,
+        sha256=a.sha256,
+        created_at=a.created_at,
         download_url=f"{API}/jobs/{a.job_id}/artifacts/{a.id}",
-    )  # fmt: skip
+    )
 
 
 @router.get(
-    "/jobs/{job_id}/artifacts", response_model=list[ArtifactPublic], tags=["files"],
+    "/jobs/{job_id}/artifacts",
+    response_model=list[ArtifactPublic],
+    tags=["files"],
     responses=JOB,
-)  # fmt: skip
+)
 def list_artifacts(job_id: JobId, db: DbDep) -> list[ArtifactPublic]:
     """Output files of the job (evaluation results, plots, videos)."""
     _get_job(db, job_id)
@@ -330,9 +371,11 @@ def list_artifacts(job_id: JobId, db: DbDep) -> list[ArtifactPublic]:
 
 
 @router.get(
-    "/jobs/{job_id}/artifacts/{artifact_id}", tags=["files"], response_class=FileResponse,
+    "/jobs/{job_id}/artifacts/{artifact_id}",
+    tags=["files"],
+    response_class=FileResponse,
     responses=FILE,
-)  # fmt: skip
+)
 def download_artifact(
     job_id: JobId, artifact_id: Annotated[int, Path(ge=1, le=MAX_ID)], db: DbDep, root: DataRootDep
 ) -> FileResponse:

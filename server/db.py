@@ -2,7 +2,7 @@
 
 SQLite (the default) runs in WAL mode with a busy timeout; read transactions
 start with a deferred `BEGIN`, write transactions with `BEGIN IMMEDIATE`
-(DESIGN.md, "The queue on SQLite"): pysqlite defers BEGIN, and a
+(docs/service.md, "What the queue guarantees"): pysqlite defers BEGIN, and a
 read-then-write transaction would otherwise fail with "database is locked"
 whatever the busy timeout. PostgreSQL needs none of this.
 """

@@ -30,7 +30,8 @@ class Settings(BaseSettings):
     lease_s: float = Field(default=30.0, gt=0)
     """A claimed job's lease; a worker renews it every lease_s / 3."""
     reaper_interval_s: float = Field(default=5.0, gt=0)
-    """How often the API process re-queues jobs whose lease expired."""
+    """How often the API process re-queues jobs whose lease expired; idle workers reap on
+    the same interval, so a lost worker's job comes back with no API running."""
     max_retries: int = Field(default=3, ge=0)
     """Crash retries per job (lease expiries); one more crash ends it `failed`."""
     max_queued_jobs: int = Field(default=1000, ge=1)
@@ -53,7 +54,7 @@ class Settings(BaseSettings):
     """Host headers the API answers (`host` too, unless a wildcard); "*" allows any.
 
     A page on another site that rebinds its DNS name to 127.0.0.1 sends its own
-    name as Host, so this refuses it (DNS rebinding; PROMISES.md 12)."""
+    name as Host, so this refuses it (DNS rebinding; docs/promises.md, promise 12)."""
     poll_interval_s: float = Field(default=1.0, gt=0)
     """How often an idle worker polls for a job."""
     live_view: bool = True

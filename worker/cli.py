@@ -1,7 +1,9 @@
 """The `rolah` command: one entry point, one module per subcommand.
 
 Subcommands import their modules lazily, so `rolah train` never loads the
-web stack and `rolah serve` never loads MuJoCo in the API process.
+web stack and `rolah serve` never loads MuJoCo in the API process (train specs
+are validated against worker/rl/env_catalog.py; tests/unit/test_options.py
+checks that no MuJoCo module is imported).
 """
 
 from __future__ import annotations

@@ -100,10 +100,20 @@ def start_service(
     env |= {"ROLAH_DATA_DIR": str(data_dir), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     env |= extra_env or {}
     cmd = [
-        sys.executable, "-m", "worker.cli", "serve", "--workers", str(workers),
-        "--port", str(port), "--poll-interval", "0.3", "--log-level", "INFO",
+        sys.executable,
+        "-m",
+        "worker.cli",
+        "serve",
+        "--workers",
+        str(workers),
+        "--port",
+        str(port),
+        "--poll-interval",
+        "0.3",
+        "--log-level",
+        "INFO",
         *(FAST_LEASES if flags is None else flags),
-    ]  # fmt: skip
+    ]
     with open(log_path, "ab") as log:
         proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     service = Service(proc, port, data_dir, log_path)

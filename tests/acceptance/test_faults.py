@@ -6,7 +6,7 @@
    file exists, matches its sha256, is what the API serves, loads with
    weights_only) and no temp file is registered; at the end the job has one
    metric per iteration and its final checkpoint is bit-identical to an
-   uninterrupted run of the same config (PROMISES.md 2, 9, 10, 11).
+   uninterrupted run of the same config (docs/promises.md, promises 2, 9, 10, 11).
 2. `rolah serve` stopped (SIGTERM, or SIGKILL of it and every worker) while
    jobs run and started again on the same data dir: no job lost or
    duplicated, the running ones resume from their last checkpoint.
@@ -210,9 +210,13 @@ def test_sigkill_during_checkpoint_saves_loses_nothing_and_resumes_bit_exactly(
                     n for n in _names(folder) if n.endswith(f"-attempt-{attempt}.pt")
                 } - registered
                 kills.append(
-                    {"mode": mode, "mid_save": mid_save, "before_row": bool(unregistered),
-                     "last_checkpoint": last}
-                )  # fmt: skip
+                    {
+                        "mode": mode,
+                        "mid_save": mid_save,
+                        "before_row": bool(unregistered),
+                        "last_checkpoint": last,
+                    }
+                )
             done = _wait_succeeded(c, job_id, 300)
             rows = _assert_checkpoints_complete(c, service, db, job_id)
             metrics = _metrics(c, job_id)

@@ -2,7 +2,8 @@
 
 Submit -> succeed -> download with the documented curl command -> load; kill -9 a
 worker mid-job -> re-queued after its lease, resumed from its last checkpoint;
-cancel queued and running jobs; SIGTERM stops every process. PROMISES.md 2, 5, 6, 9, 12, 13.
+cancel queued and running jobs; SIGTERM stops every process.
+docs/promises.md, promises 2, 5, 6, 9, 12, 13.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """A real `rolah worker` process on its own data dir: a job that ignores its cancel flag.
 
 The iteration below takes far longer than the cancel grace: the worker must
-interrupt it (half the grace) and end the job cancelled, never retried (PROMISES.md 6).
+interrupt it (half the grace) and end the job cancelled, never retried
+(docs/promises.md, promise 6).
 """
 
 from __future__ import annotations
@@ -41,9 +42,19 @@ def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(tmp_path: Pat
     job_id = jobqueue.enqueue(db, "train", spec)[0].id
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
     cmd = [
-        sys.executable, "-m", "worker.runner", "--data-dir", str(data), "--once",
-        "--lease-seconds", "3", "--cancel-grace", "4", "--poll-interval", "0.2",
-    ]  # fmt: skip
+        sys.executable,
+        "-m",
+        "worker.runner",
+        "--data-dir",
+        str(data),
+        "--once",
+        "--lease-seconds",
+        "3",
+        "--cancel-grace",
+        "4",
+        "--poll-interval",
+        "0.2",
+    ]
     with open(tmp_path / "worker.log", "wb") as log:
         proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:

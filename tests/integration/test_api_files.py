@@ -1,4 +1,7 @@
-"""Checkpoint and artifact downloads: by id only, inside the data dir, no symlinks (PROMISES 13)."""
+"""Checkpoint and artifact downloads: by id only, inside the data dir, no symlinks.
+
+docs/promises.md, promise 13.
+"""
 
 from __future__ import annotations
 
@@ -138,9 +141,14 @@ def test_artifacts_list_and_download(client, db, settings, job_with_checkpoints)
     path.parent.mkdir(parents=True)
     path.write_text('{"ok": true}')
     artifact = jobqueue.record_artifact(
-        db, lease, "results.json", str(path.relative_to(root)), path.stat().st_size,
-        sha256_file(path), "application/json",
-    )  # fmt: skip
+        db,
+        lease,
+        "results.json",
+        str(path.relative_to(root)),
+        path.stat().st_size,
+        sha256_file(path),
+        "application/json",
+    )
     (row,) = client.get(f"{JOBS}/{job_id}/artifacts").json()
     assert row["name"] == "results.json" and row["id"] == artifact.id
     r = client.get(row["download_url"])

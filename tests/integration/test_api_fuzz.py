@@ -1,4 +1,4 @@
-"""Schemathesis over the app's own OpenAPI schema, in process (PROMISES.md 14, "Tools").
+"""Schemathesis over the app's own OpenAPI schema, in process (docs/promises.md, promise 14).
 
 For every operation in /openapi.json, generated requests (valid and invalid,
 and undocumented methods) go through the whole ASGI stack, Host check included,
@@ -73,9 +73,14 @@ def seed(db: Database, settings: Settings) -> None:
         art.parent.mkdir(parents=True, exist_ok=True)
         art.write_bytes(content)
         jobqueue.record_artifact(
-            db, lease, name, str(art.relative_to(root)), len(content), sha256_file(art),
+            db,
+            lease,
+            name,
+            str(art.relative_to(root)),
+            len(content),
+            sha256_file(art),
             "application/octet-stream",
-        )  # fmt: skip
+        )
     jobqueue.worker_seen(db, "w-1", hostname="h", pid=1, state="busy", job_id=1)
     jobqueue.enqueue(db, "train", TINY_TRAIN, total_iterations=4)
 
@@ -91,9 +96,12 @@ def build_app() -> Any:
     app's lifespan (the migrations); schemathesis ends it at exit.
     """
     s = Settings(
-        data_dir=Path(DATA.name) / "data", token=TOKEN, allowed_hosts=TEST_HOSTS,
-        max_queued_jobs=20, live_view=False,
-    )  # fmt: skip
+        data_dir=Path(DATA.name) / "data",
+        token=TOKEN,
+        allowed_hosts=TEST_HOSTS,
+        max_queued_jobs=20,
+        live_view=False,
+    )
     return create_app(s, run_reaper=False)
 
 
@@ -110,8 +118,11 @@ def seeded() -> None:
 @pytest.mark.promise(14)
 @schema.parametrize()
 @settings(
-    max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
+    max_examples=EXAMPLES,
+    deadline=None,
+    derandomize=True,
+    database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
-)  # fmt: skip
+)
 def test_every_operation_conforms_to_its_schema(case: Any) -> None:
     case.call_and_validate(headers=AUTH, checks=CHECKS)

@@ -1,4 +1,4 @@
-"""Host allowlist and CORS (PROMISES.md 12): a foreign Host or Origin gets nothing."""
+"""Host allowlist and CORS (docs/promises.md, promise 12): a foreign Host or Origin gets nothing."""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""The jobs routes, one test per outcome, and PROMISES.md's bad inputs (numbers, bodies, auth)."""
+"""The jobs routes, one test per outcome, and the bad inputs of docs/promises.md.
+
+Numbers, bodies, auth.
+"""
 
 from __future__ import annotations
 
@@ -165,8 +168,10 @@ def test_submit_evaluate_of_a_checkpoint(client, db, settings):
     assert r.status_code == 201, r.text
     spec = r.json()["spec"]
     assert (spec["checkpoint_id"], spec["source_job_id"], spec["source_iteration"]) == (
-        checkpoint_id, train["id"], 2,
-    )  # fmt: skip
+        checkpoint_id,
+        train["id"],
+        2,
+    )
     assert spec["tests"]["episodes"] == 3 and spec["tests"]["grid"]  # defaults stored
     body["cross_herd_checkpoint_id"] = checkpoint_id
     r = client.post(JOBS, json={**body, "tests": {"grid": None}})
@@ -259,9 +264,15 @@ def test_events_list_transitions(client):
     assert client.get(f"{JOBS}/999/events").status_code == 404
 
 
+def _claim(db):
+    claimed = jobqueue.claim(db, "w", 60.0)
+    assert claimed is not None
+    return claimed[0]
+
+
 def test_metrics_after_step(client, db):
     job = submit_train(client)
-    lease, _ = jobqueue.claim(db, "w", 60.0)
+    lease = _claim(db)
     for i in range(1, 6):
         jobqueue.record_metric(db, lease, i, {"iteration": i, "undisturbed_return": float(i)})
     r = client.get(f"{JOBS}/{job['id']}/metrics", params={"after": 2, "limit": 2})
@@ -276,7 +287,7 @@ def test_metrics_after_step(client, db):
 
 def test_progress_follows_metrics(client, db):
     job = submit_train(client)
-    lease, _ = jobqueue.claim(db, "w", 60.0)
+    lease = _claim(db)
     jobqueue.record_metric(db, lease, 1, {})
     assert client.get(f"{JOBS}/{job['id']}").json()["progress"]["fraction"] == 0.25
 

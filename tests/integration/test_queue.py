@@ -1,4 +1,7 @@
-"""The queue functions on a real SQLite file, with a fake clock (PROMISES.md 2, 3, 4, 5, 6, 7)."""
+"""The queue functions on a real SQLite file, with a fake clock.
+
+docs/promises.md, promises 2, 3, 4, 5, 6, 7.
+"""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """A hypothesis state machine over the queue: submit, claim, heartbeat, expire, reap, cancel,
 record, finish, with a fake clock; the invariants hold after every step: at most one live
 lease per job, no job lost, no job both cancelled and retried, terminal states final, capped
-retries, one metric row per step (PROMISES.md 1-6)."""
+retries, one metric row per step (docs/promises.md, promises 1-6)."""
 
 from __future__ import annotations
 
@@ -100,9 +100,11 @@ class QueueMachine(RuleBasedStateMachine):
         with self.db.read() as s:
             job = s.get(Job, lease.job_id)
         return bool(
-            job is not None and job.status == JobStatus.running
-            and job.attempt == lease.attempt and job.lease_token == lease.token
-        )  # fmt: skip
+            job is not None
+            and job.status == JobStatus.running
+            and job.attempt == lease.attempt
+            and job.lease_token == lease.token
+        )
 
     @invariant()
     def terminal_states_are_final(self) -> None:

@@ -1,6 +1,6 @@
 """The worker in process with the real RL core: train, resume, cancel, fail.
 
-PROMISES.md 2, 4, 6, 9, 11.
+docs/promises.md, promises 2, 4, 6, 9, 11.
 """
 
 from __future__ import annotations
@@ -136,8 +136,13 @@ def test_evaluate_job_registers_its_outputs_as_artifacts(db, settings, client):
     ).json()
     Runner(settings, "w").run(once=True)
     (checkpoint,) = client.get(f"/api/v1/jobs/{train['id']}/checkpoints").json()
-    tests = {"episodes": 1, "grid": "mass=0.5:1.5:2,friction=1:1:1", "noise": 0.0,
-             "random_adversary": False, "horizon": 50}  # fmt: skip
+    tests = {
+        "episodes": 1,
+        "grid": "mass=0.5:1.5:2,friction=1:1:1",
+        "noise": 0.0,
+        "random_adversary": False,
+        "horizon": 50,
+    }
     r = client.post(
         "/api/v1/jobs", json={"kind": "evaluate", "checkpoint_id": checkpoint["id"], "tests": tests}
     )

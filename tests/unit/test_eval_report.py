@@ -23,11 +23,22 @@ def fake_results(method: str, seed: int, value: float, env: str = "Hopper-v5") -
     norm = {"normalization": "reference", "reference": 1000.0, "source": "test"}
 
     def entry(v: float, **kw: Any) -> dict[str, Any]:
-        return {"mean": v * 1000, "std": 10.0, "normalized_mean": v, "normalized_std": 0.01,
-                **norm, **kw}  # fmt: skip
+        return {
+            "mean": v * 1000,
+            "std": 10.0,
+            "normalized_mean": v,
+            "normalized_std": 0.01,
+            **norm,
+            **kw,
+        }
 
-    grid = {"mass": [0.5, 1.0], "friction": [0.5, 1.0, 1.5], "mass_body": None,
-            "normalized": [[value, value / 2], [value, value], [0.1, value]], **norm}  # fmt: skip
+    grid = {
+        "mass": [0.5, 1.0],
+        "friction": [0.5, 1.0, 1.5],
+        "mass_body": None,
+        "normalized": [[value, value / 2], [value, value], [0.1, value]],
+        **norm,
+    }
     return {
         "format": "rolah-evaluation",
         "env_id": env,
@@ -127,13 +138,41 @@ def test_the_heading_names_a_nominal_normalization() -> None:
 
 def test_rolah_report_evaluates_a_run_dir_and_reuses_an_evaluation(tmp_path: Path) -> None:
     run = tmp_path / "run"
-    train = ["--method", "rarl", "--iterations", "1", "--batch-size", "200",
-             "--adversary-batch-size", "100", "--hidden-sizes", "16,16", "--num-procs", "1",
-             "--horizon", "100", "--out", str(run), "--no-progress"]  # fmt: skip
+    train = [
+        "--method",
+        "rarl",
+        "--iterations",
+        "1",
+        "--batch-size",
+        "200",
+        "--adversary-batch-size",
+        "100",
+        "--hidden-sizes",
+        "16,16",
+        "--num-procs",
+        "1",
+        "--horizon",
+        "100",
+        "--out",
+        str(run),
+        "--no-progress",
+    ]
     assert cli_train.main(train) == 0
-    flags = ["--grid", "mass=0.9:1.1:2,friction=1.0", "--episodes", "1", "--noise", "0",
-             "--worst-adversary-seeds", "1", "--worst-adversary-iterations", "1",
-             "--worst-adversary-batch-size", "100", "--no-progress"]  # fmt: skip
+    flags = [
+        "--grid",
+        "mass=0.9:1.1:2,friction=1.0",
+        "--episodes",
+        "1",
+        "--noise",
+        "0",
+        "--worst-adversary-seeds",
+        "1",
+        "--worst-adversary-iterations",
+        "1",
+        "--worst-adversary-batch-size",
+        "100",
+        "--no-progress",
+    ]
     first = tmp_path / "first"
     assert cli_report.main([str(run), *flags, "--out", str(first)]) == 0
     evaluation = next((first / "evaluations").iterdir())

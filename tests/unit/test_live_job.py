@@ -20,10 +20,18 @@ from worker.rl.config import TrainConfig
 from worker.rl.trainer import HerdTrainer
 
 TINY = TrainConfig(
-    env_id="Hopper-v5", method="rolah", herd_size=2, worst_k=1, iterations=2, batch_size=200,
-    adversary_batch_size=100, envs_per_adversary=2, horizon=100, hidden_sizes=(16, 16),
+    env_id="Hopper-v5",
+    method="rolah",
+    herd_size=2,
+    worst_k=1,
+    iterations=2,
+    batch_size=200,
+    adversary_batch_size=100,
+    envs_per_adversary=2,
+    horizon=100,
+    hidden_sizes=(16, 16),
     num_procs=1,
-)  # fmt: skip
+)
 
 
 @pytest.fixture

@@ -21,10 +21,18 @@ from worker.rl.envs import build_model
 from worker.rl.trainer import HerdTrainer
 
 TINY = TrainConfig(
-    env_id="Hopper-v5", method="rolah", herd_size=3, worst_k=1, iterations=3, batch_size=200,
-    adversary_batch_size=100, envs_per_adversary=2, horizon=100, hidden_sizes=(16, 16),
+    env_id="Hopper-v5",
+    method="rolah",
+    herd_size=3,
+    worst_k=1,
+    iterations=3,
+    batch_size=200,
+    adversary_batch_size=100,
+    envs_per_adversary=2,
+    horizon=100,
+    hidden_sizes=(16, 16),
     num_procs=1,
-)  # fmt: skip
+)
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +61,14 @@ def test_ranking_puts_missing_values_last() -> None:
 
 def test_curves_keep_one_column_per_series() -> None:
     curves = Curves(2)
-    curves.add({"iteration": 1, "undisturbed_return": 3.0, "worst_k_mean": 1.0,
-                "adversary_returns": [1.0, 2.0]})  # fmt: skip
+    curves.add(
+        {
+            "iteration": 1,
+            "undisturbed_return": 3.0,
+            "worst_k_mean": 1.0,
+            "adversary_returns": [1.0, 2.0],
+        }
+    )
     curves.add({"iteration": 2, "undisturbed_return": None, "adversary_returns": [4.0]})
     data = curves.data()
     assert len(data) == len(curves.series()) == 5

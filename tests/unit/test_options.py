@@ -185,9 +185,27 @@ def test_the_existing_flags_keep_working() -> None:
 
 
 def test_feet_names_the_envs_feet() -> None:
-    argv = ["--env", "Walker2d-v5", "--adversary-bodies", "feet", "--out", "x"]
-    config = cli_train.config_from_args(cli_train.build_parser().parse_args(argv))
+    argv = ["--env", "Walker2d-v5", "--adversary", "custom", "--adversary-bodies", "feet"]
+    config = cli_train.config_from_args(cli_train.build_parser().parse_args([*argv, "--out", "x"]))
     assert config.validate().adversary_bodies == ("foot", "foot_left")
+    assert config.bodies == ("foot", "foot_left")
+
+
+def test_presets_name_rarls_bodies_and_refuse_other_bodies() -> None:
+    hopper, cheetah = TrainConfig().validate(), TrainConfig(env_id="HalfCheetah-v5").validate()
+    assert hopper.adversary_setting() == {
+        "preset": "rarl-paper",
+        "bodies": ["foot"],
+        "force_bound": 5.0,
+    }
+    assert cheetah.bodies == ("torso", "bfoot", "ffoot")
+    assert TrainConfig(adversary="torso").bodies == ("torso",)
+    with pytest.raises(ConfigError) as err:
+        TrainConfig(adversary_bodies=("thigh",)).validate()
+    assert err.value.field == "adversary_bodies"
+    stored = TrainConfig(adversary="custom").to_dict()
+    del stored["adversary"]  # a config written before the presets keeps its torso
+    assert TrainConfig.from_dict(stored).bodies == ("torso",)
 
 
 def _cli_error(kind: str, argv: list[str], tmp_path: Path, capsys: Any) -> str:
@@ -332,7 +350,8 @@ from worker.rl.eval_spec import EvalSpec
 
 app = create_app(Settings(data_dir=Path(tempfile.mkdtemp())), run_reaper=False)
 app.openapi()
-request = TrainSpec.model_validate({"env_id": "Walker2d-v5", "adversary_bodies": ["foot_left"]})
+body = {"env_id": "Walker2d-v5", "adversary": "custom", "adversary_bodies": ["foot_left"]}
+request = TrainSpec.model_validate(body)
 spec = train_spec(request)
 TrainConfig.from_dict({**spec, "num_procs": 1}).validate()
 assert train_config(request).adversary_bodies == ("foot_left",)

@@ -42,8 +42,11 @@ def test_a_failed_parameter_fails_its_test_and_figures_are_kept(tmp_path):
     assert results["tests/a.py::test_x"]["n"] == 2
     assert results["tests/a.py::test_x"]["figures"] == {"kills [one]": 3}
     assert results["tests/b.py::test_y"] == {
-        "outcome": "passed", "duration_s": 1.5, "figures": {"inputs": 12}, "n": 1
-    }  # fmt: skip
+        "outcome": "passed",
+        "duration_s": 1.5,
+        "figures": {"inputs": 12},
+        "n": 1,
+    }
     md = promise_table.markdown({"tests/b.py::test_y": [9]}, results, when)
     row = next(line for line in md.splitlines() if line.startswith("| 9 |"))
     assert "1/1 passed" in row and "inputs = 12" in row

@@ -16,10 +16,16 @@ def _eval(method: str, seed: int, value: float) -> dict:
     disturbances = {row: dict(entry) for row in ("none", "action_noise", "worst_adversary")}
     disturbances["action_noise"]["noise_std"] = 0.1
     return {
-        "format": "rolah-evaluation", "env_id": "Hopper-v5", "method": method,
-        "optimizer": "trpo", "train_seed": seed, "disturbances": disturbances,
-        "grid": None, "wall_time_s": 60.0, "normalization": NORM,
-    }  # fmt: skip
+        "format": "rolah-evaluation",
+        "env_id": "Hopper-v5",
+        "method": method,
+        "optimizer": "trpo",
+        "train_seed": seed,
+        "disturbances": disturbances,
+        "grid": None,
+        "wall_time_s": 60.0,
+        "normalization": NORM,
+    }
 
 
 def _cross(method: str, source: str, seed: int, value: float) -> dict:
@@ -33,13 +39,25 @@ def _cross(method: str, source: str, seed: int, value: float) -> dict:
 
 
 PROTOCOL = {
-    "train": {"iterations": 100, "batch_size": 4000, "adversary_batch_size": 1000,
-              "herd_size": 10, "worst_k": 3, "hidden_sizes": "256,256,256",
-              "max_force": 100.0, "adv_fraction": 0.25},
-    "evaluate": {"grid": "none", "episodes": 2, "worst_adversary_seeds": 5,
-                 "worst_adversary_iterations": 30, "worst_adversary_batch_size": 2000},
+    "train": {
+        "iterations": 100,
+        "batch_size": 4000,
+        "adversary_batch_size": 1000,
+        "herd_size": 10,
+        "worst_k": 3,
+        "hidden_sizes": "256,256,256",
+        "max_force": 100.0,
+        "adv_fraction": 0.25,
+    },
+    "evaluate": {
+        "grid": "none",
+        "episodes": 2,
+        "worst_adversary_seeds": 5,
+        "worst_adversary_iterations": 30,
+        "worst_adversary_batch_size": 2000,
+    },
     "cross": {"episodes": 3},
-}  # fmt: skip
+}
 
 
 def test_cells_are_mean_and_interval_over_seeds_beside_the_papers(tmp_path: Path) -> None:

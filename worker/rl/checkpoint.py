@@ -104,7 +104,7 @@ class Agent:
 def build_policy(config: TrainConfig, adversary: bool = False) -> GaussianMLPPolicy:
     spec = ENV_SPECS[config.env_id]
     task = Task(spec)
-    act_dim = 2 * len(spec.resolve_bodies(config.adversary_bodies)) if adversary else task.nu
+    act_dim = 2 * len(config.bodies) if adversary else task.nu
     return GaussianMLPPolicy(task.obs_dim, act_dim, config.hidden_sizes)
 
 

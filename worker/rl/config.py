@@ -21,6 +21,7 @@ METHODS = ("none", "rarl", "rap", "rolah", "rolah-all")
 HERD_METHODS = ("rap", "rolah", "rolah-all")
 """The methods that train a herd of herd_size adversaries."""
 OPTIMIZERS = ("trpo", "ppo")
+ADVERSARY_PRESETS = ("rarl-paper", "torso", "custom")
 
 # Bounds of the options below, which the CLI and the API derive from them
 # (docs/promises.md, promise 14: bounded requests).
@@ -131,21 +132,36 @@ class TrainConfig:
         high=1.0,
         doc="PPO's Adam step size; 1e-4 at minibatch 64 suits 3 x 256 (docs/benchmarks.md).",
     )
+    adversary: str = option(
+        "rarl-paper",
+        choices=ADVERSARY_PRESETS,
+        doc="The bodies pushed: rarl-paper (RARL's experiments: Hopper's foot, Walker2d's "
+        "feet, HalfCheetah's torso and feet), torso (the torso alone), custom "
+        "(adversary_bodies). The bound is max_force * adv_fraction in every case.",
+    )
     adversary_bodies: tuple[str, ...] = option(
         (),
         pattern=BODY_PATTERN,
         max_items=16,
-        doc="Bodies the adversary pushes; none: the env's default (the torso). "
+        doc="adversary custom: the bodies the adversary pushes (none: the torso); "
         "`rolah train --adversary-bodies feet`: the env's feet.",
     )
     max_force: float = option(
-        5.0, low=0.0, high=1e4, doc="RARL's max force per axis, before adv_fraction."
+        5.0, low=0.0, high=1e4, doc="RARL's max force per axis (N), before adv_fraction."
     )
     adv_fraction: float = option(
-        0.25,
+        1.0,
         low=0.0,
         high=100.0,
-        doc="Scale on max_force: the adversary's bound is max_force * adv_fraction.",
+        doc="Scale on max_force (rllab-adv's adv_fraction, 1.0 in RARL's scripts): the "
+        "adversary's bound per axis is max_force * adv_fraction.",
+    )
+    agent_batch: str = option(
+        "fresh",
+        choices=("fresh", "reuse"),
+        doc="rolah, rolah-all: fresh (Algorithm 1) collects batch_size / |I| new steps "
+        "against each worst-k member for the agent; reuse trains it on the re-estimation "
+        "rollouts that chose the worst-k (fewer steps, biased toward unlucky windows).",
     )
     track_undisturbed: bool = option(
         True, doc="Also roll out the agent with no adversary each iteration (for metrics)."
@@ -181,6 +197,29 @@ class TrainConfig:
     )
 
     @property
+    def bodies(self) -> tuple[str, ...]:
+        """The bodies the adversary pushes: the preset's, or adversary_bodies for custom."""
+        spec = ENV_SPECS[self.env_id]
+        if self.adversary == "rarl-paper":
+            return spec.rarl_bodies
+        if self.adversary == "torso":
+            return spec.default_bodies
+        return spec.resolve_bodies(self.adversary_bodies)
+
+    @property
+    def force_bound(self) -> float:
+        """The adversary's bound per axis, in N."""
+        return self.max_force * self.adv_fraction
+
+    def adversary_setting(self) -> dict[str, Any]:
+        """What the adversary is: preset, bodies and bound (stored with metrics and results)."""
+        return {
+            "preset": self.adversary,
+            "bodies": list(self.bodies),
+            "force_bound": self.force_bound,
+        }
+
+    @property
     def n_adversaries(self) -> int:
         if self.method == "none":
             return 0
@@ -208,6 +247,12 @@ class TrainConfig:
                     "worst_k", f"must be at most herd_size ({self.herd_size}), got {self.worst_k}"
                 )
         spec = ENV_SPECS[self.env_id]
+        if self.adversary != "custom" and self.adversary_bodies:
+            raise ConfigError(
+                "adversary_bodies",
+                f"adversary {self.adversary} pushes {list(self.bodies)}; "
+                "name bodies with adversary custom",
+            )
         for body in self.adversary_bodies:
             if body not in spec.body_names:
                 raise ConfigError(
@@ -230,4 +275,7 @@ class TrainConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ConfigError(unknown[0], "unknown field")
+        data = dict(data)
+        if "adversary" not in data and "adversary_bodies" in data:
+            data["adversary"] = "custom"  # a config stored before the presets
         return cls(**stored_values(cls, data))

@@ -39,6 +39,9 @@ class EnvSpec:
     body_names: tuple[str, ...]
     default_bodies: tuple[str, ...]
     feet_bodies: tuple[str, ...]
+    rarl_bodies: tuple[str, ...]
+    """The bodies of RARL's own experiment on this task (gym-adv's HopperHeel,
+    Walker2dHeel, HalfCheetahTorso variants)."""
     forward_reward_weight: float = 1.0
     healthy_reward: float = 1.0
 
@@ -74,6 +77,7 @@ ENV_SPECS: dict[str, EnvSpec] = {
         body_names=("torso", "thigh", "leg", "foot"),
         default_bodies=("torso",),
         feet_bodies=("foot",),
+        rarl_bodies=("foot",),
     ),
     "Walker2d-v5": EnvSpec(
         env_id="Walker2d-v5",
@@ -89,6 +93,7 @@ ENV_SPECS: dict[str, EnvSpec] = {
         body_names=("torso", "thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left"),
         default_bodies=("torso",),
         feet_bodies=("foot", "foot_left"),
+        rarl_bodies=("foot", "foot_left"),
     ),
     "HalfCheetah-v5": EnvSpec(
         env_id="HalfCheetah-v5",
@@ -104,5 +109,6 @@ ENV_SPECS: dict[str, EnvSpec] = {
         body_names=("torso", "bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"),
         default_bodies=("torso",),
         feet_bodies=("bfoot", "ffoot"),
+        rarl_bodies=("torso", "bfoot", "ffoot"),
     ),
 }

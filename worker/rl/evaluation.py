@@ -114,7 +114,7 @@ def herd_test(
     Every member is scored as the worst adversary is (`score_adversaries`); the
     worst member (lowest return) is the result, `members` lists every member's.
     """
-    bodies = ENV_SPECS[source.env_id].resolve_bodies(source.adversary_bodies)
+    bodies = source.bodies
     bound = source.max_force * source.adv_fraction
     same = bodies == ev.bodies and bound == ev.force_bound
     engine = ev.engine if same else RolloutEngine(source.env_id, bodies, bound, ev.spec.num_procs)

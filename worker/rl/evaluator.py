@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from worker.rl.checkpoint import Agent
-from worker.rl.envs import ENV_SPECS, Physics
+from worker.rl.envs import Physics
 from worker.rl.eval_spec import REFERENCE_SOURCE, EvalSpec, reference_score
 from worker.rl.rollout import RolloutEngine
 from worker.rl.trajectories import CollectRequest, HerdWeights
@@ -76,7 +76,7 @@ class Evaluator:
         c = agent.config
         self.agent, self.spec, self.config = agent, spec, c
         self.horizon = spec.horizon or c.horizon
-        self.bodies = ENV_SPECS[c.env_id].resolve_bodies(c.adversary_bodies)
+        self.bodies = c.bodies
         self.force_bound = spec.force_bound or c.max_force * c.adv_fraction
         self.engine = RolloutEngine(c.env_id, self.bodies, self.force_bound, spec.num_procs)
         self.weights = HerdWeights.pack(agent.normalizer, agent.policy, [])

@@ -99,6 +99,8 @@ class IterationMetrics:
     agent_batch: str
     """fresh: the agent learned from new rollouts against the worst-k; reuse: from the
     re-estimation rollouts that chose them; none: no selection to bias (none, rarl, rap)."""
+    adversary: dict[str, Any]
+    """The adversary's preset, bodies and bound per axis (`TrainConfig.adversary_setting`)."""
     worst_k: list[int]
     worst_k_mean: float | None
     updated_adversaries: list[int]
@@ -222,7 +224,7 @@ class HerdTrainer:
         self.config = config.validate()
         c = config
         spec = ENV_SPECS[c.env_id]
-        self.bodies = spec.resolve_bodies(c.adversary_bodies)
+        self.bodies = c.bodies
         self.task = Task(spec)
         with torch.random.fork_rng():  # seeded initial weights, the caller's RNG untouched
             torch.manual_seed(c.seed)
@@ -245,7 +247,7 @@ class HerdTrainer:
         """The herd's pooled hazard by episode age (worker/rl/estimators.py)."""
         self.alone_prior = HazardPrior(c.horizon)
         procs = c.num_procs if num_procs is None else num_procs
-        bound = c.max_force * c.adv_fraction
+        bound = c.force_bound
         self.engine = RolloutEngine(c.env_id, self.bodies, bound, procs)
         # The rollout processes idle during updates: the updates may use their cores.
         self.update_threads = self.engine.num_procs
@@ -370,11 +372,7 @@ class HerdTrainer:
     def _fresh_batch(self, chosen: list[int]) -> bool:
         """Whether the agent needs new rollouts: the worst-k were chosen on the ones at hand."""
         c = self.config
-        return (
-            bool(chosen)
-            and c.method in ("rolah", "rolah-all")
-            and getattr(c, "agent_batch", "fresh") == "fresh"
-        )
+        return bool(chosen) and c.method in ("rolah", "rolah-all") and c.agent_batch == "fresh"
 
     def _agent_rollout(
         self, timings: dict[str, float], chosen: list[int], rollout: Rollout, req: CollectRequest
@@ -427,7 +425,8 @@ class HerdTrainer:
             adversary_returns_before=before,
             adversary_return_errors=errors,
             herd=herd_diagnostics(before, after, c.k) if c.method != "none" else {},
-            agent_batch=getattr(c, "agent_batch", "fresh") if worst_k else "none",
+            agent_batch=c.agent_batch if worst_k else "none",
+            adversary=c.adversary_setting(),
             worst_k=worst_k,
             worst_k_mean=float(np.mean([after[i] for i in worst_k])) if worst_k else None,
             updated_adversaries=updated,
@@ -535,6 +534,7 @@ class HerdTrainer:
             adversary_return_errors=errors,
             herd=herd_diagnostics([], returns, c.k),  # one ranking: no rank stability
             agent_batch="none",
+            adversary=c.adversary_setting(),
             worst_k=[],
             worst_k_mean=None,
             updated_adversaries=acted,
