@@ -24,14 +24,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tests.acceptance.conftest import (
+from tests.helpers.api import TINY_TRAIN
+from tests.helpers.service import (
     get_job,
     start_service,
     stop_service,
     submit_train,
     wait_for,
 )
-from tests.integration.conftest import TINY_TRAIN
 
 
 def probe(pid: int, db_path: Path, stops: int, rng: random.Random) -> int:

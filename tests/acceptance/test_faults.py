@@ -29,7 +29,8 @@ import torch
 
 from server.db import Database
 from server.models import Checkpoint, Job
-from tests.acceptance.conftest import (
+from tests.helpers.api import TINY_TRAIN
+from tests.helpers.service import (
     FAST_LEASES,
     Service,
     alive,
@@ -39,7 +40,6 @@ from tests.acceptance.conftest import (
     submit_train,
     wait_for,
 )
-from tests.integration.conftest import TINY_TRAIN
 from worker.rl.checkpoint import load_checkpoint
 
 NO_LIVE = {"ROLAH_LIVE_VIEW": "false"}  # the live view is not under test; it costs CPU

@@ -14,7 +14,7 @@ import pytest
 
 from benchmarks.bench_api import TINY
 from benchmarks.load_test import run_load
-from tests.acceptance.conftest import start_service, stop_service
+from tests.helpers.service import start_service, stop_service
 
 
 @pytest.mark.promise(8)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tests.acceptance.conftest import start_service, stop_service, wait_for
+from tests.helpers.service import start_service, stop_service, wait_for
 
 
 def test_the_start_prints_what_a_user_needs_and_no_alembic_lines(tmp_path: Path) -> None:

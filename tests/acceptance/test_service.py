@@ -22,8 +22,8 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.acceptance.conftest import Service, alive, get_job, submit_train, wait_for
-from tests.integration.conftest import TINY_TRAIN
+from tests.helpers.api import TINY_TRAIN
+from tests.helpers.service import Service, alive, get_job, submit_train, wait_for
 from worker.rl.checkpoint import load_checkpoint
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "service.md"

@@ -18,8 +18,8 @@ import pytest
 from server import jobqueue
 from server.db import Database, upgrade
 from server.models import Job
-from tests.acceptance.conftest import wait_for
-from tests.integration.conftest import TINY_TRAIN
+from tests.helpers.api import TINY_TRAIN
+from tests.helpers.service import wait_for
 from worker.rl.config import TrainConfig
 
 

@@ -16,8 +16,8 @@ from typing import Any
 import httpx
 import numpy as np
 
-from tests.acceptance.conftest import Service, wait_for
-from tests.e2e.conftest import SCREENSHOTS
+from tests.helpers.browser import SCREENSHOTS
+from tests.helpers.service import Service, wait_for
 
 M = 3
 FORM = {

@@ -21,8 +21,8 @@ from sqlalchemy import insert
 from server import jobqueue
 from server.db import Database
 from server.models import Metric
-from tests.acceptance.conftest import Service, start_service, stop_service
-from tests.e2e.conftest import CHROMIUM
+from tests.helpers.browser import CHROMIUM
+from tests.helpers.service import Service, start_service, stop_service
 
 ITERATIONS = {"A": 40, "B": 25}
 BASE = {"A": 1000.0, "B": 2000.0}

@@ -19,8 +19,8 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.acceptance.conftest import Service, get_job, stop_service, submit_train, wait_for
-from tests.e2e.conftest import CHROMIUM, launch, start
+from tests.helpers.browser import CHROMIUM, launch, start
+from tests.helpers.service import Service, get_job, stop_service, submit_train, wait_for
 
 TINY = {
     "herd_size": 3,

@@ -1,38 +1,18 @@
-"""Fixtures: a real SQLite file in a temp dir, the app in process, queue helpers."""
+"""Fixtures: a real SQLite file in a temp dir, the app in process (tests/helpers/api.py)."""
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
-from server import jobqueue
 from server.app import create_app
 from server.db import Database, upgrade
-from server.files import sha256_file
 from server.settings import Settings
-
-TOKEN = "test-token-0123456789"
-TEST_HOSTS = [*Settings.model_fields["allowed_hosts"].default, "testserver"]
-"""The production Host allowlist plus the Host that FastAPI's TestClient sends."""
-
-TINY_TRAIN: dict[str, Any] = {
-    "env_id": "Hopper-v5",
-    "method": "rolah",
-    "herd_size": 2,
-    "worst_k": 1,
-    "iterations": 4,
-    "batch_size": 200,
-    "adversary_batch_size": 100,
-    "envs_per_adversary": 2,
-    "horizon": 100,
-    "hidden_sizes": [16, 16],
-    "checkpoint_interval": 1,
-}
+from tests.helpers.api import TEST_HOSTS, TOKEN
 
 
 @pytest.fixture(autouse=True)
@@ -70,28 +50,3 @@ def client(settings: Settings, db: Database) -> Iterator[TestClient]:
     with TestClient(app) as c:
         c.headers["Authorization"] = f"Bearer {TOKEN}"
         yield c
-
-
-def submit_train(client: TestClient, **overrides: Any) -> dict[str, Any]:
-    r = client.post("/api/v1/jobs", json={"kind": "train", "config": {**TINY_TRAIN, **overrides}})
-    assert r.status_code == 201, r.text
-    job: dict[str, Any] = r.json()
-    return job
-
-
-def fake_checkpoint(
-    db: Database, settings: Settings, job_id: int, iteration: int, content: bytes = b"ckpt"
-) -> tuple[jobqueue.Lease, int]:
-    """Claim `job_id` (must be the oldest queued) and register a file as its checkpoint."""
-    claimed = jobqueue.claim(db, "test-worker", 60.0)
-    assert claimed is not None and claimed[0].job_id == job_id
-    lease = claimed[0]
-    root = settings.ensure_data_dir()
-    folder = root / "jobs" / str(job_id) / "checkpoints"
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"iter-{iteration:04d}-attempt-{lease.attempt}.pt"
-    path.write_bytes(content)
-    row, _ = jobqueue.record_checkpoint(
-        db, lease, iteration, str(path.relative_to(root)), len(content), sha256_file(path)
-    )
-    return lease, row.id

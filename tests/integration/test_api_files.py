@@ -14,7 +14,7 @@ from sqlalchemy import update
 from server import jobqueue
 from server.files import sha256_file
 from server.models import Checkpoint
-from tests.integration.conftest import fake_checkpoint, submit_train
+from tests.helpers.api import fake_checkpoint, submit_train
 
 JOBS = "/api/v1/jobs"
 

@@ -39,7 +39,7 @@ from server.db import Database
 from server.files import sha256_file
 from server.live_proxy import RECORDING
 from server.settings import Settings
-from tests.integration.conftest import TEST_HOSTS, TINY_TRAIN, TOKEN, fake_checkpoint
+from tests.helpers.api import TEST_HOSTS, TINY_TRAIN, TOKEN, fake_checkpoint
 
 CHECKS = [
     not_a_server_error,

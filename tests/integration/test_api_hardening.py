@@ -15,7 +15,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from server.app import HostAllowlist, allowed_hosts, create_app
 from server.settings import Settings
-from tests.integration.conftest import TINY_TRAIN, TOKEN, submit_train
+from tests.helpers.api import TINY_TRAIN, TOKEN, submit_train
 
 JOBS = "/api/v1/jobs"
 EVIL = "https://evil.example"

@@ -12,7 +12,7 @@ from sqlalchemy import func, select
 
 from server import jobqueue
 from server.models import Job
-from tests.integration.conftest import TINY_TRAIN, TOKEN, fake_checkpoint, submit_train
+from tests.helpers.api import TINY_TRAIN, TOKEN, fake_checkpoint, submit_train
 
 JOBS = "/api/v1/jobs"
 

@@ -14,7 +14,7 @@ from sqlalchemy import select
 from server import jobqueue
 from server.files import sha256_file
 from server.models import Checkpoint, Job, JobStatus, Metric
-from tests.integration.conftest import TINY_TRAIN, fake_checkpoint
+from tests.helpers.api import TINY_TRAIN, fake_checkpoint
 from worker.context import JobContext
 from worker.jobs import remove_unregistered_checkpoints, save_checkpoint
 from worker.rl.checkpoint import load_checkpoint

@@ -133,11 +133,11 @@ def test_report_cli_errors_name_the_input_or_flag(
 
 @pytest.fixture(scope="module")
 def untrained(tmp_path_factory: pytest.TempPathFactory) -> str:
-    from worker.rl.config import TrainConfig
+    from tests.helpers.configs import tiny_config
     from worker.rl.trainer import HerdTrainer
 
     path = tmp_path_factory.mktemp("ck") / "iter-000000.pt"
-    config = TrainConfig(method="rarl", hidden_sizes=(16, 16), num_procs=1, horizon=40)
+    config = tiny_config("rarl", horizon=40)
     with HerdTrainer(config) as trainer:
         trainer.save_checkpoint(str(path))
     return str(path)

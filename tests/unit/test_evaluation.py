@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.helpers.configs import tiny_config
 from worker.rl.checkpoint import Agent, build_policy, load_agent
 from worker.rl.config import TrainConfig
 from worker.rl.envs import Physics, build_model
@@ -29,8 +30,13 @@ from worker.rl.worst_adversary import WorstAdversaryTrainer, torch_threads
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A Hopper agent trained 10 iterations without adversary (about 20 s), as a checkpoint."""
     path = tmp_path_factory.mktemp("trained") / "iter-000010.pt"
-    config = TrainConfig(
-        method="none", iterations=10, batch_size=2000, hidden_sizes=(64, 64), num_procs=1
+    config = tiny_config(
+        "none",
+        iterations=10,
+        batch_size=2000,
+        envs_per_adversary=4,
+        horizon=1000,
+        hidden_sizes=(64, 64),
     )
     with torch_threads(1), HerdTrainer(config) as trainer:
         for _ in range(config.iterations):
@@ -40,7 +46,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
 
 
 def fresh_agent(**kw: object) -> Agent:
-    config = TrainConfig(hidden_sizes=(16, 16), horizon=30, num_procs=1, **kw)  # type: ignore[arg-type]
+    config = tiny_config(horizon=30, **kw)
     torch.manual_seed(0)
     policy = build_policy(config)
     return Agent(policy, RunningNormalizer(policy.obs_dim), config, 0)
@@ -183,12 +189,11 @@ def test_worst_adversary_training_lowers_the_agents_return(trained: str) -> None
 
 
 def test_cross_herd_takes_the_herds_worst_member(trained: str, tmp_path: Path) -> None:
-    config = TrainConfig(
-        method="rolah",
+    config = tiny_config(
         herd_size=3,
-        worst_k=1,
+        envs_per_adversary=4,
+        horizon=1000,
         hidden_sizes=(64, 64),
-        num_procs=1,
         max_force=40.0,
         adv_fraction=0.25,
     )

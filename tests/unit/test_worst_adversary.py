@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+from tests.helpers.configs import tiny_config
 from worker.rl.checkpoint import Agent, build_policy
-from worker.rl.config import TrainConfig
 from worker.rl.eval_spec import EvalSpec
 from worker.rl.evaluation import evaluate_checkpoint
 from worker.rl.evaluator import Evaluator, Progress, make_normalization, score_adversaries
@@ -75,7 +75,7 @@ def test_early_stopping_waits_for_min_iterations_and_patience_zero_never_stops()
 
 
 def tiny_agent() -> Agent:
-    config = TrainConfig(hidden_sizes=(16, 16), horizon=40, num_procs=1, envs_per_adversary=2)
+    config = tiny_config(horizon=40)
     torch.manual_seed(0)
     policy = build_policy(config)
     return Agent(policy, RunningNormalizer(policy.obs_dim), config, 0)
@@ -150,17 +150,7 @@ def test_a_stopped_seed_leaves_the_collection_the_others_train_on() -> None:
 def herd_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> str:
     """An untrained ROLAH run with a herd of 3 (16 x 16 networks), as a checkpoint."""
     path = tmp_path_factory.mktemp("herd") / "iter-000000.pt"
-    config = TrainConfig(
-        method="rolah",
-        herd_size=3,
-        worst_k=1,
-        hidden_sizes=(16, 16),
-        horizon=40,
-        envs_per_adversary=2,
-        num_procs=1,
-        max_force=120.0,
-        adv_fraction=0.25,
-    )
+    config = tiny_config(herd_size=3, horizon=40, max_force=120.0, adv_fraction=0.25)
     with HerdTrainer(config) as trainer:
         trainer.save_checkpoint(str(path))
     return str(path)

@@ -1,0 +1,1 @@
+"""What several test modules share: constants, factories, real services (no fixtures)."""
