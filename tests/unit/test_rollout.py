@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from worker.rl import stepping
+from worker.rl.estimators import renewal_ratio
 from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
 from worker.rl.rollout import LocalEngine, ProcessEngine, RolloutEngine, plan_slices
 from worker.rl.trajectories import (
@@ -18,7 +19,6 @@ from worker.rl.trajectories import (
     HerdWeights,
     Rollout,
     concat_rollouts,
-    estimate_return,
 )
 
 
@@ -127,15 +127,15 @@ def _toy(rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray) -> 
     )
 
 
-def test_estimate_return_is_reward_per_ended_episode() -> None:
+def test_the_old_renewal_ratio_is_reward_per_ended_episode() -> None:
     rewards = np.array([[1.0, 2.0], [1.0, 2.0], [1.0, 2.0], [1.0, 2.0]])
     terminated = np.zeros((4, 2), bool)
     terminated[1, 0] = True  # env 0 ends once; env 1 never ends
     r = _toy(rewards, terminated, np.zeros((4, 2), bool))
     # 12 reward over 1 ended episode
-    assert estimate_return(r, np.array([0, 1]), horizon=100) == pytest.approx(12.0)
+    assert renewal_ratio(r, np.array([0, 1]), horizon=100) == pytest.approx(12.0)
     # env 1 alone: no episode ended in 4 steps -> reward rate 2.0 times H
-    assert estimate_return(r, np.array([1]), horizon=100) == pytest.approx(200.0)
+    assert renewal_ratio(r, np.array([1]), horizon=100) == pytest.approx(200.0)
 
 
 def test_members_travel_through_select_and_concat() -> None:

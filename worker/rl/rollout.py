@@ -21,9 +21,8 @@ it terminates or reaches H (truncated: bootstrapped); the last step of a
 collection is cut and bootstrapped too. Evaluation collections start fresh
 envs and run whole episodes.
 
-The data types (`CollectRequest`, `HerdWeights`, `Rollout`, `estimate_return`,
-`NO_ADVERSARY`, `RANDOM_ADVERSARY`) live in `trajectories` and are re-exported
-here.
+The data types (`CollectRequest`, `HerdWeights`, `Rollout`, `NO_ADVERSARY`,
+`RANDOM_ADVERSARY`) live in `trajectories` and are re-exported here.
 """
 
 from __future__ import annotations
@@ -44,7 +43,6 @@ from worker.rl.trajectories import (
     HerdWeights,
     Rollout,
     concat_rollouts,
-    estimate_return,
 )
 
 __all__ = [
@@ -58,7 +56,6 @@ __all__ = [
     "RolloutEngine",
     "concat_rollouts",
     "default_num_procs",
-    "estimate_return",
     "plan_slices",
 ]
 

@@ -4,9 +4,9 @@ The data types of a collection, apart from the engine that runs it
 (`rollout.RolloutEngine`) and the loop that steps it (`stepping.EnvSlice`):
 `HerdWeights` (the agent's and the herd's weights as arrays, sent to every
 process), `CollectRequest` (which envs, which adversary each, how long),
-`Rollout` (the trajectories, time-major) and `estimate_return`, the R-hat
-the herd is ranked by. Only numpy is needed here; torch and MuJoCo are the
-engine's.
+`Rollout` (the trajectories, time-major). The R-hat the herd is ranked by
+is worker/rl/estimators.py's. Only numpy is needed here; torch and MuJoCo
+are the engine's.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class CollectRequest:
     """Seeds each new env's generator, with its env id."""
     n_steps: int = 0
     """> 0: training mode, every env steps exactly n_steps; its episode goes on
-    in the next collection that names the same env id."""
+    in the next collection that names the same env id (unless `fresh_start`)."""
     n_episodes: int = 0
     """> 0: evaluation mode, fresh envs each run n_episodes whole episodes."""
     horizon: int = 1000
@@ -90,6 +90,10 @@ class CollectRequest:
     adversary_deterministic: bool = False
     action_noise: float = 0.0
     """Std of Gaussian noise added to the agent's (clipped) action."""
+    fresh_start: bool = False
+    """Training mode: every env starts the collection from a reset (its slot keeps its
+    generators, so the run stays deterministic and resumable), as rllab's batch sampler
+    starts every path at a reset; the episode cut at the end is not carried on."""
     physics: list[Physics] | None = None
     """(E,) per-env model parameters; None: nominal."""
     record: bool = True
@@ -184,25 +188,6 @@ class Rollout:
         assert self.norm is not None
         mean, inv_std, clip = self.norm
         return np.clip((obs - mean) * inv_std, -clip, clip).astype(np.float32)
-
-
-def estimate_return(rollout: Rollout, envs: np.ndarray, horizon: int) -> float:
-    """R-hat of the policies behind `envs`: return per episode by renewal-reward.
-
-    Over the collection's window, reward per episode = total reward / number
-    of episodes that ended (terminated or reached H). When none ended, every
-    episode lasts at least the window, and the estimate is the reward rate
-    times H. This uses every step of the window (not only episodes that began
-    in it), and reacts at once to a changed adversary: its effect on both the
-    reward rate and the termination rate counts.
-    """
-    assert rollout.rewards is not None and rollout.terminated is not None
-    assert rollout.truncated is not None
-    rewards = rollout.rewards[:, envs]
-    ends = int((rollout.terminated[:, envs] | rollout.truncated[:, envs]).sum())
-    if ends == 0:
-        return float(rewards.mean() * horizon)
-    return float(rewards.sum() / ends)
 
 
 def concat_rollouts(parts: list[Rollout]) -> Rollout:
