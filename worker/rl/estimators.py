@@ -156,14 +156,8 @@ def estimate_return(
     assert rollout.rewards is not None and rollout.terminated is not None
     envs = np.asarray(envs)
     ages = step_ages(rollout, envs) if ages is None else ages
-    terminated = rollout.terminated[:, envs]
-    at_risk, events = hazard_counts(ages, terminated, horizon)
-    if prior is None:
-        prior = HazardPrior(horizon, decay=0.0)
-        prior.observe(ages, terminated)
-    kappa = float(bin_width(horizon))
-    hazard = (events + kappa * prior.hazard()) / (at_risk + kappa)
-    return float(rollout.rewards[:, envs].mean() * expected_length(hazard, horizon))
+    rewards, terminated = rollout.rewards[:, envs], rollout.terminated[:, envs]
+    return _masked_estimate(rewards, ages, terminated, horizon, prior)
 
 
 def jackknife_error(
@@ -184,9 +178,13 @@ def jackknife_error(
         return None
     ages = step_ages(rollout, envs) if ages is None else ages
     keep = ~np.eye(len(envs), dtype=bool)
-    values = np.array([estimate_return(rollout, envs[k], horizon, prior, ages[:, k]) for k in keep])
-    n = len(envs)
-    return float(np.sqrt((n - 1) / n * ((values - values.mean()) ** 2).sum()))
+    return _jackknife([estimate_return(rollout, envs[k], horizon, prior, ages[:, k]) for k in keep])
+
+
+def _jackknife(leave_one_out: list[float]) -> float:
+    """The jackknife standard error from the leave-one-out estimates."""
+    v, n = np.asarray(leave_one_out), len(leave_one_out)
+    return float(np.sqrt((n - 1) / n * ((v - v.mean()) ** 2).sum()))
 
 
 def renewal_ratio(rollout: Rollout, envs: np.ndarray, horizon: int) -> float:
@@ -257,8 +255,7 @@ def member_jackknife_error(
                 rollout.rewards[keep], ages[keep], rollout.terminated[keep], horizon, prior
             )
         )
-    v, n = np.asarray(values), len(envs)
-    return float(np.sqrt((n - 1) / n * ((v - v.mean()) ** 2).sum()))
+    return _jackknife(values)
 
 
 def _masked_estimate(
