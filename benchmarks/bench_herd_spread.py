@@ -10,8 +10,10 @@ iterations the script prints, per phase, the herd's coefficient of
 variation (std / mean over members), min / max, and the ratio of the std to
 the members' mean jackknife standard error (about 1: the estimates agree
 within the noise of the episodes they contain; well above 1: the estimator
-adds spread of its own). The same rollouts are also scored with the
-estimator this project used before (`renewal_ratio`) for comparison.
+adds spread of its own), and the CV that a member's mean return would have
+from the whole episodes its window holds (`episode_noise_cv`: the noise of
+the episodes themselves, whatever the estimator). The same rollouts are also
+scored with the estimator this project used before (`renewal_ratio`).
 """
 
 from __future__ import annotations
@@ -40,10 +42,27 @@ class RecordingTrainer(HerdTrainer):
     ) -> tuple[list[float], list[float | None]]:
         values, errors = super()._estimates(rollout, cols)
         old = [renewal_ratio(rollout, ix, self.config.horizon) for ix in cols]
-        self.records.append(
-            {"iteration": self.iteration + 1, "new": values, "old": old, "se": errors}
-        )
+        record = {"iteration": self.iteration + 1, "new": values, "old": old, "se": errors}
+        record["episode_noise_cv"] = episode_noise_cv(rollout, cols)
+        self.records.append(record)
         return values, errors
+
+
+def episode_noise_cv(rollout: Rollout, cols: list[np.ndarray]) -> float | None:
+    """The CV a member's mean return would have from the episodes its window holds.
+
+    Whole episodes that ended in the window (every member is the same at zero
+    force, so they are pooled) give std(G) / mean(G) and the mean length L; a
+    member's window of n steps holds about n / L episodes' worth of data, so
+    the mean of that many episodes has CV std(G) / (mean(G) sqrt(n / L)).
+    """
+    envs = np.concatenate(cols)
+    returns = np.array(rollout.completed_returns(envs))
+    lengths = np.array([n for e in envs for n in rollout.episode_lengths[int(e)]])
+    if len(returns) < 2 or returns.mean() <= 0 or rollout.rewards is None:
+        return None
+    steps = rollout.rewards.shape[0] * len(cols[0])
+    return float(returns.std(ddof=1) / returns.mean() / np.sqrt(steps / lengths.mean()))
 
 
 def spread(values: list[float]) -> dict[str, float]:
@@ -89,6 +108,8 @@ def main() -> None:
             row[name]["cv_range"] = [min(s["cv"] for s in stats), max(s["cv"] for s in stats)]
         ratio = [np.std(r["new"]) / np.mean([e for e in r["se"] if e is not None]) for r in chosen]
         row["new"]["std_over_se"] = float(np.mean(ratio))
+        noise = [r["episode_noise_cv"] for r in chosen if r["episode_noise_cv"] is not None]
+        row["episode_noise_cv"] = float(np.mean(noise)) if noise else None
         rows.append(row)
     if args.json:
         print(json.dumps(rows, indent=1))
@@ -103,6 +124,7 @@ def main() -> None:
             f" min/max {n['min_over_max']:.2f} std/se {n['std_over_se']:.2f}"
             f"   old: cv {o['cv']:.3f} ({o_lo:.3f}-{o_hi:.3f})"
             f" min/max {o['min_over_max']:.2f}"
+            f"   episodes' own cv {row['episode_noise_cv'] or float('nan'):.3f}"
         )
 
 
