@@ -377,9 +377,25 @@ function drawRanking(metrics) {
     el("td", { text: String(rank + 1) }), el("td", { text: `adversary ${i}` }),
     el("td", { text: fmtNum(returns[i]) }), el("td", { text: worst.has(i) ? "★" : "" }))));
   const recent = metrics.slice(-15).reverse();
+  // the herd's diagnostics beside each iteration's worst-k (docs/live-view.md)
+  $("#worst-history thead").replaceChildren(el("tr", {}, ...HISTORY_COLUMNS.map((t) => el("th", { text: t }))));
   $("#worst-history tbody").replaceChildren(...recent.map((r) => el("tr", {},
     el("td", { text: String(r.iteration) }), el("td", { text: (r.data.worst_k || []).join(", ") }),
-    el("td", { text: fmtNum(r.data.worst_k_mean) }))));
+    el("td", { text: fmtNum(r.data.worst_k_mean) }), ...herdCells(r.data))));
+}
+
+const HISTORY_COLUMNS = ["iteration", "worst-k", "mean", "spread", "near min", "rank corr.", "same worst-k"];
+
+function herdCells(d) {
+  const h = d.herd || {};
+  const m = (d.adversary_returns || []).length;
+  const same = h.same_worst_k === true ? "yes" : h.same_worst_k === false ? "no" : "–";
+  return [
+    typeof h.spread === "number" ? h.spread.toFixed(3) : "–",
+    typeof h.near_min === "number" ? `${h.near_min} of ${m}` : "–",
+    fmtNum(h.rank_correlation),
+    same,
+  ].map((text) => el("td", { text }));
 }
 
 async function blobUrl(url) {

@@ -1,4 +1,5 @@
-"""The report: Table 1 over runs (seeds), the figures, and `rolah report` on a real run dir."""
+"""The report: Table 1 over runs (seeds) with the own-herd row, the herd gap, the figures
+(the herd diagnostics from run dirs), and `rolah report` on a real run dir."""
 
 from __future__ import annotations
 
@@ -9,11 +10,16 @@ from typing import Any
 import pytest
 
 from worker.rl import cli_report, cli_train
+from worker.rl.config import TrainConfig
 from worker.rl.report import (
+    adversary_text,
     build_comparisons,
+    build_herd_gap,
     build_report,
     build_table,
     comparisons_markdown,
+    herd_gap_markdown,
+    load_results,
     normalization_heading,
     table_markdown,
 )
@@ -55,6 +61,49 @@ def fake_results(method: str, seed: int, value: float, env: str = "Hopper-v5") -
         },
         "grid": grid,
     }
+
+
+SETTING = {"preset": "rarl-paper", "bodies": ["foot"], "force_bound": 5.0}
+
+
+def with_herd(r: dict[str, Any], own: float, gap: float | None) -> dict[str, Any]:
+    """`r` with a self-cross-validation row (normalized `own`) and a herd gap (raw `gap`,
+    normalized by the reference 1000; None: not measured), as evaluate_checkpoint writes."""
+    norm = r["normalization"]
+    r["disturbances"]["own_herd"] = {
+        "mean": own * 1000,
+        "std": 10.0,
+        "normalized_mean": own,
+        "normalized_std": 0.01,
+        "self": True,
+        "force_bound": 5.0,
+        **norm,
+    }
+    r["herd_gap"] = (
+        {"value": None, "normalized": None, "reason": "needs the worst_adversary test"}
+        if gap is None
+        else {"value": gap, "normalized": gap / 1000, "seeds": 10, "herd_size": 4}
+    )
+    r["adversary"], r["force_bound"], r["bodies"] = SETTING, 5.0, ["foot"]
+    return r
+
+
+def write_run(run: Path, method: str, seed: int, spreads: list[float]) -> None:
+    """A run directory's metrics.jsonl with the herd diagnostics per iteration."""
+    (run / "checkpoints").mkdir(parents=True)
+    lines = []
+    for i, spread in enumerate(spreads, start=1):
+        herd = {
+            "spread": spread,
+            "near_min": 1 + i % 3,
+            "near_min_epsilon": 0.05,
+            "rank_correlation": 0.5 if method == "rolah" else None,
+            "same_worst_k": i % 2 == 0 if method == "rolah" else None,
+            "worst_k_overlap": 1.0 if i % 2 == 0 else 0.5,
+        }
+        record = {"iteration": i, "adversary_returns": [1.0, 2.0, 3.0, 4.0], "herd": herd}
+        lines.append(json.dumps(record))
+    (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
 
 
 def test_table_is_mean_and_interval_over_a_methods_runs() -> None:
@@ -123,7 +172,7 @@ def test_report_writes_markdown_json_and_figures(tmp_path: Path) -> None:
     assert "ROLAH minus RARL (1 adv) +0.225 (n = 1: not tested)" in md
     saved = json.loads((tmp_path / "report.json").read_text())
     assert saved["table"] == report["table"] and saved["comparisons"] == report["comparisons"]
-    assert saved["version"] == 2 and saved["normalization"].startswith("normalized by")
+    assert saved["version"] == 3 and saved["normalization"].startswith("normalized by")
     for png in ("heatmaps.png", "histograms.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
 
@@ -177,10 +226,156 @@ def test_rolah_report_evaluates_a_run_dir_and_reuses_an_evaluation(tmp_path: Pat
     assert cli_report.main([str(run), *flags, "--out", str(first)]) == 0
     evaluation = next((first / "evaluations").iterdir())
     assert (evaluation / "results.json").is_file() and (evaluation / "heatmap.png").is_file()
+    # the header records the run's adversary setting beside the bound each test used
+    header = json.loads((evaluation / "results.json").read_text())
+    setting = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+    assert header["adversary"] == setting.adversary_setting()
+    assert (
+        header["adversary"]["preset"] == setting.adversary and header["force_bound_from"] == "run"
+    )
+    bound = setting.force_bound
+    assert header["force_bound"] == bound and header["bodies"] == header["adversary"]["bodies"]
+    assert header["force_bounds"] == {
+        "random_adversary": bound,
+        "worst_adversary": bound,
+        "own_herd": bound,
+    }
+    first_report = json.loads((first / "report.json").read_text())
+    assert first_report["runs"][0]["adversary"] == header["adversary"]
+    assert first_report["runs"][0]["run_dir"] == "../run"
+    assert first_report["herd_diagnostics"] == []  # rarl: a herd of one, nothing to spread
+    assert "herd_gap.png" in first_report["figures"]
     second = tmp_path / "second"
     assert cli_report.main([str(evaluation), str(evaluation), "--out", str(second)]) == 0
     report = json.loads((second / "report.json").read_text())
     assert not (second / "evaluations").exists()  # reused, not evaluated again
     rows = {r["row"]: r["cells"]["rarl"] for r in report["table"]["rows"]}
-    assert set(rows) == {"none", "random_adversary", "worst_adversary"}
+    assert set(rows) == {"none", "random_adversary", "worst_adversary", "own_herd"}
     assert rows["none"]["n"] == 2 and rows["none"]["std"] == 0.0
+
+
+def test_the_table_has_a_self_cross_validation_row() -> None:
+    results = [with_herd(fake_results("rolah", s, 0.8), 0.5 + 0.1 * s, 20.0) for s in range(2)]
+    results.append(with_herd(fake_results("rap", 0, 0.7), 0.3, -5.0))
+    results.append(fake_results("none", 0, 0.4))  # no herd: no own_herd row
+    table = build_table(results)
+    rows = {r["row"]: r for r in table["rows"]}
+    assert list(rows) == ["none", "action_noise", "worst_adversary", "own_herd"]
+    own = rows["own_herd"]
+    assert own["label"] == "Self-cross-validation: worst of its own herd"
+    assert own["cells"]["none"] is None and own["cells"]["rap"]["n"] == 1
+    assert own["cells"]["rolah"]["mean"] == pytest.approx(0.55)
+    assert own["cells"]["rolah"]["lower"] == pytest.approx(0.55 - 12.706205 * 0.05, abs=1e-5)
+    md = table_markdown(table)
+    line = next(ln for ln in md.splitlines() if "Self-cross-validation" in ln)
+    assert line.startswith("| Hopper (Self-cross-validation: worst of its own herd) | - | ")
+    assert "0.550 [-0.085, 1.185] (n=2); raw 550.0" in line
+    tests = build_comparisons(table)["tests"]
+    assert any(t["row"] == "own_herd" and t["method"] == "rap" for t in tests)
+
+
+def test_the_herd_gap_is_mean_and_interval_over_seeds_per_method() -> None:
+    results = [with_herd(fake_results("rolah", s, 0.8), 0.5, g) for s, g in enumerate((10, 30, 50))]
+    results.append(with_herd(fake_results("rolah-all", 0, 0.7), 0.3, -40.0))
+    results.append(with_herd(fake_results("rap", 0, 0.7), 0.3, None))
+    gap = build_herd_gap(results)
+    (row,) = gap["rows"]
+    cells = row["cells"]
+    rolah = cells["rolah"]
+    # normalized 0.01, 0.03, 0.05: mean 0.03, s = 0.02, half-width t_{0.975,2} 0.02 / sqrt(3)
+    half = 4.302653 * 0.02 / 3**0.5
+    assert rolah["of"] == "normalized" and rolah["n"] == 3 and rolah["interval"] == "student-t"
+    assert rolah["mean"] == pytest.approx(0.03)
+    assert (rolah["lower"], rolah["upper"]) == pytest.approx((0.03 - half, 0.03 + half))
+    assert rolah["raw"]["mean"] == pytest.approx(30.0) and rolah["raw_values"] == [10, 30, 50]
+    assert cells["rap"] is None and cells["rolah-all"]["lower"] is None
+    assert row["missing"] == [
+        {"method": "rap", "train_seed": 0, "reason": "needs the worst_adversary test"}
+    ]
+    md = "\n".join(herd_gap_markdown(gap))
+    assert "| Env | RAP (population adv) | ROLAH | ROLAH-all |" in md
+    raw_half = 1000 * half
+    assert f"0.030 [{0.03 - half:.3f}, {0.03 + half:.3f}] (n=3); raw 30.0 " in md
+    assert f"raw 30.0 [{30 - raw_half:.1f}, {30 + raw_half:.1f}]" in md
+    assert "-0.040 (n=1) †; raw -40.0" in md
+    assert (
+        "- Hopper, RAP (population adv) seed 0: no herd gap (needs the worst_adversary test)" in md
+    )
+
+
+def test_report_plots_the_herd_gap_and_the_diagnostics_from_run_dirs(tmp_path: Path) -> None:
+    results = []
+    for method, seed, spreads in (
+        ("rolah", 0, [0.3, 0.2, 0.1]),
+        ("rolah", 1, [0.5, 0.3, 0.2, 0.1]),
+        ("rap", 0, [0.4, 0.4]),
+    ):
+        run = tmp_path / "runs" / f"{method}-{seed}"
+        write_run(run, method, seed, spreads)
+        r = with_herd(fake_results(method, seed, 0.8), 0.5, 10.0 * (seed + 1))
+        r["checkpoint"] = str(run / "checkpoints" / "iter-000005.pt")
+        path = tmp_path / "evals" / f"{method}-{seed}" / "results.json"
+        path.parent.mkdir(parents=True)
+        path.write_text(json.dumps(r))
+        results.append(load_results(path))
+    assert results[0]["_run_dir"] == str(tmp_path / "runs" / "rolah-0")
+    with open(tmp_path / "runs" / "rap-0" / "metrics.jsonl", "a") as f:
+        f.write('{"iteration": 3, "herd"')  # a run still writing its last line
+    out = tmp_path / "report"
+    report = build_report(results, str(out))
+    assert report["version"] == 3
+    assert report["figures"] == [
+        "heatmaps.png",
+        "histograms.png",
+        "herd_gap.png",
+        "herd_diagnostics.png",
+    ]
+    for png in ("herd_gap.png", "herd_diagnostics.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    diag = {d["column"]: d for d in report["herd_diagnostics"]}
+    assert set(diag) == {"rap", "rolah"} and diag["rolah"]["m"] == [4]
+    rolah = diag["rolah"]
+    assert [run["iterations"] for run in rolah["runs"]] == [[1, 2, 3], [1, 2, 3, 4]]
+    assert rolah["runs"][0]["run_dir"] == "../runs/rolah-0"
+    # spread: each run's mean over iterations (0.2, 0.275), then the mean over runs
+    assert rolah["summary"]["spread"]["mean"] == pytest.approx(0.2375)
+    assert rolah["summary"]["spread"]["n"] == 2 and rolah["summary"]["spread"]["lower"] < 0.2
+    assert rolah["summary"]["same_worst_k"]["values"] == pytest.approx([1 / 3, 0.5])
+    assert diag["rap"]["summary"]["rank_correlation"] is None
+    md = (out / "report.md").read_text()
+    assert "![herd gap](herd_gap.png)" in md and "![herd diagnostics](herd_diagnostics.png)" in md
+    assert "| Hopper | ROLAH | 2 | 4 | 0.237 [" in md
+    assert "rarl-paper: foot, 5 N (3 runs)" in md
+    assert report["herd_gap"]["rows"][0]["cells"]["rolah"]["values"] == [0.01, 0.02]
+    assert report["runs"][0]["adversary"] == SETTING and report["runs"][0]["herd_gap"] == 10.0
+
+
+def test_a_report_without_run_dirs_or_gaps_has_neither_figure(tmp_path: Path) -> None:
+    report = build_report([fake_results("rolah", 0, 0.8)], str(tmp_path))
+    assert report["figures"] == ["heatmaps.png", "histograms.png"]
+    assert report["herd_diagnostics"] == []
+    md = (tmp_path / "report.md").read_text()
+    assert "no herd gap (no herd_gap in the results)" in md and "herd_diagnostics.png" not in md
+
+
+def test_rolah_report_trains_ten_worst_adversary_seeds_unless_told() -> None:
+    parser = cli_report.build_parser()
+    assert parser.parse_args(["run", "--out", "x"]).worst_adversary_seeds == 10
+    assert (
+        parser.parse_args(
+            ["run", "--out", "x", "--worst-adversary-seeds", "2"]
+        ).worst_adversary_seeds
+        == 2
+    )
+    with pytest.raises(SystemExit):
+        cli_report.main(["run", "--out", "x", "--worst-adversary-seeds", "-1"])
+
+
+def test_the_runs_table_names_each_runs_adversary_and_an_overridden_bound() -> None:
+    recorded = with_herd(fake_results("rolah", 0, 0.8), 0.5, 1.0)
+    recorded["force_bound"] = 20.0  # evaluated with --force-bound 20
+    assert adversary_text(recorded) == "rarl-paper: foot, 5 N (evaluated at 20 N)"
+    old = fake_results("rolah", 1, 0.8)  # written before the header carried the setting
+    old["config"] = TrainConfig(env_id="Hopper-v5", adversary="torso", max_force=10.0).to_dict()
+    assert adversary_text(old) == "torso: torso, 10 N"
+    assert adversary_text(fake_results("rolah", 2, 0.8)) == "not recorded"

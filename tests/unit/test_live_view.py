@@ -1,17 +1,20 @@
-"""The live view: herd ranking, curves, the 3D scene's meshes, rollouts, rendering, artifacts."""
+"""The live view: herd ranking and diagnostics, curves, the 3D scene's meshes, rollouts,
+rendering, artifacts."""
 
 from __future__ import annotations
 
 import re
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
 import pytest
 
-from worker.live.panels import Curves, ranking_markdown
+from worker.live.panels import Curves, DiagnosticCurves, diagnostics_markdown, ranking_markdown
 from worker.live.render import FrameRenderer, use_headless_gl, write_mp4
 from worker.live.rollout import Snapshot, play
 from worker.live.scene import geom_mesh, visible_geoms
@@ -57,6 +60,62 @@ def test_ranking_puts_missing_values_last() -> None:
     text = ranking_markdown({"adversary_returns": [None, 2.0], "worst_k": []})
     rows = herd_rows(text)
     assert "adversary 1" in rows[0] and "nan" in rows[1]
+
+
+HERD_METRICS: dict[str, Any] = {
+    "iteration": 12,
+    "adversary_returns": [310.0, 305.0, 900.0, 312.0],
+    "worst_k": [1],
+    "herd": {
+        "spread": 0.4567,
+        "near_min": 3,
+        "near_min_epsilon": 0.05,
+        "rank_correlation": -0.25,
+        "same_worst_k": False,
+        "worst_k_overlap": 0.0,
+    },
+    "adversary": {"preset": "rarl-paper", "bodies": ["foot"], "force_bound": 5.0},
+    "agent_batch": "fresh",
+}
+
+
+def diagnostic_rows(text: str) -> dict[str, str]:
+    cells = [[c.strip() for c in ln.split("|")[1:-1]] for ln in text.splitlines() if "|" in ln]
+    return {c[0]: c[1] for c in cells if len(c) == 2}
+
+
+def test_diagnostics_panel_shows_one_iterations_herd_diagnostics() -> None:
+    text = diagnostics_markdown(HERD_METRICS)
+    rows = diagnostic_rows(text)
+    assert "iteration 12" in text
+    assert rows["spread (coefficient of variation of R-hat)"] == "0.457"
+    assert rows["near_min (within 5 % of the min)"] == "3 of 4"
+    assert rows["rank correlation (adversary vs agent phase)"] == "-0.250"
+    assert rows["same worst-k in both phases"] == "no (overlap 0.00)"
+    assert "adversary: rarl-paper (foot, 5 N per axis)" in text and "agent batch: fresh" in text
+    # no row the browser tests could take for a herd member's ("rank adversary i return")
+    assert not herd_rows(text)
+
+
+def test_diagnostics_panel_without_a_second_ranking_or_a_herd() -> None:
+    rap = {**HERD_METRICS, "herd": {**HERD_METRICS["herd"], "rank_correlation": None}}
+    rap["herd"]["same_worst_k"] = None
+    rows = diagnostic_rows(diagnostics_markdown(rap))
+    assert rows["rank correlation (adversary vs agent phase)"] == "- (one ranking)"
+    assert rows["same worst-k in both phases"] == "- (one ranking)"
+    none = diagnostics_markdown({"iteration": 2, "adversary_returns": [], "herd": {}})
+    assert "no herd diagnostics this iteration" in none
+
+
+def test_diagnostic_curves_track_spread_near_min_share_and_rank_correlation() -> None:
+    curves = DiagnosticCurves()
+    curves.add(HERD_METRICS)
+    curves.add({"iteration": 13, "adversary_returns": [1.0], "herd": {}})
+    data = curves.data()
+    assert len(data) == len(curves.series()) == 4
+    assert data[0].tolist() == [12.0, 13.0]
+    assert [d[0] for d in data[1:]] == pytest.approx([0.4567, 0.75, -0.25])
+    assert all(np.isnan(d[1]) for d in data[1:])
 
 
 def test_curves_keep_one_column_per_series() -> None:
@@ -123,5 +182,11 @@ def test_live_view_binds_localhost_streams_a_rollout_and_saves_artifacts(
         files = view.finish(tmp_path, trainer)
         assert view.rollouts == 1 and view.last_frames
         assert "adversary 1" in view.ranking.content and view.curves.rows
+        view.submit(HERD_METRICS)
+        deadline = time.monotonic() + 10
+        while "iteration 12" not in view.diagnostics.content and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert view.diagnostics.content == diagnostics_markdown(HERD_METRICS)
+        assert view.diagnostic_plot.data[1].tolist()[-1] == pytest.approx(0.4567)
     assert [f.name for f in files] == ["rollout.mp4", "rollout.viser"]
     assert all(f.stat().st_size > 100 for f in files)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from worker.live.panels import Curves, ranking_markdown
+from worker.live.panels import Curves, DiagnosticCurves, diagnostics_markdown, ranking_markdown
 from worker.live.render import FrameRenderer, write_mp4
 from worker.live.rollout import Recording, Snapshot, make_env, play
 from worker.live.scene import ReplayScene
@@ -45,7 +45,8 @@ class LiveOptions:
 
 
 class LiveView:
-    """A viser server with the herd ranking, curves, rollout frames and the 3D replay."""
+    """A viser server with the herd ranking and diagnostics, curves, rollout frames and the
+    3D replay."""
 
     def __init__(self, env_id: str, m: int, title: str, options: LiveOptions | None = None):
         import viser
@@ -83,6 +84,15 @@ class LiveView:
             scales={"x": {"time": False}},
         )
         self.ranking = gui.add_markdown(ranking_markdown({"iteration": 0}))
+        self.diagnostics = gui.add_markdown(diagnostics_markdown({"iteration": 0}))
+        self.diagnostic_curves = DiagnosticCurves()
+        self.diagnostic_plot = gui.add_uplot(
+            self.diagnostic_curves.data(),
+            self.diagnostic_curves.series(),
+            title="herd diagnostics",
+            aspect=2.0,
+            scales={"x": {"time": False}},
+        )
         self.frame_caption = gui.add_markdown("rollout: none yet")
         blank = np.full((self.options.size, self.options.size, 3), 235, np.uint8)
         self.frame = gui.add_image(blank, label="rollout", format="jpeg", jpeg_quality=80)
@@ -133,9 +143,12 @@ class LiveView:
             except queue.Empty:
                 break
             self.curves.add(latest)
+            self.diagnostic_curves.add(latest)
         if latest is not None:
             self.plot.data = self.curves.data()
             self.ranking.content = ranking_markdown(latest)
+            self.diagnostics.content = diagnostics_markdown(latest)
+            self.diagnostic_plot.data = self.diagnostic_curves.data()
             self.status.content = f"iteration {latest.get('iteration')}: training"
 
     def _show_rollout(self, snapshot: Snapshot, renderer: FrameRenderer) -> None:

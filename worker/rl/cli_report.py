@@ -3,8 +3,10 @@
 Each input is a run directory (`rolah train --out`; its latest checkpoint is
 evaluated), a checkpoint file (evaluated), or an evaluation (`rolah evaluate
 --out` directory or its results.json, reused as is). Evaluations made here
-go to DIR/evaluations/ with the evaluation flags below. Writes DIR/report.md,
-DIR/report.json, DIR/heatmaps.png and DIR/histograms.png.
+go to DIR/evaluations/ with the evaluation flags below, except that the worst
+adversary trains 10 seeds by default (the paper's; `--worst-adversary-seeds`
+lowers it, 0 skips it). Writes DIR/report.md, DIR/report.json and its figures
+(heatmaps.png, histograms.png, herd_gap.png, herd_diagnostics.png).
 """
 
 from __future__ import annotations
@@ -16,9 +18,15 @@ import sys
 from worker.rl.cli_evaluate import Bar, add_spec_arguments, check_spec, flag_of, spec_from_args
 from worker.rl.eval_spec import SpecError
 
+REPORT_WORST_ADVERSARY_SEEDS = 10
+"""Worst-adversary seeds of the evaluations the report makes itself (the paper's 10;
+`rolah evaluate` and the API keep 0, skip, as their default)."""
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rolah report", description=__doc__)
+    p = argparse.ArgumentParser(
+        prog="rolah report", description=__doc__, conflict_handler="resolve"
+    )
     p.add_argument(
         "inputs",
         nargs="+",
@@ -26,6 +34,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="run dir, checkpoint, or evaluation dir / results.json",
     )
     add_spec_arguments(p)
+    p.add_argument(  # replaces `rolah evaluate`'s flag (default 0) with the report's default
+        "--worst-adversary-seeds",
+        dest="worst_adversary_seeds",
+        type=int,
+        metavar="N",
+        default=REPORT_WORST_ADVERSARY_SEEDS,
+        help="Fresh adversaries trained against each frozen agent the report evaluates; "
+        f"0 skips that test [default {REPORT_WORST_ADVERSARY_SEEDS}, the paper's]",
+    )
     p.add_argument("--out", required=True, help="report directory")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p

@@ -1,5 +1,6 @@
 """Figures of the evaluation suite: grid heatmaps (Figure 3), histograms (Figure 4), and
-the worst adversary's training curves, scores and herd gap.
+the worst adversary's training curves, scores and herd gap; the report's herd gap per
+method and the herd's diagnostics over training.
 
 Matplotlib runs on the Agg backend (no display). A heatmap puts the mass
 coefficient on x and the friction coefficient on y, red for high normalized
@@ -212,3 +213,112 @@ def worst_adversary_plot(
     fig.suptitle(title, fontsize=9)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
+
+
+def herd_gap_figure(gap: dict[str, Any], path: str) -> None:
+    """One panel per env: each method's runs' herd gaps (dots), their mean and 95 % interval
+    over seeds (bar), zero dashed. `gap` is report.build_herd_gap's; a panel is normalized
+    where every one of its cells is, raw otherwise."""
+    rows = [r for r in gap["rows"] if any(c is not None for c in r["cells"].values())]
+    fig, axes = plt.subplots(
+        1, len(rows), figsize=(1.2 + 1.3 * len(gap["columns"]) * len(rows), 3.4), squeeze=False
+    )
+    for ax, row in zip(axes[0], rows, strict=True):
+        present = [(c, cell) for c, cell in row["cells"].items() if cell is not None]
+        kinds = {cell["of"] for _, cell in present}
+        for x, (_, cell) in enumerate(present):
+            values = np.asarray(cell["values"] if kinds == {"normalized"} else _raw_values(cell))
+            mean, lower, upper = _cell_interval(cell, raw=kinds != {"normalized"})
+            ax.plot(np.full(len(values), x), values, "o", color=f"C{x}", alpha=0.5)
+            if lower is not None and upper is not None:
+                ax.errorbar(
+                    x, mean, yerr=[[mean - lower], [upper - mean]], fmt="_", color="k", capsize=6
+                )
+            else:
+                ax.plot(x, mean, "_", color="k", markersize=14)
+        ax.axhline(0.0, color="k", linestyle="--", linewidth=0.8)
+        labels = [gap["labels"][gap["columns"].index(c)] for c, _ in present]
+        ax.set_xticks(range(len(present)), labels, rotation=20, fontsize=7, ha="right")
+        ax.set_xlim(-0.6, len(present) - 0.4)
+        unit = "normalized" if kinds == {"normalized"} else "raw return"
+        ax.set_ylabel(f"herd gap ({unit})")
+        ax.set_title(f"{row['env_id']}: own herd's min - fresh worst", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def _raw_values(cell: dict[str, Any]) -> list[float]:
+    return list(cell["values"] if cell["of"] == "raw" else cell["raw_values"])
+
+
+def _cell_interval(cell: dict[str, Any], raw: bool) -> tuple[float, float | None, float | None]:
+    if raw and cell["of"] == "normalized":
+        r = cell["raw"]
+        return r["mean"], r["lower"], r["upper"]
+    return cell["mean"], cell["lower"], cell["upper"]
+
+
+DIAGNOSTIC_LABELS = {
+    "spread": "spread: std / |mean| of R-hat",
+    "near_min": "near_min: members within eps of min",
+    "rank_correlation": "rank correlation (Spearman)",
+}
+
+
+def herd_diagnostics_figure(diagnostics: list[dict[str, Any]], path: str) -> None:
+    """One row per env, one panel per diagnostic (spread, near_min, rank correlation) over
+    training iterations: per method the mean over its runs (seeds) at each iteration, the
+    band the seeds' range (min to max). `diagnostics` is report.build_herd_diagnostics'."""
+    envs = list(dict.fromkeys(d["env_id"] for d in diagnostics))
+    names = list(DIAGNOSTIC_LABELS)
+    fig, axes = plt.subplots(
+        len(envs), len(names), figsize=(4.0 * len(names), 2.9 * len(envs)), squeeze=False
+    )
+    for r, env in enumerate(envs):
+        methods = [d for d in diagnostics if d["env_id"] == env]
+        for c, name in enumerate(names):
+            ax = axes[r][c]
+            for i, d in enumerate(methods):
+                x, mean, low, high = seed_band(d["runs"], name)
+                if x.size == 0:
+                    continue
+                color = f"C{i}"
+                m = ", ".join(str(v) for v in d["m"])
+                label = f"{d['label']} (n={len(d['runs'])}, m={m})"
+                ax.plot(x, mean, color=color, linewidth=1.4, label=label)
+                if len(d["runs"]) > 1:
+                    ax.fill_between(x, low, high, color=color, alpha=0.2, linewidth=0)
+            ax.set_title(f"{env}: {DIAGNOSTIC_LABELS[name]}", fontsize=8)
+            ax.set_xlabel("training iteration")
+            ax.xaxis.set_major_locator(MaxNLocator(6, integer=True))
+            if name == "near_min":
+                ax.yaxis.set_major_locator(MaxNLocator(6, integer=True))
+            if c == 0:
+                ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def seed_band(
+    runs: list[dict[str, Any]], name: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Iterations where some run has `name`, the mean over the runs that have it, and the
+    runs' min and max there (NaN-aware: a run without a value there does not count)."""
+    iterations = sorted({i for run in runs for i in run["iterations"]})
+    if not iterations:
+        empty = np.zeros(0)
+        return empty, empty, empty, empty
+    index = {it: j for j, it in enumerate(iterations)}
+    table = np.full((len(runs), len(iterations)), np.nan)
+    for k, run in enumerate(runs):
+        for it, v in zip(run["iterations"], run[name], strict=True):
+            if v is not None:
+                table[k, index[it]] = v
+    keep = np.isfinite(table).any(axis=0)
+    table = table[:, keep]
+    x = np.asarray(iterations, dtype=np.float64)[keep]
+    if x.size == 0:
+        return x, x, x, x
+    return x, np.nanmean(table, axis=0), np.nanmin(table, axis=0), np.nanmax(table, axis=0)

@@ -302,7 +302,12 @@ def run_all(
     }
 
 
-def _header(path: str, agent: Agent, ev: Evaluator) -> dict[str, Any]:
+def _header(path: str, agent: Agent, ev: Evaluator, disturbances: dict[str, Any]) -> dict[str, Any]:
+    """What was evaluated and how. `adversary` is the run's own setting (the preset, bodies
+    and bound it trained against, `TrainConfig.adversary_setting`); `force_bound` and
+    `bodies` are what this evaluation's random and worst adversaries pushed with (the run's
+    unless the spec's force_bound overrides it: `force_bound_from`); `force_bounds` is the
+    bound each disturbance actually used (a herd test uses its herd's run's)."""
     c = agent.config
     return {
         "format": FORMAT,
@@ -316,7 +321,12 @@ def _header(path: str, agent: Agent, ev: Evaluator) -> dict[str, Any]:
         "config": c.to_dict(),
         "spec": ev.spec.to_dict(),
         "horizon": ev.horizon,
+        "adversary": c.adversary_setting(),
         "force_bound": ev.force_bound,
+        "force_bound_from": "spec" if ev.spec.force_bound else "run",
+        "force_bounds": {
+            name: d["force_bound"] for name, d in disturbances.items() if "force_bound" in d
+        },
         "bodies": list(ev.bodies),
         "agent_action": "mean (deterministic)",
     }
@@ -354,7 +364,8 @@ def evaluate_checkpoint(
         body = run_all(ev, path, prog, units)
     finally:
         ev.close()
-    results = {**_header(path, agent, ev), **body, "wall_time_s": time.perf_counter() - start}
+    header = _header(path, agent, ev, body["disturbances"])
+    results = {**header, **body, "wall_time_s": time.perf_counter() - start}
     results["files"] = write_outputs(results, out_dir)
     prog.report("done", prog.total)
     return results

@@ -8,28 +8,35 @@ them of each run's normalized mean return with a 95 % interval over seeds
 single run there is no interval, and the cell shows that run's own spread
 (over episodes; over adversary seeds for the worst adversary), marked. ROLAH
 is compared with every other method per env and disturbance (Welch's test,
-Holm over the env's tests). Figures average the normalized grids over a
-method's runs.
+Holm over the env's tests). Table 1 has a row for self-cross-validation
+(`own_herd`: each agent against its own run's herd); the herd gap (each
+evaluation's `herd_gap`) gets a table of its own, mean and interval over seeds
+per method. Figures average the normalized grids over a method's runs, plot
+the herd gap per method, and, where a run's directory (metrics.jsonl) is at
+hand, the herd's diagnostics over training (spread, near_min, rank
+correlation; mean over seeds with the seeds' range as a band).
 """
 
 from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from worker.rl.config import METHODS
+from worker.rl.config import METHODS, TrainConfig
 from worker.rl.run_dir import latest_checkpoint_file
 from worker.rl.stats import LEVEL, compare_methods, fmt_p, mean_interval
 
 FORMAT = "rolah-report"
-VERSION = 2
+VERSION = 3
 """2: cells carry a 95 % interval over seeds (lower, upper, interval) and raw returns; the
-report carries the comparisons (Welch's test, Holm-adjusted p)."""
+report carries the comparisons (Welch's test, Holm-adjusted p). 3: the own-herd row, the
+herd gap table (`herd_gap`), the herd diagnostics over training (`herd_diagnostics`) and
+each run's adversary setting."""
 REFERENCE_METHOD = "rolah"
 """The method every other is compared with (ROLAH minus the other)."""
 METHOD_LABELS = {
@@ -44,7 +51,11 @@ ROW_LABELS = {
     "action_noise": "Action noise",
     "random_adversary": "Random adversary",
     "worst_adversary": "Worst adversary",
+    "own_herd": "Self-cross-validation: worst of its own herd",
 }
+DIAGNOSTICS = ("spread", "near_min", "rank_correlation", "same_worst_k")
+"""The herd diagnostics the report reads from metrics.jsonl (worker/rl/herd.py,
+herd_diagnostics); the figure plots the first three over training."""
 
 
 # -- inputs -------------------------------------------------------------------
@@ -72,7 +83,20 @@ def load_results(path: Path) -> dict[str, Any]:
     if not isinstance(data, dict) or data.get("format") != "rolah-evaluation":
         raise ValueError(f"{path}: not a rolah evaluation (results.json)")
     data["_source"] = str(path.parent)
+    data["_run_dir"] = run_dir_of(data.get("checkpoint"))
     return data
+
+
+def run_dir_of(checkpoint: str | Path | None) -> str | None:
+    """The run directory of a checkpoint `RUN/checkpoints/iter-N.pt`, where RUN still has
+    its metrics.jsonl (the herd diagnostics' source); None otherwise."""
+    if not checkpoint:
+        return None
+    ck = Path(checkpoint)
+    run = ck.parent.parent
+    if ck.parent.name == "checkpoints" and (run / "metrics.jsonl").is_file():
+        return str(run)
+    return None
 
 
 def resolve_inputs(
@@ -98,6 +122,7 @@ def resolve_inputs(
 
         r = evaluate_checkpoint(str(path), spec, target, report)
         r["_source"] = target
+        r["_run_dir"] = run_dir_of(path)
         results.append(r)
     return results
 
@@ -279,6 +304,194 @@ def comparisons_markdown(comparisons: dict[str, Any]) -> list[str]:
     return lines
 
 
+# -- the herd gap -------------------------------------------------------------
+
+
+def herd_gap_cell(runs: list[dict[str, Any]], interval: str = "student-t") -> dict[str, Any] | None:
+    """The herd gap over runs (seeds) that measured it: seed_cell of the normalized gaps
+    with the raw gaps beside (`of`: "normalized"); of the raw gaps alone (`of`: "raw") where
+    a run has no normalized value; None where no run measured it."""
+    gaps = [r["herd_gap"] for r in runs if (r.get("herd_gap") or {}).get("value") is not None]
+    if not gaps:
+        return None
+    raw = [g["value"] for g in gaps]
+    if all(g.get("normalized") is not None for g in gaps):
+        cell = seed_cell([g["normalized"] for g in gaps], raw, interval)
+        cell["of"] = "normalized"
+    else:
+        cell = seed_cell(raw, interval=interval)
+        cell["of"] = "raw"
+    cell["seeds"] = [g.get("seeds") for g in gaps]
+    cell["herd_sizes"] = [g.get("herd_size") for g in gaps]
+    return cell
+
+
+def build_herd_gap(results: list[dict[str, Any]], interval: str = "student-t") -> dict[str, Any]:
+    """{"columns", "labels", "rows": [{"env_id", "cells": {column: cell}, "missing": [...]}]}:
+    per env and method, the herd gap over seeds (herd_gap_cell); `missing` lists the runs
+    without one and why (no herd, no worst-adversary test, other bounds)."""
+    columns = _column_order({column_of(r) for r in results})
+    rows = []
+    for env in sorted({r["env_id"] for r in results}):
+        env_runs = [r for r in results if r["env_id"] == env]
+        cells = {
+            c: herd_gap_cell([r for r in env_runs if column_of(r) == c], interval) for c in columns
+        }
+        missing = [
+            {
+                "method": column_of(r),
+                "train_seed": r.get("train_seed"),
+                "reason": (r.get("herd_gap") or {}).get("reason", "no herd_gap in the results"),
+            }
+            for r in env_runs
+            if (r.get("herd_gap") or {}).get("value") is None
+        ]
+        rows.append({"env_id": env, "cells": cells, "missing": missing})
+    return {
+        "definition": "min_i R(theta, phi_i of the run's own herd) - min_s R(theta, "
+        "worst-adversary seed s), per run; mean and 95 % interval over runs (seeds)",
+        "columns": columns,
+        "labels": [column_label(c) for c in columns],
+        "rows": rows,
+    }
+
+
+def _fmt_interval(mean: float, lower: float | None, upper: float | None, digits: int) -> str:
+    if lower is None or upper is None:
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} [{lower:.{digits}f}, {upper:.{digits}f}]"
+
+
+def _fmt_gap(cell: dict[str, Any] | None) -> str:
+    if cell is None:
+        return "-"
+    one = " †" if cell["lower"] is None else ""
+    if cell["of"] == "raw":
+        value = _fmt_interval(cell["mean"], cell["lower"], cell["upper"], 1)
+        return f"raw {value} (n={cell['n']}){one}"
+    raw = cell["raw"]
+    return (
+        f"{_fmt_interval(cell['mean'], cell['lower'], cell['upper'], 3)} (n={cell['n']}){one}; "
+        f"raw {_fmt_interval(raw['mean'], raw['lower'], raw['upper'], 1)}"
+    )
+
+
+def herd_gap_markdown(gap: dict[str, Any]) -> list[str]:
+    head = "| Env | " + " | ".join(gap["labels"]) + " |"
+    lines = [head, "|" + "---|" * (len(gap["columns"]) + 1)]
+    for row in gap["rows"]:
+        cells = " | ".join(_fmt_gap(row["cells"][c]) for c in gap["columns"])
+        lines.append(f"| {row['env_id'].removesuffix('-v5')} | {cells} |")
+    notes = [
+        f"- {row['env_id'].removesuffix('-v5')}, {column_label(m['method'])} seed "
+        f"{m['train_seed']}: no herd gap ({m['reason']})"
+        for row in gap["rows"]
+        for m in row["missing"]
+    ]
+    return [*lines, *([""] + notes if notes else [])]
+
+
+# -- the herd's diagnostics over training ----------------------------------------
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
+    """A run's metrics.jsonl, one record per iteration (a repeated iteration: the last). A
+    torn last line (a run still writing) is left out; a torn line before it is an error."""
+    lines = [ln for ln in Path(run_dir, "metrics.jsonl").read_text().splitlines() if ln.strip()]
+    by_iteration: dict[int, dict[str, Any]] = {}
+    for n, line in enumerate(lines):
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            if n == len(lines) - 1:
+                break
+            raise ValueError(f"{run_dir}/metrics.jsonl: line {n + 1} is not JSON") from None
+        by_iteration[int(record["iteration"])] = record
+    return [by_iteration[i] for i in sorted(by_iteration)]
+
+
+def run_diagnostics(records: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """One run's herd diagnostics per iteration ({"iterations", "m", name: [values]}, None
+    where undefined); None for a run with no herd of two or more (none, rarl) or no
+    diagnostics recorded (metrics written before them)."""
+    kept = [r for r in records if r.get("herd") and len(r.get("adversary_returns") or []) > 1]
+    if not kept:
+        return None
+    out: dict[str, Any] = {
+        "iterations": [int(r["iteration"]) for r in kept],
+        "m": max(len(r["adversary_returns"]) for r in kept),
+    }
+    for name in DIAGNOSTICS:
+        values = [r["herd"].get(name) for r in kept]
+        out[name] = [None if v is None else float(v) for v in values]
+    return out
+
+
+def _mean_of(values: list[float | None]) -> float | None:
+    finite = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
+
+
+def build_herd_diagnostics(
+    results: list[dict[str, Any]], interval: str = "student-t"
+) -> list[dict[str, Any]]:
+    """Per env and method, every run (with a run directory) whose metrics carry the herd's
+    diagnostics: the per-iteration curves (each run's, for the figure) and a summary cell
+    per diagnostic, the mean over iterations of each run, then seed_cell over runs."""
+    out = []
+    for env in sorted({r["env_id"] for r in results}):
+        for column in _column_order({column_of(r) for r in results if r["env_id"] == env}):
+            dirs = dict.fromkeys(
+                r["_run_dir"]
+                for r in results
+                if r["env_id"] == env and column_of(r) == column and r.get("_run_dir")
+            )
+            runs = []
+            for d in dirs:
+                diag = run_diagnostics(read_metrics(d))
+                if diag is not None:
+                    runs.append({"run_dir": d, **diag})
+            if not runs:
+                continue
+            summary: dict[str, Any] = {}
+            for name in DIAGNOSTICS:
+                means = [m for m in (_mean_of(run[name]) for run in runs) if m is not None]
+                summary[name] = seed_cell(means, interval=interval) if means else None
+            out.append(
+                {
+                    "env_id": env,
+                    "column": column,
+                    "label": column_label(column),
+                    "m": sorted({run["m"] for run in runs}),
+                    "runs": runs,
+                    "summary": summary,
+                }
+            )
+    return out
+
+
+def herd_diagnostics_markdown(diagnostics: list[dict[str, Any]]) -> list[str]:
+    lines = [
+        "| Env | method | runs | m | spread | near_min | rank correlation | same worst-k |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for d in diagnostics:
+        cells = []
+        for name in DIAGNOSTICS:
+            c = d["summary"][name]
+            cells.append(
+                "-"
+                if c is None
+                else f"{_fmt_interval(c['mean'], c['lower'], c['upper'], 3)} (n={c['n']})"
+            )
+        m = ", ".join(str(v) for v in d["m"])
+        env = d["env_id"].removesuffix("-v5")
+        lines.append(
+            f"| {env} | {d['label']} | {len(d['runs'])} | {m} | " + " | ".join(cells) + " |"
+        )
+    return lines
+
+
 # -- figures ------------------------------------------------------------------
 
 
@@ -357,16 +570,44 @@ def normalization_heading(results: list[dict[str, Any]]) -> str:
     return "normalized " + " and ".join(parts)
 
 
+def adversary_setting_of(r: dict[str, Any]) -> dict[str, Any] | None:
+    """The run's adversary setting as its results record it (`adversary`), else as its
+    stored config implies (evaluations written before the header carried it); None where
+    neither says."""
+    if isinstance(r.get("adversary"), dict):
+        return r["adversary"]
+    if isinstance(r.get("config"), dict):
+        try:
+            return TrainConfig.from_dict(r["config"]).adversary_setting()
+        except (TypeError, ValueError):  # ConfigError is a ValueError
+            return None
+    return None
+
+
+def adversary_text(r: dict[str, Any]) -> str:
+    """The run's adversary (preset, bodies, bound per axis) and, where this evaluation's
+    random and worst adversaries used another bound, that one: "rarl-paper: foot, 5 N"."""
+    setting = adversary_setting_of(r)
+    if setting is None:
+        return "not recorded"
+    text = f"{setting['preset']}: {', '.join(setting['bodies'])}, {setting['force_bound']:g} N"
+    used = r.get("force_bound")
+    if isinstance(used, int | float) and used != setting["force_bound"]:
+        text += f" (evaluated at {used:g} N)"
+    return text
+
+
 def _runs_markdown(results: list[dict[str, Any]], out_dir: str) -> str:
     lines = [
-        "| # | env | method | optimizer | train seed | iteration | evaluation |",
-        "|---|---|---|---|---|---|---|",
+        "| # | env | method | optimizer | train seed | iteration | adversary | evaluation |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for i, r in enumerate(results):
         src = os.path.relpath(r.get("_source", "?"), out_dir)
         lines.append(
             f"| {i} | {r['env_id']} | {r['method']} | {r.get('optimizer', '?')} | "
-            f"{r.get('train_seed', '?')} | {r.get('iteration', '?')} | {src} |"
+            f"{r.get('train_seed', '?')} | {r.get('iteration', '?')} | {adversary_text(r)} | "
+            f"{src} |"
         )
     return "\n".join(lines)
 
@@ -374,22 +615,32 @@ def _runs_markdown(results: list[dict[str, Any]], out_dir: str) -> str:
 def build_report(
     results: list[dict[str, Any]], out_dir: str, command: str = "", interval: str = "student-t"
 ) -> dict[str, Any]:
-    """Write report.md, report.json, heatmaps.png and histograms.png into out_dir;
-    interval: "student-t" (default) or "bootstrap" (cells of 5 seeds or more)."""
-    from worker.rl.eval_plots import figure_rows
+    """Write report.md, report.json and the figures into out_dir: heatmaps.png and
+    histograms.png (with grids), herd_gap.png (with herd gaps), herd_diagnostics.png (with
+    run directories whose metrics carry the herd's diagnostics); interval: "student-t"
+    (default) or "bootstrap" (cells of 5 seeds or more)."""
+    from worker.rl.eval_plots import figure_rows, herd_diagnostics_figure, herd_gap_figure
 
     if not results:
         raise ValueError("no results to report")
     os.makedirs(out_dir, exist_ok=True)
     table = build_table(results, interval)
     comparisons = build_comparisons(table)
+    gap = build_herd_gap(results, interval)
+    diagnostics = build_herd_diagnostics(results, interval)
     grids = mean_grids(results)
     figures = []
     if grids:
         figure_rows(grids, os.path.join(out_dir, "heatmaps.png"), "heatmap")
         figure_rows(grids, os.path.join(out_dir, "histograms.png"), "histogram")
         figures = ["heatmaps.png", "histograms.png"]
-    md = _markdown(results, table, comparisons, figures, out_dir, command)
+    if any(cell is not None for row in gap["rows"] for cell in row["cells"].values()):
+        herd_gap_figure(gap, os.path.join(out_dir, "herd_gap.png"))
+        figures.append("herd_gap.png")
+    if diagnostics:
+        herd_diagnostics_figure(diagnostics, os.path.join(out_dir, "herd_diagnostics.png"))
+        figures.append("herd_diagnostics.png")
+    md = _markdown(results, table, comparisons, gap, diagnostics, figures, out_dir, command)
     Path(out_dir, "report.md").write_text(md)
     report = {
         "format": FORMAT,
@@ -398,6 +649,10 @@ def build_report(
         "normalization": normalization_heading(results),
         "table": table,
         "comparisons": comparisons,
+        "herd_gap": gap,
+        "herd_diagnostics": [
+            {**d, "runs": [_relative_run(run, out_dir) for run in d["runs"]]} for d in diagnostics
+        ],
         "figures": figures,
         "runs": [_run_summary(r, out_dir) for r in results],
     }
@@ -405,11 +660,29 @@ def build_report(
     return report
 
 
+def _relative_run(run: dict[str, Any], out_dir: str) -> dict[str, Any]:
+    return {**run, "run_dir": os.path.relpath(run["run_dir"], out_dir)}
+
+
 def _run_summary(r: dict[str, Any], out_dir: str) -> dict[str, Any]:
-    keys = ("env_id", "method", "optimizer", "train_seed", "iteration", "normalization", "spec")
+    keys = (
+        "env_id",
+        "method",
+        "optimizer",
+        "train_seed",
+        "iteration",
+        "normalization",
+        "spec",
+        "force_bound",
+        "bodies",
+    )
     out = {k: r.get(k) for k in keys}
+    out["adversary"] = adversary_setting_of(r)
     out["evaluation"] = os.path.relpath(r.get("_source", "?"), out_dir)
+    run_dir = r.get("_run_dir")
+    out["run_dir"] = os.path.relpath(run_dir, out_dir) if run_dir else None
     out["normalized_means"] = {k: v["normalized_mean"] for k, v in r["disturbances"].items()}
+    out["herd_gap"] = (r.get("herd_gap") or {}).get("value")
     return out
 
 
@@ -417,6 +690,8 @@ def _markdown(
     results: list[dict[str, Any]],
     table: dict[str, Any],
     comparisons: dict[str, Any],
+    gap: dict[str, Any],
+    diagnostics: list[dict[str, Any]],
     figures: list[str],
     out_dir: str,
     command: str,
@@ -441,7 +716,14 @@ def _markdown(
         "seeds], (n = runs); raw: the mean raw return over the same runs."
         + (f" Intervals: {'; '.join(details)}." if details else ""),
         "† one run: no interval over seeds; ± is that run's own spread over episodes (worst "
-        "adversary: over adversary seeds), not a spread over seeds.",
+        "adversary: over adversary seeds), not a spread over seeds. Self-cross-validation: "
+        "each agent against the worst member of its own run's herd (the appendix's test).",
+        "Adversaries (the run's preset: bodies, bound per axis): "
+        + "; ".join(
+            f"{text} ({n} run{'s' if n > 1 else ''})"
+            for text, n in sorted(_count(adversary_text(r) for r in results).items())
+        )
+        + ".",
         "",
         table_markdown(table),
         "",
@@ -455,7 +737,39 @@ def _markdown(
         *comparisons_markdown(comparisons),
         "",
     ]
-    if figures:
+    parts += [
+        "## Herd gap: the own herd's worst member minus the strongest fresh adversary",
+        "",
+        "herd_gap = min_i R(theta, phi_i of the run's own herd) - min_s R(theta, phi_s "
+        "fresh), the empirical counterpart of Theorem 1's approximation error "
+        "(docs/evaluation.md). Positive: the fresh worst adversary found a stronger push "
+        "than any herd member. Cells: the mean over runs (seeds) of each run's normalized "
+        "gap [95 % interval over seeds] (n = runs); raw: the gap in return, mean [interval]; "
+        "† one run, no interval.",
+        "",
+        *herd_gap_markdown(gap),
+        "",
+    ]
+    if "herd_gap.png" in figures:
+        parts += ["![herd gap](herd_gap.png)", ""]
+    if diagnostics:
+        parts += [
+            "## The herd's diagnostics over training",
+            "",
+            "From each run's metrics.jsonl (docs/rl-core.md): spread = std / |mean| of the "
+            "agent-phase R-hat over the herd; near_min = members within epsilon (5 % of "
+            "|min|) of the minimum, out of m; rank correlation = Spearman's rho between the "
+            "adversary-phase and agent-phase rankings; same worst-k = the fraction of "
+            "iterations whose two phases chose the same worst-k. Cells: the mean over "
+            "iterations of each run, then the mean [95 % interval] over runs (seeds). "
+            "Figure: the mean over seeds per iteration, the band the seeds' range.",
+            "",
+            *herd_diagnostics_markdown(diagnostics),
+            "",
+            "![herd diagnostics](herd_diagnostics.png)",
+            "",
+        ]
+    if "heatmaps.png" in figures:
         parts += [
             "## Figure 3: normalized return over mass (x) and friction (y) coefficients",
             "",
@@ -468,3 +782,10 @@ def _markdown(
         ]
     parts += ["## Runs", "", _runs_markdown(results, out_dir), ""]
     return "\n".join(parts)
+
+
+def _count(items: Iterable[str]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for item in items:
+        counts[item] = counts.get(item, 0) + 1
+    return counts
