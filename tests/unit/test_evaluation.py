@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -45,7 +46,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     yield str(path)
 
 
-def fresh_agent(**kw: object) -> Agent:
+def fresh_agent(**kw: Any) -> Agent:
     config = tiny_config(horizon=30, **kw)
     torch.manual_seed(0)
     policy = build_policy(config)
