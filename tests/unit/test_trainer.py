@@ -33,8 +33,11 @@ def tiny(method: str = "rolah", **kw: object) -> TrainConfig:
 
 
 def flat_params(trainer: HerdTrainer) -> torch.Tensor:
+    """Every parameter and buffer (a linear baseline's coefficients are a buffer), as float64."""
     modules = [trainer.agent, trainer.agent_value, *trainer.herd, *trainer.herd_values]
-    return torch.cat([p.detach().reshape(-1) for m in modules for p in m.parameters()])
+    return torch.cat(
+        [t.detach().reshape(-1).double() for m in modules for t in m.state_dict().values()]
+    )
 
 
 @pytest.mark.parametrize(
@@ -44,6 +47,9 @@ def flat_params(trainer: HerdTrainer) -> torch.Tensor:
         ("rap", 1),
         ("rap-slots", 1),
         ("ppo-rarl", 1),
+        ("rllab-rolah", 1),
+        ("rllab-rap", 1),
+        ("rllab-rarl", 1),
         pytest.param("rolah", 2, marks=pytest.mark.slow, id="rolah-2-processes"),
         pytest.param("rap", 2, marks=pytest.mark.slow, id="rap-2-processes"),
     ],
@@ -54,9 +60,10 @@ def test_stop_and_resume_equals_an_uninterrupted_run(
 ) -> None:
     optimizer = "ppo" if method.startswith("ppo-") else "trpo"
     config = tiny(
-        method.removeprefix("ppo-").removesuffix("-slots"),
+        method.removeprefix("ppo-").removeprefix("rllab-").removesuffix("-slots"),
         rap_batch="slots" if method.endswith("-slots") else "shared",
         optimizer=optimizer,
+        trpo_preset="rllab" if method.startswith("rllab-") else "default",
         ppo_epochs=2,
         num_procs=procs,
         envs_per_adversary=2 * procs,
@@ -71,6 +78,7 @@ def test_stop_and_resume_equals_an_uninterrupted_run(
         first.save_checkpoint(str(tmp_path / "ck.pt"))
     with HerdTrainer.from_checkpoint(str(tmp_path / "ck.pt")) as resumed:
         assert resumed.iteration == 2
+        assert resumed.config.trpo_preset == config.trpo_preset  # recorded in the checkpoint
         resumed.run_iteration()
         metrics = resumed.run_iteration()
         got = flat_params(resumed)

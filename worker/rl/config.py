@@ -21,6 +21,7 @@ METHODS = ("none", "rarl", "rap", "rolah", "rolah-all")
 HERD_METHODS = ("rap", "rolah", "rolah-all")
 """The methods that train a herd of herd_size adversaries."""
 OPTIMIZERS = ("trpo", "ppo")
+TRPO_PRESETS = ("default", "rllab")
 ADVERSARY_PRESETS = ("rarl-paper", "torso", "custom")
 
 # Bounds of the options below, which the CLI and the API derive from them
@@ -123,6 +124,15 @@ class TrainConfig:
     gamma: float = option(0.995, low=0.0, high=1.0, doc="Discount factor.")
     gae_lambda: float = option(0.97, low=0.0, high=1.0, doc="GAE's lambda.")
     max_kl: float = option(0.01, low=1e-6, high=1.0, doc="TRPO's KL step size.")
+    trpo_preset: str = option(
+        "default",
+        choices=TRPO_PRESETS,
+        doc="default: this project's TRPO (CG damping 0.1, Fisher on a 20 % subsample, MLP "
+        "critic, running observation normalization, episodes carried across collections); "
+        "rllab: TRPO as rllab ran it for RARL (damping 1e-5, Fisher on the whole batch, "
+        "LinearFeatureBaseline, raw observations, every collection from a reset), for "
+        "agent and adversaries (docs/rl-core.md, deviations).",
+    )
     ppo_clip: float = option(0.2, low=1e-3, high=1.0, doc="PPO's ratio clip epsilon.")
     ppo_epochs: int = option(10, low=1, high=1000, doc="PPO's epochs over each batch.")
     ppo_minibatch: int = option(64, low=1, high=MAX_BATCH_SIZE, doc="PPO's minibatch size.")
@@ -220,6 +230,11 @@ class TrainConfig:
         }
 
     @property
+    def rllab(self) -> bool:
+        """TRPO as rllab ran it (`trpo_preset="rllab"`)."""
+        return self.trpo_preset == "rllab"
+
+    @property
     def n_adversaries(self) -> int:
         if self.method == "none":
             return 0
@@ -237,7 +252,8 @@ class TrainConfig:
 
     def validate(self) -> TrainConfig:
         """Every option's type and bounds (options.check), then the cross-field checks:
-        a herd for the herd methods, worst_k <= herd_size, the env's body names."""
+        a herd for the herd methods, worst_k <= herd_size, trpo_preset rllab with trpo, the
+        env's body names."""
         check(self, ConfigError)
         if self.method in HERD_METHODS:
             if self.herd_size < 1:
@@ -246,6 +262,10 @@ class TrainConfig:
                 raise ConfigError(
                     "worst_k", f"must be at most herd_size ({self.herd_size}), got {self.worst_k}"
                 )
+        if self.trpo_preset == "rllab" and self.optimizer != "trpo":
+            raise ConfigError(
+                "trpo_preset", f"rllab is a TRPO preset; optimizer is {self.optimizer}"
+            )
         spec = ENV_SPECS[self.env_id]
         if self.adversary != "custom" and self.adversary_bodies:
             raise ConfigError(

@@ -1,4 +1,5 @@
-"""Policies, value functions and the running observation normalizer.
+"""Policies, value functions (an MLP critic, rllab's linear feature baseline) and the
+running observation normalizer.
 
 Every policy in a run (the agent and each adversary of the herd) is a
 `GaussianMLPPolicy`: a tanh MLP giving the mean of a diagonal Gaussian with a
@@ -120,11 +121,101 @@ class ValueMLP(nn.Module):
         return mlp_forward(self.layers, obs).squeeze(-1)
 
 
+def ridge_fit(
+    features: np.ndarray, targets: np.ndarray, reg_coeff: float, tries: int = 5
+) -> tuple[np.ndarray | None, float]:
+    """Ridge regression as rllab's `LinearFeatureBaseline.fit`: (coefficients, reg_coeff used).
+
+    Solves (X^T X + reg I) c = X^T y in float64, with reg multiplied by 10 after each
+    solve that is not finite, `tries` solves in all (rllab: 5). rllab calls `lstsq` on
+    that system; `solve` is used here so that a system singular in float64 (the ridge
+    lost in rounding next to large X^T X entries) counts as not finite instead of
+    getting a minimum-norm answer. (None, last reg) when every try failed.
+    """
+    x = np.asarray(features, dtype=np.float64)
+    y = np.asarray(targets, dtype=np.float64).reshape(-1)
+    gram, rhs = x.T @ x, x.T @ y
+    eye = np.identity(x.shape[1])
+    reg = float(reg_coeff)
+    for i in range(tries):
+        if i:
+            reg *= 10.0
+        try:
+            coeffs = np.linalg.solve(gram + reg * eye, rhs)
+        except np.linalg.LinAlgError:
+            continue
+        if np.all(np.isfinite(coeffs)):
+            return coeffs, reg
+    return None, reg
+
+
+class LinearFeatureBaseline(nn.Module):
+    """rllab's `LinearFeatureBaseline`: V(s, t) linear in hand-made features, fit by ridge.
+
+    Features of a step at episode age t (steps since its episode's reset): the
+    observation clipped to [-10, 10], its square, t/100, (t/100)^2, (t/100)^3 and 1
+    (rllab's `_features`, with its path index as t). `fit` regresses them on the
+    empirical discounted returns (`ridge_fit`, reg_coeff 1e-5); before the first fit
+    every prediction is 0 (rllab's `predict` with no coefficients). The coefficients
+    are a float64 buffer, so they travel in `state_dict()` and checkpoints. It has
+    no parameters: nothing but `fit` changes it.
+    """
+
+    OBS_CLIP = 10.0
+    TIME_SCALE = 100.0
+
+    coeffs: torch.Tensor
+
+    def __init__(self, obs_dim: int, reg_coeff: float = 1e-5) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.reg_coeff = reg_coeff
+        self.register_buffer("coeffs", torch.zeros(2 * obs_dim + 4, dtype=torch.float64))
+        self.last_reg_coeff: float | None = None
+        """The ridge of the last successful fit (None: none yet)."""
+        self.last_fit: tuple[float, float] = (math.nan, math.nan)
+        """MSE to the targets before and after the last fit."""
+
+    def features(self, obs: np.ndarray | torch.Tensor, ages: np.ndarray) -> np.ndarray:
+        """(N, 2 obs_dim + 4) float64 features of N steps."""
+        o = np.asarray(obs, dtype=np.float64).reshape(-1, self.obs_dim)
+        o = np.clip(o, -self.OBS_CLIP, self.OBS_CLIP)
+        t = np.asarray(ages, dtype=np.float64).reshape(-1, 1) / self.TIME_SCALE
+        return np.concatenate([o, o * o, t, t * t, t * t * t, np.ones_like(t)], axis=1)
+
+    def predict(self, obs: np.ndarray | torch.Tensor, ages: np.ndarray) -> np.ndarray:
+        """(N,) float64 values."""
+        return self.features(obs, ages) @ self.coeffs.numpy()
+
+    def fit(
+        self, obs: np.ndarray | torch.Tensor, ages: np.ndarray, returns: np.ndarray | torch.Tensor
+    ) -> tuple[float, float]:
+        """Ridge fit to `returns`: (MSE before, after). Keeps the old coefficients when every
+        solve fails (rllab would keep NaNs)."""
+        x = self.features(obs, ages)
+        y = np.asarray(returns, dtype=np.float64).reshape(-1)
+        before = float(np.mean((x @ self.coeffs.numpy() - y) ** 2))
+        coeffs, reg = ridge_fit(x, y, self.reg_coeff)
+        if coeffs is not None:
+            self.coeffs.copy_(torch.from_numpy(coeffs))
+            self.last_reg_coeff = reg
+        after = float(np.mean((x @ self.coeffs.numpy() - y) ** 2))
+        self.last_fit = (before, after)
+        return self.last_fit
+
+
+Critic = ValueMLP | LinearFeatureBaseline
+"""A policy's value function: the MLP critic (fit by Adam in the optimizer) or rllab's
+linear feature baseline (fit by ridge when its batch is built, as rllab's sampler does)."""
+
+
 class RunningNormalizer:
     """Running mean and variance of observations (parallel-merge update).
 
     Policies see `normalize(obs)`; the statistics are frozen during a
-    collection and updated from its raw observations afterwards.
+    collection and updated from its raw observations afterwards. Never updated
+    and with `clip=math.inf` (`identity`), it passes observations through
+    unchanged (mean 0, 1/sqrt(1 + eps) rounds to 1 in float32).
     """
 
     def __init__(self, dim: int, clip: float = 10.0, eps: float = 1e-8) -> None:
@@ -133,6 +224,11 @@ class RunningNormalizer:
         self.count = 0.0
         self.clip = clip
         self.eps = eps
+
+    @classmethod
+    def identity(cls, dim: int) -> RunningNormalizer:
+        """Raw observations for the policies (rllab's, which normalize nothing)."""
+        return cls(dim, clip=math.inf)
 
     def update(self, batch: np.ndarray) -> None:
         batch = np.asarray(batch, dtype=np.float64).reshape(-1, self.mean.size)

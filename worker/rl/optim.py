@@ -1,4 +1,4 @@
-"""Policy optimizers of the RL core: TRPO (the paper's, rllab's settings) and PPO.
+"""Policy optimizers of the RL core: TRPO (the paper's optimizer) and PPO.
 
 Both take a `PolicyBatch` of one collection, update a `GaussianMLPPolicy` in
 place, fit its `ValueMLP` critic to the returns, and report `UpdateStats`.
@@ -10,13 +10,20 @@ TRPO's Fisher-vector product is analytic for the Gaussian policy
 (`GaussianFisher`): F v = J^T M J v / n, with M = diag(1/sigma^2) on the mean
 and 2 on each log-std, the layer activations cached once per update. Flat
 parameter vectors follow `policy.parameters()` order: log_std comes first.
+
+`TRPOConfig()` is this project's TRPO, stronger than rllab's (CG damping 0.1,
+the Fisher on a 20 % subsample, an MLP critic); `trpo_config(config)` gives
+rllab's settings for `trpo_preset="rllab"` (damping 1e-5, the whole batch),
+where the critic is rllab's `LinearFeatureBaseline`, which the trainer fits
+when it builds the batch (as rllab's sampler does): TRPO then fits nothing
+and reports the baseline's last fit. docs/rl-core.md lists the deviations.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, NamedTuple
 
 import torch
@@ -24,7 +31,14 @@ from torch import Tensor, nn
 from torch.nn.utils import parameters_to_vector
 
 from worker.rl.config import ConfigError, TrainConfig
-from worker.rl.networks import GaussianMLPPolicy, ValueMLP, gaussian_kl, gaussian_log_prob
+from worker.rl.networks import (
+    Critic,
+    GaussianMLPPolicy,
+    LinearFeatureBaseline,
+    ValueMLP,
+    gaussian_kl,
+    gaussian_log_prob,
+)
 
 FVP = Callable[[Tensor], Tensor]
 
@@ -118,14 +132,21 @@ def _value_mse(value_fn: ValueMLP, obs: Tensor, returns: Tensor) -> float:
 
 
 def fit_value_fn(
-    value_fn: ValueMLP,
-    optim: torch.optim.Optimizer,
+    value_fn: Critic,
+    optim: torch.optim.Optimizer | None,
     batch: PolicyBatch,
     epochs: int,
     minibatch: int,
     generator: torch.Generator,
 ) -> tuple[float, float]:
-    """Adam epochs of MSE to the returns on shuffled minibatches: (mse before, after)."""
+    """Adam epochs of MSE to the returns on shuffled minibatches: (mse before, after).
+
+    A `LinearFeatureBaseline` was fit by ridge when its batch was built (its features need
+    the steps' episode ages, `trainer.fit_baseline`): its last fit is returned.
+    """
+    if isinstance(value_fn, LinearFeatureBaseline):
+        return value_fn.last_fit
+    assert optim is not None, "an MLP critic needs its optimizer"
     dtype = _dtype(value_fn)
     obs, returns = batch.obs.to(dtype), batch.returns.to(dtype)
     before = _value_mse(value_fn, obs, returns)
@@ -249,7 +270,8 @@ def conjugate_gradient(fvp: FVP, b: Tensor, iters: int, tol: float = 1e-10) -> T
 
 @dataclass
 class TRPOConfig:
-    """TRPO with rllab's settings; the critic fitted by Adam."""
+    """This project's TRPO (stronger than rllab's: docs/rl-core.md, deviations); the critic
+    fitted by Adam. `RLLAB_TRPO` holds rllab's settings."""
 
     max_kl: float = 0.01
     """Trust region: the accepted step's mean KL(old || new) is at most this."""
@@ -277,19 +299,18 @@ class TRPO:
     algorithm = "trpo"
 
     def __init__(
-        self, policy: GaussianMLPPolicy, value_fn: ValueMLP, cfg: TRPOConfig, seed: int
+        self, policy: GaussianMLPPolicy, value_fn: Critic, cfg: TRPOConfig, seed: int
     ) -> None:
         self.policy, self.value_fn, self.cfg = policy, value_fn, cfg
         self.generator = torch.Generator().manual_seed(seed)
-        self.critic_optim = _adam(value_fn, cfg.vf_lr)
+        self.critic_optim = (
+            None if isinstance(value_fn, LinearFeatureBaseline) else _adam(value_fn, cfg.vf_lr)
+        )
 
     def update(self, batch: PolicyBatch) -> UpdateStats:
         batch = _cast_batch(batch, _dtype(self.policy))
         surr_old, kl, gain, backtracks = self._policy_step(batch)
-        cfg = self.cfg
-        v_before, v_after = fit_value_fn(
-            self.value_fn, self.critic_optim, batch, cfg.vf_epochs, cfg.vf_minibatch, self.generator
-        )
+        v_before, v_after = self._fit_critic(batch)
         return UpdateStats(
             kl=kl,
             entropy=self.policy.entropy().item(),
@@ -298,6 +319,12 @@ class TRPO:
             value_loss=v_after,
             value_loss_before=v_before,
             backtracks=backtracks,
+        )
+
+    def _fit_critic(self, batch: PolicyBatch) -> tuple[float, float]:
+        cfg = self.cfg
+        return fit_value_fn(
+            self.value_fn, self.critic_optim, batch, cfg.vf_epochs, cfg.vf_minibatch, self.generator
         )
 
     def _policy_step(self, batch: PolicyBatch) -> tuple[float, float, float, int]:
@@ -358,14 +385,29 @@ class TRPO:
     def state_dict(self) -> dict[str, Any]:
         return {
             "algorithm": self.algorithm,
-            "critic_optim": self.critic_optim.state_dict(),
+            "critic_optim": None if self.critic_optim is None else self.critic_optim.state_dict(),
             "generator": self.generator.get_state(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         _check_algorithm(state, self.algorithm)
-        self.critic_optim.load_state_dict(state["critic_optim"])
+        if (state["critic_optim"] is None) != (self.critic_optim is None):
+            raise ValueError("state and optimizer disagree on the critic (MLP or linear)")
+        if self.critic_optim is not None:
+            self.critic_optim.load_state_dict(state["critic_optim"])
         self.generator.set_state(state["generator"])
+
+
+RLLAB_TRPO = TRPOConfig(cg_damping=1e-5, fisher_subsample=1.0)
+"""rllab's `ConjugateGradientOptimizer` as its TRPO uses it: reg_coeff 1e-5 on the Hessian
+of the KL, no subsample (subsample_factor 1), 10 CG iterations, backtracking ratio 0.8 over
+15 tries. The vf_* fields go unused: rllab's critic is the linear baseline."""
+
+
+def trpo_config(config: TrainConfig) -> TRPOConfig:
+    """The run's TRPO settings: this project's by default, rllab's for trpo_preset rllab."""
+    base = RLLAB_TRPO if config.rllab else TRPOConfig()
+    return replace(base, max_kl=config.max_kl)
 
 
 # ---------------------------------------------------------------- PPO
@@ -470,11 +512,11 @@ class PPO:
 
 
 def make_optimizer(
-    name: str, policy: GaussianMLPPolicy, value_fn: ValueMLP, config: TrainConfig, seed: int
+    name: str, policy: GaussianMLPPolicy, value_fn: Critic, config: TrainConfig, seed: int
 ) -> TRPO | PPO:
-    """The optimizer `name` ("trpo" or "ppo") with the run's settings."""
+    """The optimizer `name` ("trpo" or "ppo") with the run's settings (`trpo_config`)."""
     if name == "trpo":
-        return TRPO(policy, value_fn, TRPOConfig(max_kl=config.max_kl), seed)
+        return TRPO(policy, value_fn, trpo_config(config), seed)
     if name == "ppo":
         cfg = PPOConfig(
             clip=config.ppo_clip,
@@ -482,5 +524,7 @@ def make_optimizer(
             minibatch=config.ppo_minibatch,
             lr=config.ppo_lr,
         )
+        if not isinstance(value_fn, ValueMLP):
+            raise ConfigError("trpo_preset", "PPO fits an MLP critic, not a linear baseline")
         return PPO(policy, value_fn, cfg, seed)
     raise ConfigError("optimizer", f"one of ['trpo', 'ppo'], got {name!r}")

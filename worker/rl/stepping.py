@@ -3,8 +3,11 @@
 An `EnvSlice` owns env slots (one `MjData` each, with its generator and
 episode counters), keyed by a global env id. Training collections reuse the
 same slots every time, so episodes run on across collections as in SB3 and
-CleanRL and the agent sees whole episodes of length up to H; evaluation
-collections use fresh slots that start with a reset and are dropped after.
+CleanRL and the agent sees whole episodes of length up to H; a `fresh_start`
+training collection (rllab's whole episodes, `trpo_preset="rllab"`) resets
+every slot first instead, drawing the reset noise from the slot's own
+generator; evaluation collections use fresh slots that start with a reset and
+are dropped after.
 
 The steps' random numbers are drawn from each env's generator a window of
 `NOISE_WINDOW` steps at a time: a collection no longer than that draws all
@@ -181,7 +184,13 @@ class EnvSlice:
         for i, p in zip(ids, physics, strict=True):
             if int(i) not in self.slots:
                 self.slots[int(i)] = self._new_slot(req.seed, int(i), p)
-        return [self.slots[int(i)] for i in ids]
+            elif req.fresh_start:
+                self.reset(self.slots[int(i)])
+        slots = [self.slots[int(i)] for i in ids]
+        if req.fresh_start:
+            for slot in slots:
+                slot.member = -1  # a new episode: a DRAW_MEMBER env draws its member anew
+        return slots
 
     def run(self, req: CollectRequest, weights: HerdWeights) -> Rollout:
         return _SliceRun(self, req, _Torchified(weights), self._slots(req)).loop()

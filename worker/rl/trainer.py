@@ -18,6 +18,13 @@ Per iteration:
    rollouts are already a fresh batch.
 4. The observation normalizer takes this iteration's observations.
 
+`trpo_preset="rllab"` runs TRPO as rllab ran it for RARL, for the agent and
+every adversary: rllab's optimizer settings (`optim.trpo_config`), a
+`LinearFeatureBaseline` for every policy (fit by ridge here, when its batch is
+built, as rllab's sampler does; the values for GAE are its predictions from
+before the fit), raw observations (the normalizer stays the identity), and
+every training collection starting each env from a reset (`fresh_start`).
+
 R-hat is `estimators.estimate_return`: reward per step times the
 Kaplan-Meier expected episode length, each member's hazard shrunk toward the
 herd's pooled one (`herd_prior`, kept in checkpoints).
@@ -48,7 +55,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from worker.rl.advantages import compute_gae
+from worker.rl.advantages import compute_gae, discounted_sum
 from worker.rl.checkpoint import build_policy, load_checkpoint, save_checkpoint
 from worker.rl.config import TrainConfig
 from worker.rl.envs import ENV_SPECS, Task
@@ -61,7 +68,7 @@ from worker.rl.estimators import (
     step_ages,
 )
 from worker.rl.herd import adversaries_for_agent, adversaries_to_update, herd_diagnostics
-from worker.rl.networks import RunningNormalizer, ValueMLP
+from worker.rl.networks import Critic, LinearFeatureBaseline, RunningNormalizer, ValueMLP
 from worker.rl.optim import PolicyBatch, UpdateStats, make_optimizer
 from worker.rl.rollout import RolloutEngine, plan_slices
 from worker.rl.trajectories import (
@@ -122,36 +129,67 @@ class IterationMetrics:
 def policy_batch(
     rollout: Rollout,
     actions: np.ndarray,
-    value_fn: ValueMLP,
+    value_fn: Critic,
     sign: float,
     gamma: float,
     lam: float,
 ) -> PolicyBatch:
     """GAE over a rollout's (T, E) trajectories for the policy that took `actions`.
 
-    sign = +1 for the agent, -1 for an adversary (it is trained on -r).
+    sign = +1 for the agent, -1 for an adversary (it is trained on -r). With a
+    `LinearFeatureBaseline` (`trpo_preset="rllab"`) see `aged_batch`; it is not fit here.
+    """
+    return aged_batch(rollout, actions, value_fn, sign, gamma, lam)[0]
+
+
+def aged_batch(
+    rollout: Rollout,
+    actions: np.ndarray,
+    value_fn: Critic,
+    sign: float,
+    gamma: float,
+    lam: float,
+) -> tuple[PolicyBatch, np.ndarray]:
+    """`policy_batch` and each row's episode age ((T * E,), `estimators.step_ages`).
+
+    MLP critic: the returns are GAE's (advantages + values), a truncation at H and
+    the cut at the collection's end both bootstrapped with V(s').
+
+    Linear baseline (rllab's): values are its predictions at (s, age); as in rllab's
+    sampler a path that reaches H ends there (value 0 after it: the time features
+    carry the horizon), only the cut at the collection's end is bootstrapped, with
+    the baseline at (s', age + 1); the returns (its regression targets) are the
+    empirical discounted returns, the cut's bootstrap included.
     """
     assert rollout.obs is not None and rollout.rewards is not None
     assert rollout.terminated is not None and rollout.truncated is not None
     assert rollout.final_obs is not None
     T, E = rollout.rewards.shape
     obs = torch.from_numpy(rollout.normalized(rollout.obs))
-    with torch.no_grad():
-        values = value_fn(obs).numpy().astype(np.float64)
+    ages = step_ages(rollout)
+    linear = isinstance(value_fn, LinearFeatureBaseline)
+    values = _values(value_fn, obs, ages)
     next_values = np.zeros_like(values)
     next_values[:-1] = values[1:]
-    bootstrap = rollout.truncated & ~rollout.terminated
-    bootstrap[-1] = ~rollout.terminated[-1]
+    if linear:
+        ends_at_zero = rollout.terminated | rollout.truncated
+        bootstrap = np.zeros_like(ends_at_zero)
+        bootstrap[-1] = ~ends_at_zero[-1]
+    else:
+        ends_at_zero = rollout.terminated
+        bootstrap = rollout.truncated & ~rollout.terminated
+        bootstrap[-1] = ~rollout.terminated[-1]
     if bootstrap.any():
         final = torch.from_numpy(rollout.normalized(rollout.final_obs[bootstrap]))
-        with torch.no_grad():
-            next_values[bootstrap] = value_fn(final).numpy()
+        next_values[bootstrap] = _values(value_fn, final, ages[bootstrap] + 1)
     episode_end = rollout.terminated | rollout.truncated
     episode_end[-1] = True
-    adv, ret = compute_gae(
-        sign * rollout.rewards, values, next_values, rollout.terminated, episode_end, gamma, lam
-    )
-    return PolicyBatch(
+    rewards = sign * rollout.rewards
+    adv, ret = compute_gae(rewards, values, next_values, ends_at_zero, episode_end, gamma, lam)
+    if linear:
+        tail = np.where(bootstrap, gamma * next_values, 0.0)
+        ret = discounted_sum(rewards + tail, gamma, episode_end).astype(np.float32)
+    batch = PolicyBatch(
         obs=obs.reshape(T * E, -1),
         actions=torch.from_numpy(np.ascontiguousarray(actions, dtype=np.float32)).reshape(
             T * E, -1
@@ -159,10 +197,19 @@ def policy_batch(
         advantages=torch.from_numpy(np.ascontiguousarray(adv, dtype=np.float32)).reshape(-1),
         returns=torch.from_numpy(np.ascontiguousarray(ret, dtype=np.float32)).reshape(-1),
     )
+    return batch, ages.reshape(-1)
+
+
+def _values(value_fn: Critic, obs: torch.Tensor, ages: np.ndarray) -> np.ndarray:
+    """The critic's values (float64) of states at their episode ages."""
+    if isinstance(value_fn, LinearFeatureBaseline):
+        return value_fn.predict(obs.numpy(), ages).reshape(ages.shape)
+    with torch.no_grad():
+        return value_fn(obs).numpy().astype(np.float64)
 
 
 def member_batch(
-    rollout: Rollout, member: int, value_fn: ValueMLP, gamma: float, lam: float
+    rollout: Rollout, member: int, value_fn: Critic, gamma: float, lam: float
 ) -> PolicyBatch:
     """A herd member's update batch from a shared RAP batch: the steps it acted on.
 
@@ -172,13 +219,32 @@ def member_batch(
     GAE's recursion stops at every episode end, and an episode's bootstrap value
     V(s') is taken with the same member's critic.
     """
+    return aged_member_batch(rollout, member, value_fn, gamma, lam)[0]
+
+
+def aged_member_batch(
+    rollout: Rollout, member: int, value_fn: Critic, gamma: float, lam: float
+) -> tuple[PolicyBatch, np.ndarray]:
+    """`member_batch` and its rows' episode ages."""
     assert rollout.members is not None and rollout.adversary_actions is not None
     mine = rollout.members == member
     part = rollout.select(np.flatnonzero(mine.any(axis=0)))
     assert part.members is not None and part.adversary_actions is not None
-    batch = policy_batch(part, part.adversary_actions, value_fn, -1.0, gamma, lam)
-    keep = torch.from_numpy(np.flatnonzero((part.members == member).reshape(-1)))
-    return PolicyBatch(*(t[keep] for t in batch))
+    batch, ages = aged_batch(part, part.adversary_actions, value_fn, -1.0, gamma, lam)
+    keep = np.flatnonzero((part.members == member).reshape(-1))
+    return _rows(batch, keep), ages[keep]
+
+
+def _rows(batch: PolicyBatch, idx: np.ndarray) -> PolicyBatch:
+    rows = torch.from_numpy(idx)
+    return PolicyBatch(*(t[rows] for t in batch))
+
+
+def fit_baseline(value_fn: Critic, batch: PolicyBatch, ages: np.ndarray) -> None:
+    """Fit a linear baseline to the batch's returns (rllab fits it with the batch, after the
+    advantages took its old predictions); an MLP critic is the optimizer's to fit."""
+    if isinstance(value_fn, LinearFeatureBaseline):
+        value_fn.fit(batch.obs.numpy(), ages, batch.returns.numpy())
 
 
 @contextlib.contextmanager
@@ -192,11 +258,13 @@ def torch_threads(n: int) -> Iterator[None]:
         torch.set_num_threads(old)
 
 
-def _subsample(batch: PolicyBatch, n: int, rng: np.random.Generator) -> PolicyBatch:
+def _subsample(
+    batch: PolicyBatch, ages: np.ndarray, n: int, rng: np.random.Generator
+) -> tuple[PolicyBatch, np.ndarray]:
     if n >= len(batch.obs):
-        return batch
-    idx = torch.from_numpy(np.sort(rng.choice(len(batch.obs), size=n, replace=False)))
-    return PolicyBatch(*(t[idx] for t in batch))
+        return batch, ages
+    idx = np.sort(rng.choice(len(batch.obs), size=n, replace=False))
+    return _rows(batch, idx), ages[idx]
 
 
 def _before_member_draws(archive: dict[str, Any]) -> bool:
@@ -229,15 +297,19 @@ class HerdTrainer:
         with torch.random.fork_rng():  # seeded initial weights, the caller's RNG untouched
             torch.manual_seed(c.seed)
             self.agent = build_policy(c)
-            self.agent_value = ValueMLP(self.task.obs_dim, c.hidden_sizes)
+            self.agent_value = self._critic()
             self.herd = [build_policy(c, adversary=True) for _ in range(c.n_adversaries)]
-            self.herd_values = [ValueMLP(self.task.obs_dim, c.hidden_sizes) for _ in self.herd]
+            self.herd_values = [self._critic() for _ in self.herd]
         self.agent_opt = make_optimizer(c.optimizer, self.agent, self.agent_value, c, c.seed)
         self.herd_opts = [
             make_optimizer(c.optimizer, p, v, c, c.seed + 1 + i)
             for i, (p, v) in enumerate(zip(self.herd, self.herd_values, strict=True))
         ]
-        self.normalizer = RunningNormalizer(self.task.obs_dim)
+        self.normalizer = (
+            RunningNormalizer.identity(self.task.obs_dim)
+            if c.rllab
+            else RunningNormalizer(self.task.obs_dim)
+        )
         self.rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([c.seed, 1])))
         self.iteration = 0
         self.env_steps = 0
@@ -251,6 +323,13 @@ class HerdTrainer:
         self.engine = RolloutEngine(c.env_id, self.bodies, bound, procs)
         # The rollout processes idle during updates: the updates may use their cores.
         self.update_threads = self.engine.num_procs
+
+    def _critic(self) -> Critic:
+        """A policy's value function: rllab's linear baseline under trpo_preset rllab."""
+        c = self.config
+        if c.rllab:
+            return LinearFeatureBaseline(self.task.obs_dim)
+        return ValueMLP(self.task.obs_dim, c.hidden_sizes)
 
     # -- env layout ---------------------------------------------------------
 
@@ -273,6 +352,7 @@ class HerdTrainer:
             n_steps=math.ceil(steps_per_group / e),
             horizon=self.config.horizon,
             env_ids=ids,
+            fresh_start=self.config.rllab,
         )
 
     def _agent_phase_groups(self) -> list[int]:
@@ -302,8 +382,9 @@ class HerdTrainer:
         else:
             before, updated, adv_stats = self._adversary_phase(timings, observations)
             metrics = self._agent_phase(timings, observations, before, updated, adv_stats)
-        for obs in observations:
-            self.normalizer.update(obs)
+        if not self.config.rllab:  # rllab's policies see raw observations
+            for obs in observations:
+                self.normalizer.update(obs)
         self.iteration += 1
         metrics.wall_time_s = time.perf_counter() - start
         self.elapsed_s += metrics.wall_time_s
@@ -340,9 +421,10 @@ class HerdTrainer:
     def _update_adversary(self, j: int, part: Rollout) -> UpdateStats:
         c = self.config
         assert part.adversary_actions is not None
-        batch = policy_batch(
+        batch, ages = aged_batch(
             part, part.adversary_actions, self.herd_values[j], -1.0, c.gamma, c.gae_lambda
         )
+        fit_baseline(self.herd_values[j], batch, ages)
         return self.herd_opts[j].update(batch)
 
     def _estimates(
@@ -445,9 +527,12 @@ class HerdTrainer:
         c = self.config
         t = time.perf_counter()
         assert part.agent_actions is not None
-        batch = policy_batch(part, part.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda)
+        batch, ages = aged_batch(
+            part, part.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda
+        )
         if c.method == "rap":
-            batch = _subsample(batch, c.batch_size, self.rng)
+            batch, ages = _subsample(batch, ages, c.batch_size, self.rng)
+        fit_baseline(self.agent_value, batch, ages)
         with torch_threads(self.update_threads):
             stats = self.agent_opt.update(batch)
         timings["update"] += time.perf_counter() - t
@@ -471,6 +556,7 @@ class HerdTrainer:
             n_steps=math.ceil(c.batch_size / n),
             horizon=c.horizon,
             env_ids=np.arange(n),
+            fresh_start=c.rllab,
         )
 
     def _rap_layout(self) -> list[np.ndarray]:
@@ -508,15 +594,11 @@ class HerdTrainer:
         acted = [int(j) for j in np.flatnonzero(counts)]
         t = time.perf_counter()
         with torch_threads(self.update_threads):
-            adv_stats = [
-                self.herd_opts[j].update(
-                    member_batch(rollout, j, self.herd_values[j], c.gamma, c.gae_lambda)
-                )
-                for j in acted
-            ]
-            batch = policy_batch(
+            adv_stats = [self._update_member(rollout, j) for j in acted]
+            batch, ages = aged_batch(
                 rollout, rollout.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda
             )
+            fit_baseline(self.agent_value, batch, ages)
             stats = self.agent_opt.update(batch)
         timings["update"] += time.perf_counter() - t
         self.agent_steps += len(batch.obs)
@@ -549,6 +631,12 @@ class HerdTrainer:
             update_s=timings["update"],
             extra={"rap_batch": "shared", "member_steps": counts.tolist()},
         )
+
+    def _update_member(self, rollout: Rollout, j: int) -> UpdateStats:
+        c = self.config
+        batch, ages = aged_member_batch(rollout, j, self.herd_values[j], c.gamma, c.gae_lambda)
+        fit_baseline(self.herd_values[j], batch, ages)
+        return self.herd_opts[j].update(batch)
 
     def _member_estimates(self, rollout: Rollout) -> tuple[list[float], list[float | None]]:
         """Each member's R-hat on the steps it acted on (`estimators.member_return`), shrunk
