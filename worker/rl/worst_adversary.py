@@ -2,7 +2,8 @@
 
 Each seed s builds an adversary as the run built its herd (GaussianMLPPolicy
 with the run's hidden sizes and adversary dimension, a ValueMLP critic, the
-run's optimizer via `make_optimizer`), torch-seeded with `seed + s`. All seeds
+run's optimizer via `make_optimizer`, with the default TRPO settings even for
+a run trained with `trpo_preset rllab`), torch-seeded with `seed + s`. All seeds
 train together: each is one member of a herd, so one persistent collection
 per iteration (`batch` env steps per seed, the engine running the herd as a
 stacked forward) feeds every seed's update on -r, as the trainer's adversary
@@ -27,6 +28,7 @@ returns; `worst_return` (the strongest seed's) is the herd gap's reference.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -131,6 +133,9 @@ class WorstAdversaryTrainer:
     ) -> None:
         c = ev.config
         self.ev, self.config = ev, c
+        # The attack is the same for every run it tests: the default TRPO with an MLP
+        # critic, even against an agent trained with the rllab preset (docs/evaluation.md).
+        attack = dataclasses.replace(c, trpo_preset="default")
         self.rule = rule or StopRule.from_spec(ev.spec)
         self.seeds = [ev.spec.seed + s for s in range(n_seeds)]
         self.herd: list[GaussianMLPPolicy] = []
@@ -142,7 +147,7 @@ class WorstAdversaryTrainer:
             value = ValueMLP(policy.obs_dim, c.hidden_sizes)
             self.herd.append(policy)
             self.values.append(value)
-            self.opts.append(make_optimizer(c.optimizer, policy, value, c, seed))
+            self.opts.append(make_optimizer(c.optimizer, policy, value, attack, seed))
         self.e = c.envs_per_adversary
         self.n_steps = math.ceil(batch_size / self.e)
         self.curves: list[list[float]] = [[] for _ in self.seeds]
