@@ -7,7 +7,7 @@ holds a running job with a metric, two checkpoints, two artifacts (one the
 replay's recording) and a worker, so small ids reach real rows and files.
 
 Excluded: no operation of the schema. Not in it, so not fuzzed: the live view's
-websocket relay (OpenAPI cannot describe websockets; tests/unit/test_live_proxy.py
+websocket relay (OpenAPI cannot describe websockets; tests/integration/test_live_proxy.py
 covers it) and two `include_in_schema=False` routes (/jobs/ID/live redirect,
 /jobs/ID/replay/rollout.viser). Hypothesis runs derandomized with a fixed
 example budget, so CI sees the same requests every run (~1,600 in 30-45 s).

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 import torch
 
+from tests.helpers.configs import tiny_config
+from tests.helpers.learning import assert_learns, learning_config
 from worker.rl import stepping
 from worker.rl.checkpoint import save_checkpoint
 from worker.rl.config import TrainConfig
@@ -193,22 +195,9 @@ def test_member_return_uses_only_the_members_steps() -> None:
 # -- the trainer ---------------------------------------------------------------
 
 
-def tiny_rap(**kw: object) -> TrainConfig:
-    base: dict[str, object] = dict(
-        env_id="Hopper-v5",
-        method="rap",
-        herd_size=3,
-        worst_k=1,
-        iterations=4,
-        batch_size=300,
-        adversary_batch_size=150,
-        envs_per_adversary=2,
-        hidden_sizes=(16, 16),
-        num_procs=1,
-        seed=5,
-    )
-    base.update(kw)
-    return TrainConfig(**base)  # type: ignore[arg-type]
+def tiny_rap(**kw: Any) -> TrainConfig:
+    base = dict(herd_size=3, batch_size=300, adversary_batch_size=150, horizon=1000, seed=5)
+    return tiny_config("rap", **{**base, "checkpoint_interval": 10, **kw})
 
 
 def _time_slice(r: Rollout, t0: int, t1: int, e: int) -> Rollout:
@@ -333,22 +322,7 @@ def test_a_member_without_steps_gets_the_batchs_estimate_and_no_update() -> None
 
 
 def test_a_short_rap_run_learns() -> None:
-    config = TrainConfig(
-        method="rap",
-        herd_size=3,
-        worst_k=1,
-        iterations=10,
-        batch_size=2000,
-        envs_per_adversary=2,
-        hidden_sizes=(64, 64),
-        num_procs=1,
-        seed=0,
-    )
-    with HerdTrainer(config) as trainer:
-        returns = [trainer.run_iteration().undisturbed_return for _ in range(10)]
-    assert returns[0] is not None and returns[-1] is not None
-    first, last = returns[0], float(np.mean(returns[-2:]))  # type: ignore[arg-type]
-    assert last > 3 * first, returns
+    assert_learns(learning_config("rap", herd_size=3, envs_per_adversary=2))
 
 
 def test_a_rap_checkpoint_from_before_the_draws_resumes_on_slots(tmp_path: Path) -> None:

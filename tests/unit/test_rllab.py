@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.helpers.learning import assert_learns, learning_config
 from worker.rl.config import ConfigError, TrainConfig
 from worker.rl.estimators import step_ages
 from worker.rl.networks import GaussianMLPPolicy, LinearFeatureBaseline, ValueMLP, ridge_fit
@@ -251,21 +252,7 @@ def test_the_normalizer_stays_the_identity() -> None:
 
 
 def test_short_hopper_run_improves_the_return_with_rllabs_trpo() -> None:
-    config = TrainConfig(
-        method="none",
-        iterations=10,
-        batch_size=2000,
-        envs_per_adversary=4,
-        hidden_sizes=(64, 64),
-        num_procs=1,
-        seed=0,
-        trpo_preset="rllab",
-    )
-    with HerdTrainer(config) as trainer:
-        returns = [trainer.run_iteration().undisturbed_return for _ in range(10)]
-    assert returns[0] is not None and returns[-1] is not None
-    first, last = returns[0], float(np.mean(returns[-2:]))  # type: ignore[arg-type]
-    assert last > 3 * first, returns
+    assert_learns(learning_config("none", trpo_preset="rllab"))
 
 
 def test_trpo_with_a_linear_baseline_saves_no_critic_optimizer() -> None:

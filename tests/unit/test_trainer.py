@@ -4,32 +4,23 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import torch
 
+from tests.helpers.configs import tiny_config
+from tests.helpers.learning import assert_learns, learning_config
 from worker.rl.checkpoint import CheckpointError, load_agent, load_checkpoint, load_herd
 from worker.rl.config import ConfigError, TrainConfig
 from worker.rl.trainer import HerdTrainer
 
 
-def tiny(method: str = "rolah", **kw: object) -> TrainConfig:
-    base = dict(
-        env_id="Hopper-v5",
-        method=method,
-        herd_size=3,
-        worst_k=1,
-        iterations=4,
-        batch_size=300,
-        adversary_batch_size=150,
-        envs_per_adversary=2,
-        hidden_sizes=(16, 16),
-        num_procs=1,
-        seed=5,
-    )
-    base.update(kw)
-    return TrainConfig(**base)  # type: ignore[arg-type]
+def tiny(method: str = "rolah", **kw: Any) -> TrainConfig:
+    """This module's tiny run: a herd of 3, whole 1,000-step episodes, seed 5."""
+    base = dict(herd_size=3, batch_size=300, adversary_batch_size=150, horizon=1000, seed=5)
+    return tiny_config(method, **{**base, "checkpoint_interval": 10, **kw})
 
 
 def flat_params(trainer: HerdTrainer) -> torch.Tensor:
@@ -87,20 +78,7 @@ def test_stop_and_resume_equals_an_uninterrupted_run(
 
 
 def test_short_hopper_run_improves_the_return() -> None:
-    config = TrainConfig(
-        method="none",
-        iterations=10,
-        batch_size=2000,
-        envs_per_adversary=4,
-        hidden_sizes=(64, 64),
-        num_procs=1,
-        seed=0,
-    )
-    with HerdTrainer(config) as trainer:
-        returns = [trainer.run_iteration().undisturbed_return for _ in range(10)]
-    assert returns[0] is not None and returns[-1] is not None
-    first, last = returns[0], float(np.mean(returns[-2:]))  # type: ignore[arg-type]
-    assert last > 3 * first, returns
+    assert_learns(learning_config("none"))
 
 
 def test_rolah_metrics_follow_the_worst_k(tmp_path: Path) -> None:

@@ -495,32 +495,21 @@ class HerdTrainer:
         undisturbed = self._alone_estimate(rollout, cols[self.m]) if tracked else None
         ended = part.completed_returns()
         worst_k = chosen if c.method in ("rolah", "rolah-all") else []
-        return IterationMetrics(
-            iteration=self.iteration + 1,
-            env_steps=self.env_steps,
-            agent_steps=self.agent_steps,
-            wall_time_s=0.0,
-            elapsed_s=0.0,
+        return self._metrics(
+            stats,
+            adv_stats,
+            timings,
+            ended,
             undisturbed_return=undisturbed,
-            episode_return=float(np.mean(ended)) if ended else None,
             adversary_returns=after,
             adversary_returns_before=before,
             adversary_return_errors=errors,
             herd=herd_diagnostics(before, after, c.k) if c.method != "none" else {},
             agent_batch=c.agent_batch if worst_k else "none",
-            adversary=c.adversary_setting(),
             worst_k=worst_k,
             worst_k_mean=float(np.mean([after[i] for i in worst_k])) if worst_k else None,
             updated_adversaries=updated,
             agent_adversaries=chosen,
-            kl=stats.kl,
-            entropy=stats.entropy,
-            policy_loss=stats.policy_loss,
-            value_loss=stats.value_loss,
-            surrogate_gain=stats.surrogate_gain,
-            adversary_kl=float(np.mean([s.kl for s in adv_stats])) if adv_stats else None,
-            collect_s=timings["collect"],
-            update_s=timings["update"],
         )
 
     def _update_agent(self, part: Rollout, timings: dict[str, float]) -> tuple[UpdateStats, int]:
@@ -603,32 +592,21 @@ class HerdTrainer:
         timings["update"] += time.perf_counter() - t
         self.agent_steps += len(batch.obs)
         ended = rollout.completed_returns()
-        return IterationMetrics(
-            iteration=self.iteration + 1,
-            env_steps=self.env_steps,
-            agent_steps=self.agent_steps,
-            wall_time_s=0.0,
-            elapsed_s=0.0,
+        return self._metrics(
+            stats,
+            adv_stats,
+            timings,
+            ended,
             undisturbed_return=undisturbed,
-            episode_return=float(np.mean(ended)) if ended else None,
             adversary_returns=returns,
             adversary_returns_before=list(returns),  # one batch: taken before the updates
             adversary_return_errors=errors,
             herd=herd_diagnostics([], returns, c.k),  # one ranking: no rank stability
             agent_batch="none",
-            adversary=c.adversary_setting(),
             worst_k=[],
             worst_k_mean=None,
             updated_adversaries=acted,
             agent_adversaries=list(range(self.m)),
-            kl=stats.kl,
-            entropy=stats.entropy,
-            policy_loss=stats.policy_loss,
-            value_loss=stats.value_loss,
-            surrogate_gain=stats.surrogate_gain,
-            adversary_kl=float(np.mean([s.kl for s in adv_stats])) if adv_stats else None,
-            collect_s=timings["collect"],
-            update_s=timings["update"],
             extra={"rap_batch": "shared", "member_steps": counts.tolist()},
         )
 
@@ -657,6 +635,34 @@ class HerdTrainer:
                 None if value is None else member_jackknife_error(rollout, j, H, prior, ages)
             )
         return values, errors
+
+    def _metrics(
+        self,
+        stats: UpdateStats,
+        adv_stats: list[UpdateStats],
+        timings: dict[str, float],
+        ended: list[float],
+        **fields: Any,
+    ) -> IterationMetrics:
+        """The iteration's record: what every method fills alike, and its own `fields`."""
+        return IterationMetrics(
+            iteration=self.iteration + 1,
+            env_steps=self.env_steps,
+            agent_steps=self.agent_steps,
+            wall_time_s=0.0,
+            elapsed_s=0.0,
+            episode_return=float(np.mean(ended)) if ended else None,
+            adversary=self.config.adversary_setting(),
+            kl=stats.kl,
+            entropy=stats.entropy,
+            policy_loss=stats.policy_loss,
+            value_loss=stats.value_loss,
+            surrogate_gain=stats.surrogate_gain,
+            adversary_kl=float(np.mean([s.kl for s in adv_stats])) if adv_stats else None,
+            collect_s=timings["collect"],
+            update_s=timings["update"],
+            **fields,
+        )
 
     # -- checkpoints ------------------------------------------------------------
 

@@ -14,28 +14,16 @@ import mujoco
 import numpy as np
 import pytest
 
+from tests.helpers.configs import tiny_config
 from worker.live.panels import Curves, DiagnosticCurves, diagnostics_markdown, ranking_markdown
 from worker.live.render import FrameRenderer, use_headless_gl, write_mp4
 from worker.live.rollout import Snapshot, play
 from worker.live.scene import geom_mesh, visible_geoms
 from worker.live.view import LiveOptions, LiveView
-from worker.rl.config import TrainConfig
 from worker.rl.envs import build_model
 from worker.rl.trainer import HerdTrainer
 
-TINY = TrainConfig(
-    env_id="Hopper-v5",
-    method="rolah",
-    herd_size=3,
-    worst_k=1,
-    iterations=3,
-    batch_size=200,
-    adversary_batch_size=100,
-    envs_per_adversary=2,
-    horizon=100,
-    hidden_sizes=(16, 16),
-    num_procs=1,
-)
+TINY = tiny_config(herd_size=3, iterations=3, checkpoint_interval=10)
 
 
 @pytest.fixture(scope="module")

@@ -12,26 +12,14 @@ from server import jobqueue
 from server.db import Database, upgrade
 from server.models import Job
 from server.settings import Settings
+from tests.helpers.configs import tiny_config
 from worker.context import JobContext
 from worker.live.job import JobLiveView, NoLiveView, live_view
 from worker.live.process import LiveProcess
 from worker.live.view import LiveOptions
-from worker.rl.config import TrainConfig
 from worker.rl.trainer import HerdTrainer
 
-TINY = TrainConfig(
-    env_id="Hopper-v5",
-    method="rolah",
-    herd_size=2,
-    worst_k=1,
-    iterations=2,
-    batch_size=200,
-    adversary_batch_size=100,
-    envs_per_adversary=2,
-    horizon=100,
-    hidden_sizes=(16, 16),
-    num_procs=1,
-)
+TINY = tiny_config(iterations=2, checkpoint_interval=10)
 
 
 @pytest.fixture
