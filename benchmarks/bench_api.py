@@ -25,18 +25,9 @@ from pathlib import Path
 
 import httpx
 
-TINY = {
-    "env_id": "Hopper-v5",
-    "herd_size": 2,
-    "worst_k": 1,
-    "iterations": 4,
-    "batch_size": 200,
-    "adversary_batch_size": 100,
-    "envs_per_adversary": 2,
-    "horizon": 100,
-    "hidden_sizes": [16, 16],
-    "checkpoint_interval": 1,
-}
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from tests.helpers.configs import TINY_TRAIN  # the tests' tiny run
 
 
 def free_port() -> int:
@@ -89,7 +80,7 @@ def _client_loop(
     with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}) as c:
         while time.monotonic() < until:
             t0 = time.perf_counter()
-            r = c.post("/api/v1/jobs", json={"kind": "train", "config": TINY})
+            r = c.post("/api/v1/jobs", json={"kind": "train", "config": TINY_TRAIN})
             t1 = time.perf_counter()
             if r.status_code != 201:
                 errors.append(f"submit {r.status_code}")

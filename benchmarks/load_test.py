@@ -32,7 +32,8 @@ from typing import Any
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from benchmarks.bench_api import TINY, percentile, start_api
+from benchmarks.bench_api import percentile, start_api
+from tests.helpers.configs import TINY_TRAIN
 
 HEARTBEATS_PER_JOB = 3
 METRICS_PER_JOB = 2
@@ -74,7 +75,7 @@ def client_loop(base: str, token: str, until: float, tally: Tally) -> None:
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=base, headers=headers, timeout=60) as c:
         while time.monotonic() < until:
-            body = {"kind": "train", "config": TINY}
+            body = {"kind": "train", "config": TINY_TRAIN}
             r = _timed(tally, "submit", c.post, "/api/v1/jobs", json=body)
             if r is None or r.status_code != 201:
                 continue

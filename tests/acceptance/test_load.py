@@ -12,8 +12,8 @@ import threading
 import httpx
 import pytest
 
-from benchmarks.bench_api import TINY
 from benchmarks.load_test import run_load
+from tests.helpers.configs import TINY_TRAIN
 from tests.helpers.service import start_service, stop_service
 
 
@@ -39,7 +39,7 @@ def test_fifty_concurrent_identical_posts_over_http_create_one_job(tmp_path, fig
     one 201, 49 replays of the same job, one row; the key with another body is 422."""
     service = start_service(tmp_path / "data", tmp_path / "serve.log", workers=0)
     try:
-        body = {"kind": "train", "config": {**TINY, "iterations": 3}}
+        body = {"kind": "train", "config": {**TINY_TRAIN, "iterations": 3}}
         headers = {"Idempotency-Key": "fifty"}
         barrier = threading.Barrier(50)
         responses: list[httpx.Response] = []

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.helpers.configs import tiny_config
 from tests.helpers.learning import assert_learns, learning_config
 from worker.rl.config import ConfigError, TrainConfig
 from worker.rl.estimators import step_ages
@@ -22,21 +23,9 @@ OBS_DIM = 5
 
 
 def tiny(method: str = "rolah", **kw: Any) -> TrainConfig:
-    base: dict[str, Any] = dict(
-        env_id="Hopper-v5",
-        method=method,
-        herd_size=3,
-        worst_k=1,
-        batch_size=300,
-        adversary_batch_size=150,
-        envs_per_adversary=2,
-        hidden_sizes=(16, 16),
-        num_procs=1,
-        seed=5,
-        trpo_preset="rllab",
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    """test_trainer's tiny run under the rllab preset."""
+    base = dict(herd_size=3, batch_size=300, adversary_batch_size=150, horizon=1000, seed=5)
+    return tiny_config(method, **{**base, "trpo_preset": "rllab", **kw})
 
 
 def _design(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
