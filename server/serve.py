@@ -47,9 +47,24 @@ def default_workers() -> int:
     return max(1, (os.cpu_count() or 2) // 2)
 
 
+def usable_cores() -> int:
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+def cores_per_worker(settings: Settings, workers: int) -> int:
+    """Each worker's share of the machine: --worker-cores, else the cores / workers."""
+    return settings.worker_cores or max(1, usable_cores() // max(1, workers))
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rolah serve", description="Run the API and worker processes.")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default: cores/2)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes (default: cores/2); the cores are divided among them, so each "
+        "job's rollout processes and updates use cores / workers (--worker-cores sets it)",
+    )
     FLAGS.update(add_setting_flags(p, list(SETTING_FLAGS)))
     p.add_argument("--grace", type=float, default=10.0, help="seconds workers get to stop")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -73,6 +88,7 @@ class Supervisor:
         env["ROLAH_DATA_DIR"] = str(self.settings.data_dir.resolve())
         env["ROLAH_DATABASE_URL"] = self.settings.resolved_database_url
         env["ROLAH_PARENT_PID"] = str(os.getpid())
+        env["ROLAH_WORKER_CORES"] = str(cores_per_worker(self.settings, self.count))
         env.setdefault("OMP_NUM_THREADS", "1")  # workers share the cores: one torch thread each
         return env
 

@@ -27,6 +27,10 @@ class Settings(BaseSettings):
     port: int = Field(default=8000, ge=0, le=65535)
     token: str | None = None
     """Bearer token; default: generated at first start into `<data_dir>/token`."""
+    worker_cores: int = Field(default=0, ge=0, le=256)
+    """CPU cores one worker's job uses: its rollout processes and its update threads.
+    0: every core this process may use; `rolah serve` gives each of its workers
+    cores / workers (docs/service.md, "Workers and cores")."""
     lease_s: float = Field(default=30.0, gt=0)
     """A claimed job's lease; a worker renews it every lease_s / 3."""
     reaper_interval_s: float = Field(default=5.0, gt=0)
@@ -113,6 +117,12 @@ SETTING_FLAGS: dict[str, tuple[str, type, str]] = {
     "cancel_grace_s": ("--cancel-grace", float, "seconds before a cancel is forced"),
     "keep_checkpoints": ("--keep-checkpoints", int, "checkpoints kept per job (0: all)"),
     "data_quota_mb": ("--data-quota-mb", int, "MB of checkpoints + artifacts in all (0: none)"),
+    "worker_cores": (
+        "--worker-cores",
+        int,
+        "cores each worker's job uses for rollouts and updates (ROLAH_WORKER_CORES; "
+        "0: rolah serve divides the cores by --workers, rolah worker takes them all)",
+    ),
 }
 
 

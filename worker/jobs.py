@@ -39,10 +39,16 @@ def run_job(ctx: JobContext) -> dict[str, Any]:
 # --- training ---------------------------------------------------------------------------
 
 
+def job_cores(ctx: JobContext) -> int:
+    """The cores this worker's job may use (ROLAH_WORKER_CORES; 0: all this process may)."""
+    return ctx.settings.worker_cores or max(1, len(os.sched_getaffinity(0)))
+
+
 def run_train(ctx: JobContext) -> dict[str, Any]:
     from worker.rl.config import TrainConfig
 
-    config = TrainConfig.from_dict({**ctx.job.spec, "num_procs": 1}).validate()
+    cores = job_cores(ctx)
+    config = TrainConfig.from_dict({**ctx.job.spec, "num_procs": cores}).validate()
     remove_unregistered_checkpoints(ctx)
     latest = jobqueue.latest_checkpoint_row(ctx.db, ctx.job.id)
     path = None if latest is None else _verified_checkpoint(ctx, latest)
@@ -52,7 +58,7 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
         if path is None:
             trainer = HerdTrainer(config)
         else:
-            trainer = HerdTrainer.from_checkpoint(str(path), num_procs=1)
+            trainer = HerdTrainer.from_checkpoint(str(path), num_procs=cores)
     from worker.live.job import live_view, save_artifacts
 
     last: dict[str, Any] = {}
@@ -69,7 +75,12 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
             if iteration % config.checkpoint_interval == 0 or iteration >= config.iterations:
                 save_checkpoint(ctx, trainer.save_checkpoint, iteration)
         save_artifacts(ctx, live, trainer)
-    return {"iterations": trainer.iteration, "resumed_from": resumed_from, "last_metrics": last}
+    return {
+        "iterations": trainer.iteration,
+        "resumed_from": resumed_from,
+        "num_procs": trainer.engine.num_procs,
+        "last_metrics": last,
+    }
 
 
 def remove_unregistered_checkpoints(ctx: JobContext) -> list[str]:
@@ -134,7 +145,7 @@ def run_evaluate(ctx: JobContext) -> dict[str, Any]:
 
     spec = ctx.job.spec
     path = _checkpoint_by_id(ctx, int(spec["checkpoint_id"]))
-    tests = {**spec["tests"], "num_procs": 1}
+    tests = {**spec["tests"], "num_procs": job_cores(ctx)}
     if spec.get("cross_herd_checkpoint_id") is not None:
         tests["cross_herd"] = str(_checkpoint_by_id(ctx, int(spec["cross_herd_checkpoint_id"])))
     out_dir = ctx.job_dir("artifacts", f"attempt-{ctx.lease.attempt}")

@@ -33,6 +33,7 @@ def settings(tmp_path: Path) -> Settings:
         max_body_bytes=100_000,
         poll_interval_s=0.2,
         cancel_grace_s=20.0,
+        worker_cores=1,  # in-process engines: a test job starts no rollout processes
     )
 
 

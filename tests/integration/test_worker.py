@@ -328,3 +328,16 @@ def test_worker_writes_outlast_a_lock_held_past_the_busy_timeout(tmp_path):
         holder.close()
     assert created and job.id == 1
     db.dispose()
+
+
+def test_a_job_uses_its_workers_share_of_the_cores(db, settings):
+    """ROLAH_WORKER_CORES (rolah serve: cores / workers) sizes the job's rollout engine."""
+    job_id = _enqueue_train(db, iterations=1)
+    Runner(settings.model_copy(update={"worker_cores": 2}), "w1").run(once=True)
+    job = _job(db, job_id)
+    assert job.status == "succeeded", job.error
+    assert job.result is not None and job.result["num_procs"] == 2
+    one = _enqueue_train(db, iterations=1)
+    Runner(settings, "w1").run(once=True)  # the fixture's worker_cores=1
+    result = _job(db, one).result
+    assert result is not None and result["num_procs"] == 1
