@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "worker": ("worker.runner", "run one worker process that claims and runs jobs"),
     "evaluate": ("worker.rl.cli_evaluate", "evaluate a checkpoint's robustness"),
     "report": ("worker.rl.cli_report", "put several runs' evaluations side by side"),
+    "study": ("worker.rl.cli_study", "run a whole comparison (methods x seeds x envs) from a spec"),
 }
 
 

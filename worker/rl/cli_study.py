@@ -1,0 +1,126 @@
+"""`rolah study`: a whole comparison (methods x seeds x envs) from one spec (issue 14).
+
+    rolah study run SPEC.json --out DIR [--jobs N]   train, evaluate, cross-validate; resumable
+    rolah study report DIR                           regenerate DIR/report/ from finished steps
+    rolah study check SPEC.json                      validate a spec, list its steps
+    rolah study submit SPEC.json --server URL        not yet (the service's study jobs)
+
+`run` skips every step whose result DIR/steps/<id>.json exists, resumes a train step from
+its run's latest checkpoint, and regenerates DIR/report/ (report.md, report.json, PNGs)
+after each finished evaluation. docs/studies.md describes the spec and the directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from worker.rl.study.spec import StudyError, StudySpec
+
+
+def load_spec(parser: argparse.ArgumentParser, path: str) -> StudySpec:
+    """The spec of a JSON file; a bad one is an argparse error (exit 2) naming the field."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except OSError as exc:
+        parser.error(f"SPEC: cannot read {path}: {exc.strerror}")
+    except json.JSONDecodeError as exc:
+        parser.error(f"SPEC: {path} is not JSON: {exc}")
+    try:
+        return StudySpec.from_dict(data)
+    except StudyError as exc:
+        parser.error(f"{path}: {exc.path}: {exc.message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rolah study", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run the study's steps here (resumable)")
+    run.add_argument("spec", metavar="SPEC.json")
+    run.add_argument("--out", required=True, help="study directory (the store of results)")
+    run.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="steps run at once, each in a subprocess with one rollout process; "
+        "1 (default): one at a time, in this process",
+    )
+    run.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="start at most N pending steps, then stop (a later run goes on)",
+    )
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    report = sub.add_parser("report", help="regenerate DIR/report/ from the finished steps")
+    report.add_argument("dir", metavar="DIR")
+    check = sub.add_parser("check", help="validate a spec and list its steps")
+    check.add_argument("spec", metavar="SPEC.json")
+    check.add_argument("--json", action="store_true", help="the steps as JSON")
+    submit = sub.add_parser("submit", help="send a study to a server (not yet)")
+    submit.add_argument("spec", metavar="SPEC.json")
+    submit.add_argument("--server", default="http://127.0.0.1:8000")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "submit":
+        load_spec(parser, args.spec)  # a bad spec is still named
+        print(
+            "rolah study submit: not yet: the service's study jobs come with issue 14's "
+            "service part; run it here with `rolah study run SPEC.json --out DIR`",
+            file=sys.stderr,
+        )
+        return 2
+    if args.command == "check":
+        from worker.rl.study.steps import plan
+
+        data = plan(load_spec(parser, args.spec))
+        if args.json:
+            print(json.dumps(data, indent=1))
+        else:
+            for s in data["steps"]:
+                after = f"  after {', '.join(s['needs'])}" if s["needs"] else ""
+                print(f"{s['id']}{after}")
+            print(f"{len(data['steps'])} steps")
+        return 0
+    from worker.rl.study.local import StepError, run_study, write_study_report
+
+    if args.command == "report":
+        try:
+            rep = write_study_report(args.dir)
+        except StepError as exc:
+            parser.error(f"DIR: {exc}")
+        if rep is None:
+            print(f"no finished evaluation in {args.dir} yet; progress in {args.dir}/report/")
+        else:
+            print(f"report of {len(rep['runs'])} evaluations in {args.dir}/report/report.md")
+        return 0
+    spec = load_spec(parser, args.spec)
+    if args.jobs < 1:
+        parser.error("--jobs: must be at least 1")
+    if args.max_steps is not None and args.max_steps < 0:
+        parser.error("--max-steps: must be at least 0")
+    try:
+        outcome = run_study(
+            spec, args.out, jobs=args.jobs, max_steps=args.max_steps, progress=not args.no_progress
+        )
+    except StepError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    report = Path(args.out, "report", "report.md")
+    print(outcome.summary(spec.name, report if report.is_file() else None))
+    for step_id, error in outcome.failed.items():
+        print(f"failed: {step_id}: {error}", file=sys.stderr)
+    return 1 if outcome.failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

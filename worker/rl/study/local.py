@@ -1,0 +1,486 @@
+"""The local study runner (`rolah study run`): a directory as the store of finished steps.
+
+    DIR/study.json                  the spec (StudySpec.to_dict)
+    DIR/steps.json                  the expansion (worker/rl/study/steps.py, `plan`)
+    DIR/steps/<id>.json             a finished step's result record (id, digest, ...)
+    DIR/runs/ENV/METHOD-seedS/      each run (`rolah train`'s directory layout)
+    DIR/evaluations/ENV/RUN[.cross-SOURCE]/   each evaluation (`rolah evaluate`'s)
+    DIR/logs/<id>.log               each step's output
+    DIR/report/                     report.md, report.json, the PNGs, progress.json
+
+A step is finished when its record exists with the step's digest (a record of another
+digest is another protocol's: refused). A train step whose record is missing resumes
+from its run's latest checkpoint; an evaluation starts over (it writes its results only
+at its end). `--jobs 1` runs the steps in this process, more runs each step in a
+subprocess (`python -m worker.rl.study.local DIR STEP_ID`), as many at once as
+dependencies allow. After every finished evaluation the report is regenerated.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from worker.rl.config import TrainConfig
+from worker.rl.run_dir import checkpoint_path, latest_checkpoint_file
+from worker.rl.study.spec import StudyError, StudySpec
+from worker.rl.study.steps import Step, plan, topological_order
+
+RECORD_FORMAT = "rolah-study-step"
+RESUME_IGNORES = ("iterations", "num_procs", "extra")
+"""TrainConfig fields a resumed run may differ in from its checkpoint's."""
+
+
+class StepError(RuntimeError):
+    """A step failed, or the directory holds a result it cannot use."""
+
+
+def _write_json(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _slug(step_id: str) -> str:
+    return step_id.replace("/", "__")
+
+
+class StudyDir:
+    """The paths of one study directory and the finished-step records in it."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.train_iterations: dict[tuple[str, str, int], int] = {}
+        """(env, method, seed) -> the run's iterations: where its final checkpoint is."""
+
+    @property
+    def spec_path(self) -> Path:
+        return self.root / "study.json"
+
+    @property
+    def plan_path(self) -> Path:
+        return self.root / "steps.json"
+
+    @property
+    def report_dir(self) -> Path:
+        return self.root / "report"
+
+    def run_dir(self, env_id: str, method: str, seed: int) -> Path:
+        return self.root / "runs" / env_id / f"{method}-seed{seed}"
+
+    def final_checkpoint(self, step: Step, method: str | None = None) -> Path:
+        """The final checkpoint of the step's run (or of `method`'s run of its env and seed)."""
+        m = method or step.method
+        iterations = self.train_iterations[(step.env_id, m, step.seed)]
+        return checkpoint_path(self.run_dir(step.env_id, m, step.seed), iterations)
+
+    def eval_dir(self, step: Step) -> Path:
+        name = step.run_name + (f".cross-{step.source}" if step.kind == "cross" else "")
+        return self.root / "evaluations" / step.env_id / name
+
+    def record_path(self, step: Step) -> Path:
+        return self.root / "steps" / f"{_slug(step.id)}.json"
+
+    def log_path(self, step: Step) -> Path:
+        return self.root / "logs" / f"{_slug(step.id)}.log"
+
+    # -- the plan -------------------------------------------------------------------
+
+    def write_plan(self, spec: StudySpec) -> list[Step]:
+        data = plan(spec)
+        self.root.mkdir(parents=True, exist_ok=True)
+        _write_json(self.spec_path, data["spec"])
+        _write_json(self.plan_path, data)
+        return self.load_steps()
+
+    def load_steps(self) -> list[Step]:
+        if not self.plan_path.is_file():
+            raise StepError(f"{self.root}: not a study directory (no steps.json)")
+        steps = [Step.from_dict(d) for d in json.loads(self.plan_path.read_text())["steps"]]
+        self.train_iterations = {
+            (s.env_id, s.method, s.seed): int(s.config["iterations"])
+            for s in steps
+            if s.kind == "train"
+        }
+        return steps
+
+    def spec_dict(self) -> dict[str, Any]:
+        return json.loads(self.spec_path.read_text())
+
+    # -- records --------------------------------------------------------------------
+
+    def record(self, step: Step) -> dict[str, Any] | None:
+        """The step's result record; None while pending; StepError for another digest's."""
+        path = self.record_path(step)
+        if not path.is_file():
+            return None
+        data = json.loads(path.read_text())
+        if data.get("digest") != step.digest:
+            raise StepError(
+                f"{path} holds {step.id} of another protocol (digest {data.get('digest')}, "
+                f"this spec's {step.digest}); use another --out, or move that result away"
+            )
+        return data
+
+    def finished(self, step: Step) -> bool:
+        return self.record(step) is not None
+
+    def write_record(self, step: Step, result: dict[str, Any], wall_time_s: float) -> None:
+        now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        record = {
+            "format": RECORD_FORMAT,
+            "id": step.id,
+            "digest": step.digest,
+            "kind": step.kind,
+            "finished_at": now,
+            "wall_time_s": wall_time_s,
+            **result,
+        }
+        _write_json(self.record_path(step), record)
+
+
+# -- one step -------------------------------------------------------------------------
+
+
+def execute_step(sd: StudyDir, step: Step, num_procs: int = 1) -> dict[str, Any]:
+    """Run one step in this process and write its record; returns the record's body."""
+    start = time.perf_counter()
+    run = _train if step.kind == "train" else _evaluate
+    result = run(sd, step, num_procs)
+    sd.write_record(step, result, time.perf_counter() - start)
+    return result
+
+
+def _train(sd: StudyDir, step: Step, num_procs: int) -> dict[str, Any]:
+    from worker.rl.cli_train import _trim_metrics, train_loop
+    from worker.rl.trainer import HerdTrainer
+
+    config = TrainConfig.from_dict({**step.config, "num_procs": num_procs}).validate()
+    run_dir = sd.run_dir(step.env_id, step.method, step.seed)
+    final = checkpoint_path(run_dir, config.iterations)
+    resumed_from = None
+    if not final.is_file():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        latest = latest_checkpoint_file(run_dir)
+        if latest is not None:
+            trainer = HerdTrainer.from_checkpoint(str(latest), num_procs=num_procs)
+            _check_same_run(trainer.config, config, latest)
+            trainer.config.iterations = config.iterations
+            _trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
+            resumed_from = trainer.iteration
+        else:
+            trainer = HerdTrainer(config)
+        (run_dir / "config.json").write_text(json.dumps(trainer.config.to_dict(), indent=2) + "\n")
+        with trainer:
+            train_loop(trainer, run_dir, progress=False)
+    last = _last_metrics(run_dir)
+    return {
+        "run_dir": os.path.relpath(run_dir, sd.root),
+        "checkpoint": os.path.relpath(final, sd.root),
+        "resumed_from_iteration": resumed_from,
+        "iterations": config.iterations,
+        "env_steps": last.get("env_steps"),
+        "agent_steps": last.get("agent_steps"),
+        "undisturbed_return": last.get("undisturbed_return"),
+    }
+
+
+def _check_same_run(stored: TrainConfig, wanted: TrainConfig, checkpoint: Path) -> None:
+    a, b = stored.to_dict(), wanted.to_dict()
+    diff = sorted(k for k in a if k not in RESUME_IGNORES and a[k] != b.get(k))
+    if diff:
+        raise StepError(
+            f"{checkpoint} was trained with other {', '.join(diff)} than this study's run; "
+            "move the run directory away to train it afresh"
+        )
+
+
+def _last_metrics(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / "metrics.jsonl"
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()] if path.is_file() else []
+    return json.loads(lines[-1]) if lines else {}
+
+
+def _evaluate(sd: StudyDir, step: Step, num_procs: int) -> dict[str, Any]:
+    from worker.rl.evaluation import evaluate_checkpoint
+
+    checkpoint = sd.final_checkpoint(step)
+    spec = {**step.config, "num_procs": num_procs}
+    if step.kind == "cross":
+        spec["cross_herd"] = str(sd.final_checkpoint(step, step.source))
+    for path in [checkpoint] + ([Path(spec["cross_herd"])] if step.kind == "cross" else []):
+        if not path.is_file():
+            raise StepError(f"{step.id}: no checkpoint {path} (its train step is not finished)")
+    out = sd.eval_dir(step)
+    results = evaluate_checkpoint(str(checkpoint), spec, str(out))
+    return {
+        "results": os.path.relpath(out / "results.json", sd.root),
+        "evaluation_wall_time_s": results.get("wall_time_s"),
+    }
+
+
+# -- the study ------------------------------------------------------------------------
+
+
+@dataclass
+class Outcome:
+    """What one `run_study` call did."""
+
+    total: int
+    already: int
+    ran: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    pending: list[str] = field(default_factory=list)
+
+    @property
+    def done(self) -> int:
+        return self.already + len(self.ran)
+
+    def summary(self, name: str, report: Path | None) -> str:
+        text = (
+            f"study {name}: {self.done}/{self.total} steps done "
+            f"({len(self.ran)} run now, {self.already} already done)"
+        )
+        if self.failed:
+            text += f", {len(self.failed)} failed"
+        if self.pending:
+            text += f", {len(self.pending)} pending"
+        if self.done == self.total:
+            text += "; all done"
+        if report is not None:
+            text += f"; report in {report}"
+        return text
+
+
+def _step_command(sd: StudyDir, step: Step) -> list[str]:
+    return [sys.executable, "-m", "worker.rl.study.local", str(sd.root), step.id]
+
+
+def _run_in_subprocess(sd: StudyDir, step: Step) -> None:
+    log = sd.log_path(step)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with open(log, "a") as f:
+        rc = subprocess.call(_step_command(sd, step), stdout=f, stderr=subprocess.STDOUT, env=env)
+    if rc != 0:
+        raise StepError(f"{step.id} failed (exit {rc}); see {log}")
+
+
+def _run_here(sd: StudyDir, step: Step) -> None:
+    log = sd.log_path(step)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as f, contextlib.redirect_stdout(f):
+        try:
+            execute_step(sd, step)
+        except Exception as exc:
+            import traceback
+
+            traceback.print_exc(file=f)
+            raise StepError(f"{step.id} failed: {exc}; see {log}") from exc
+
+
+def run_study(
+    spec: StudySpec,
+    out: str | Path,
+    jobs: int = 1,
+    max_steps: int | None = None,
+    progress: bool = True,
+    report: bool = True,
+    on_finished: Callable[[Step], None] | None = None,
+) -> Outcome:
+    """Run every pending step of the study in DIR, dependencies first, `jobs` at once;
+    `max_steps` stops after starting that many (a test's interruption, or a sitting's
+    share). The report is regenerated after each finished evaluation."""
+    from tqdm import tqdm
+
+    sd = StudyDir(out)
+    steps = topological_order(sd.write_plan(spec))
+    done = {s.id for s in steps if sd.finished(s)}
+    outcome = Outcome(total=len(steps), already=len(done))
+    pending = [s for s in steps if s.id not in done]
+    bar = tqdm(total=len(steps), initial=len(done), disable=not progress, unit="step")
+    bar.set_description_str(f"study {spec.name}")
+    run_one = _run_here if jobs == 1 else _run_in_subprocess
+    failed: set[str] = set()
+    started = 0
+    running: dict[Future[None], Step] = {}
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        while True:
+            while len(running) < jobs and (max_steps is None or started < max_steps):
+                ready = next((s for s in pending if all(n in done for n in s.needs)), None)
+                if ready is None:
+                    break
+                pending.remove(ready)
+                running[pool.submit(run_one, sd, ready)] = ready
+                started += 1
+                bar.set_postfix_str(", ".join(s.id for s in running.values())[:80])
+            if not running:
+                break
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                step = running.pop(future)
+                try:
+                    future.result()
+                except Exception as exc:  # one failed step must not stop the others
+                    failed.add(step.id)
+                    outcome.failed[step.id] = str(exc)
+                    bar.write(f"error: {exc}", file=sys.stderr)
+                    continue
+                done.add(step.id)
+                outcome.ran.append(step.id)
+                bar.update(1)
+                if on_finished is not None:
+                    on_finished(step)
+                if report and step.kind != "train":
+                    write_study_report(sd.root)
+    bar.close()
+    outcome.pending = [s.id for s in pending]
+    return outcome
+
+
+# -- the report -----------------------------------------------------------------------
+
+
+def _cross_table(
+    crosses: list[dict[str, Any]], columns: list[str], interval: str
+) -> dict[str, Any]:
+    """Cross-validation as a Table 1 of its own: a row per env and herd source, a column
+    per method (the agent's), cells over seeds (report.table_cell)."""
+    from worker.rl.report import column_label, column_of, table_cell
+
+    rows = []
+    for env in sorted({r["env_id"] for r in crosses}):
+        env_runs = [r for r in crosses if r["env_id"] == env]
+        sources = list(
+            dict.fromkeys(r["disturbances"]["cross_herd"]["source_method"] for r in env_runs)
+        )
+        for source in sources:
+            key = f"cross_herd:{source}"
+            runs = [
+                r for r in env_runs if r["disturbances"]["cross_herd"]["source_method"] == source
+            ]
+            cells = {
+                c: table_cell([r for r in runs if column_of(r) == c], key, interval)
+                for c in columns
+            }
+            label = f"Cross-validation: worst of a {source} herd"
+            rows.append({"env_id": env, "row": key, "label": label, "cells": cells})
+    return {"columns": columns, "labels": [column_label(c) for c in columns], "rows": rows}
+
+
+def progress_of(sd: StudyDir, steps: list[Step]) -> dict[str, Any]:
+    by_kind: dict[str, dict[str, int]] = {}
+    pending = []
+    for s in steps:
+        k = by_kind.setdefault(s.kind, {"done": 0, "total": 0})
+        k["total"] += 1
+        if sd.finished(s):
+            k["done"] += 1
+        else:
+            pending.append(s.id)
+    return {
+        "steps": len(steps),
+        "done": len(steps) - len(pending),
+        "by_kind": by_kind,
+        "pending": pending,
+    }
+
+
+def write_study_report(out: str | Path) -> dict[str, Any] | None:
+    """Regenerate DIR/report/ from the finished evaluations (report.build_report: Table 1,
+    comparisons, herd gap, herd diagnostics, figures) plus the cross-validation table and
+    the study's progress; None (and only progress.json) before any evaluation finished."""
+    from worker.rl.report import (
+        build_comparisons,
+        build_report,
+        column_of,
+        comparisons_markdown,
+        load_results,
+        table_markdown,
+    )
+
+    sd = StudyDir(out)
+    steps = sd.load_steps()
+    spec = sd.spec_dict()
+    interval = spec.get("report", {}).get("interval", "student-t")
+    evals: list[dict[str, Any]] = []
+    crosses: list[dict[str, Any]] = []
+    for s in steps:
+        record = sd.record(s) if s.kind != "train" else None
+        if record is None:
+            continue
+        r = load_results(sd.root / record["results"])
+        r["_study_step"] = s.id
+        (evals if s.kind == "evaluate" else crosses).append(r)
+    progress = progress_of(sd, steps)
+    sd.report_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(sd.report_dir / "progress.json", progress)
+    if not evals:
+        return None
+    command = f"rolah study report {sd.root}"
+    rep = build_report(evals, str(sd.report_dir), command, interval)
+    columns = list(rep["table"]["columns"])
+    columns += [c for c in sorted({column_of(r) for r in crosses}) if c not in columns]
+    cross = _cross_table(crosses, columns, interval)
+    cross_comparisons = build_comparisons(cross)
+    rep["study"] = {"name": spec.get("name"), "spec": spec, "progress": progress}
+    rep["cross_validation"] = {"table": cross, "comparisons": cross_comparisons}
+    _write_json(sd.report_dir / "report.json", rep)
+    md = (sd.report_dir / "report.md").read_text()
+    kinds = ", ".join(f"{k} {v['done']}/{v['total']}" for k, v in progress["by_kind"].items())
+    extra = [
+        f"## Study {spec.get('name')}: {progress['done']}/{progress['steps']} steps done",
+        "",
+        f"Steps: {kinds}. A cell of a method whose steps are still pending counts the "
+        "finished runs only (its n says how many).",
+        "",
+    ]
+    if cross["rows"]:
+        extra += [
+            "## Cross-validation: each agent against the worst member of another method's herd",
+            "",
+            "Same seed and env; cells as in Table 1 (mean over seeds [95 % interval], n).",
+            "",
+            table_markdown(cross),
+            "",
+        ]
+        if cross_comparisons["tests"]:
+            extra += [*comparisons_markdown(cross_comparisons), ""]
+    (sd.report_dir / "report.md").write_text(
+        md.replace("## Runs", "\n".join(extra) + "\n## Runs", 1)
+    )
+    return rep
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m worker.rl.study.local DIR STEP_ID`: one step, in this process (the
+    runner's subprocess for --jobs above 1)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if len(args) != 2:
+        print("usage: python -m worker.rl.study.local DIR STEP_ID", file=sys.stderr)
+        return 2
+    sd = StudyDir(args[0])
+    by_id = {s.id: s for s in sd.load_steps()}
+    if args[1] not in by_id:
+        print(f"error: no step {args[1]} in {sd.plan_path}", file=sys.stderr)
+        return 2
+    execute_step(sd, by_id[args[1]])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["StudyDir", "StudyError", "execute_step", "run_study", "write_study_report"]
