@@ -34,7 +34,7 @@ from typing import Any
 from worker.rl.config import TrainConfig
 from worker.rl.run_dir import checkpoint_path, latest_checkpoint_file
 from worker.rl.study.spec import StudyError, StudySpec
-from worker.rl.study.steps import Step, plan, topological_order
+from worker.rl.study.steps import Step, expand, plan, topological_order
 
 RECORD_FORMAT = "rolah-study-step"
 RESUME_IGNORES = ("iterations", "num_procs", "extra")
@@ -108,6 +108,10 @@ class StudyDir:
         if not self.plan_path.is_file():
             raise StepError(f"{self.root}: not a study directory (no steps.json)")
         steps = [Step.from_dict(d) for d in json.loads(self.plan_path.read_text())["steps"]]
+        return self.use_steps(steps)
+
+    def use_steps(self, steps: list[Step]) -> list[Step]:
+        """Take `steps` as the study's (where each run's final checkpoint lies)."""
         self.train_iterations = {
             (s.env_id, s.method, s.seed): int(s.config["iterations"])
             for s in steps
@@ -305,8 +309,9 @@ def run_study(
     from tqdm import tqdm
 
     sd = StudyDir(out)
-    steps = topological_order(sd.write_plan(spec))
-    done = {s.id for s in steps if sd.finished(s)}
+    steps = sd.use_steps(topological_order(expand(spec)))
+    done = {s.id for s in steps if sd.finished(s)}  # another protocol's record: StepError
+    sd.write_plan(spec)  # after that check: a refused spec leaves the directory's plan
     outcome = Outcome(total=len(steps), already=len(done))
     pending = [s for s in steps if s.id not in done]
     bar = tqdm(total=len(steps), initial=len(done), disable=not progress, unit="step")

@@ -1,0 +1,130 @@
+"""`rolah study run` end to end with real runs: the report, a second run that redoes nothing,
+an interrupted study that resumes (worker/rl/study/local.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from worker.rl.cli_study import main as study_main
+from worker.rl.study.local import StepError, StudyDir, run_study, write_study_report
+from worker.rl.study.spec import StudySpec
+
+ROOT = Path(__file__).resolve().parents[2]
+SMOKE = json.loads((ROOT / "studies" / "smoke.json").read_text())
+FAST: dict[str, Any] = {
+    **SMOKE,
+    "name": "fast",
+    "train": {**SMOKE["train"], "iterations": 1},
+    "evaluate": {
+        "grid": "none",
+        "episodes": 1,
+        "noise": 0.0,
+        "random_adversary": False,
+        "worst_adversary_seeds": 0,
+        "horizon": 50,
+    },
+    "cross_validation": {"evaluate": {"episodes": 1}},
+}
+"""smoke.json at its quickest: one iteration, no grid, no noise or adversary tests."""
+
+
+def mtimes(out: Path) -> dict[str, int]:
+    return {str(p): p.stat().st_mtime_ns for p in (out / "steps").glob("*.json")}
+
+
+def run_cli(spec: dict[str, Any], tmp_path: Path, out: Path, *extra: str) -> int:
+    path = tmp_path / f"{spec['name']}.json"
+    path.write_text(json.dumps(spec))
+    return study_main(["run", str(path), "--out", str(out), "--no-progress", *extra])
+
+
+def check_finished_study(out: Path, steps: int) -> None:
+    assert len(list((out / "steps").glob("*.json"))) == steps
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["study"]["progress"]["done"] == steps
+    assert report["table"]["columns"] == ["rarl", "rolah"]
+    cells = [c for row in report["table"]["rows"] for c in row["cells"].values() if c]
+    assert cells and all(c["n"] == 2 for c in cells)
+    cross = report["cross_validation"]["table"]["rows"]
+    assert {r["row"] for r in cross} == {"cross_herd:rarl", "cross_herd:rolah"}
+    md = (out / "report" / "report.md").read_text()
+    assert "## Table 1" in md and "## Cross-validation" in md
+
+
+def test_fast_study_runs_and_a_second_run_redoes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "study"
+    assert run_cli(FAST, tmp_path, out) == 0
+    first = capsys.readouterr().out
+    assert "12/12 steps done (12 run now, 0 already done); all done" in first
+    check_finished_study(out, 12)
+    before = mtimes(out)
+    report_before = (out / "report" / "report.json").stat().st_mtime_ns
+    assert run_cli(FAST, tmp_path, out) == 0
+    assert "12/12 steps done (0 run now, 12 already done); all done" in capsys.readouterr().out
+    assert mtimes(out) == before
+    assert (out / "report" / "report.json").stat().st_mtime_ns == report_before
+    assert study_main(["report", str(out)]) == 0  # regenerated from the directory alone
+    assert "report of 4 evaluations" in capsys.readouterr().out
+
+
+def test_an_interrupted_study_resumes(tmp_path: Path) -> None:
+    spec_dict = {
+        **FAST,
+        "seeds": [0],
+        "train": {**FAST["train"], "iterations": 2, "checkpoint_interval": 1},
+    }
+    spec = StudySpec.from_dict(spec_dict)
+    out = tmp_path / "study"
+    first = run_study(spec, out, max_steps=1, progress=False)
+    assert first.ran == ["train/Hopper-v5/rarl/seed0"] and len(first.pending) == 5
+    sd = StudyDir(out)
+    steps = {s.id: s for s in sd.load_steps()}
+    rarl = steps["train/Hopper-v5/rarl/seed0"]
+    assert sd.finished(rarl) and not sd.finished(steps["train/Hopper-v5/rolah/seed0"])
+    assert write_study_report(out) is None  # no evaluation yet: progress only
+    assert json.loads((out / "report" / "progress.json").read_text())["done"] == 1
+    # a crash in the middle of rolah's training: its first checkpoint written, no record
+    partial = run_study(spec, out, max_steps=1, progress=False)
+    assert partial.ran == ["train/Hopper-v5/rolah/seed0"]
+    rolah_dir = sd.run_dir("Hopper-v5", "rolah", 0)
+    sd.record_path(steps["train/Hopper-v5/rolah/seed0"]).unlink()
+    (rolah_dir / "checkpoints" / "iter-000002.pt").unlink()
+    kept = (rolah_dir / "checkpoints" / "iter-000001.pt").stat().st_mtime_ns
+    rarl_record = sd.record_path(rarl).stat().st_mtime_ns
+    rest = run_study(spec, out, progress=False)
+    assert rest.already == 1 and rest.ran[0] == "train/Hopper-v5/rolah/seed0"
+    assert rest.done == rest.total == 6 and not rest.failed
+    record = sd.record(steps["train/Hopper-v5/rolah/seed0"])
+    assert record is not None and record["resumed_from_iteration"] == 1
+    assert (rolah_dir / "checkpoints" / "iter-000001.pt").stat().st_mtime_ns == kept
+    metrics = [
+        json.loads(line) for line in (rolah_dir / "metrics.jsonl").read_text().split("\n") if line
+    ]
+    assert [m["iteration"] for m in metrics] == [1, 2]
+    assert sd.record_path(rarl).stat().st_mtime_ns == rarl_record
+    # another protocol in the same directory is refused, not mixed in
+    other = StudySpec.from_dict({**spec_dict, "train": {**spec_dict["train"], "iterations": 3}})
+    with pytest.raises(StepError, match="another protocol"):
+        run_study(other, out, progress=False)
+
+
+@pytest.mark.slow
+def test_smoke_study_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """studies/smoke.json as shipped (grid, noise, random and worst adversaries), in
+    subprocesses (--jobs 2), then a second run that redoes nothing."""
+    out = tmp_path / "smoke"
+    assert run_cli(SMOKE, tmp_path, out, "--jobs", "2") == 0
+    assert "12/12 steps done (12 run now" in capsys.readouterr().out
+    check_finished_study(out, 12)
+    for name in ("heatmaps.png", "histograms.png", "herd_gap.png", "herd_diagnostics.png"):
+        assert (out / "report" / name).is_file()
+    before = mtimes(out)
+    assert run_cli(SMOKE, tmp_path, out) == 0
+    assert "(0 run now, 12 already done); all done" in capsys.readouterr().out
+    assert mtimes(out) == before
