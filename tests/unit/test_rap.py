@@ -15,13 +15,14 @@ import torch
 from tests.helpers.configs import tiny_config
 from tests.helpers.learning import assert_learns, learning_config
 from worker.rl import stepping
+from worker.rl.batches import member_batch, policy_batch
 from worker.rl.checkpoint import save_checkpoint
 from worker.rl.config import TrainConfig
 from worker.rl.estimators import member_return
 from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
 from worker.rl.optim import PolicyBatch
 from worker.rl.rollout import RolloutEngine
-from worker.rl.trainer import HerdTrainer, member_batch, policy_batch
+from worker.rl.trainer import HerdTrainer
 from worker.rl.trajectories import DRAW_MEMBER, NO_ADVERSARY, CollectRequest, HerdWeights, Rollout
 
 

@@ -12,11 +12,12 @@ import torch
 
 from tests.helpers.configs import tiny_config
 from tests.helpers.learning import assert_learns, learning_config
+from worker.rl.batches import aged_batch
 from worker.rl.config import ConfigError, TrainConfig
 from worker.rl.estimators import step_ages
 from worker.rl.networks import GaussianMLPPolicy, LinearFeatureBaseline, ValueMLP, ridge_fit
 from worker.rl.optim import TRPO, GaussianFisher, make_optimizer
-from worker.rl.trainer import HerdTrainer, aged_batch
+from worker.rl.trainer import HerdTrainer
 from worker.rl.trajectories import CollectRequest, HerdWeights, Rollout
 
 OBS_DIM = 5

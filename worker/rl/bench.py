@@ -149,9 +149,9 @@ def bench_iteration(env_id: str, procs: int, iterations: int) -> dict[str, float
 
 
 def bench_trpo(env_id: str, rollout: Rollout, repeats: int) -> float:
+    from worker.rl.batches import policy_batch
     from worker.rl.networks import ValueMLP
     from worker.rl.optim import TRPO, TRPOConfig
-    from worker.rl.trainer import policy_batch
 
     agent, _ = _policies(env_id, 0)
     value = ValueMLP(agent.obs_dim)

@@ -142,7 +142,7 @@ def fit_value_fn(
     """Adam epochs of MSE to the returns on shuffled minibatches: (mse before, after).
 
     A `LinearFeatureBaseline` was fit by ridge when its batch was built (its features need
-    the steps' episode ages, `trainer.fit_baseline`): its last fit is returned.
+    the steps' episode ages, `batches.fit_baseline`): its last fit is returned.
     """
     if isinstance(value_fn, LinearFeatureBaseline):
         return value_fn.last_fit

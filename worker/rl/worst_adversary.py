@@ -36,13 +36,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from worker.rl.batches import policy_batch, torch_threads
 from worker.rl.checkpoint import build_policy
 from worker.rl.estimators import estimate_return
 from worker.rl.eval_spec import EvalSpec
 from worker.rl.evaluator import Evaluator, Normalization, Progress, score_adversaries, summarize
 from worker.rl.networks import GaussianMLPPolicy, ValueMLP
 from worker.rl.optim import make_optimizer
-from worker.rl.trainer import policy_batch, torch_threads
 from worker.rl.trajectories import CollectRequest, HerdWeights
 
 ENV_ID_OFFSET = 1_000_000
