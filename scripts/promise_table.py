@@ -67,7 +67,7 @@ def marked_tests(root: Path = ROOT) -> dict[str, list[int]]:
 
 
 def run_promise_tests(report: Path) -> None:
-    cmd = [sys.executable, "-m", "pytest", "-q", "-m", "promise", "--promise-report", str(report)]
+    cmd = [sys.executable, "-m", "pytest", "-q", "-m", "promise", f"--promise-report={report}"]
     print("$", " ".join(cmd), flush=True)
     subprocess.run(cmd, cwd=ROOT, check=False)
 

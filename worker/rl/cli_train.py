@@ -47,7 +47,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig.from_dict(values)
 
 
-def _trim_metrics(path: Path, last_iteration: int) -> None:
+def trim_metrics(path: Path, last_iteration: int) -> None:
     """Drop metric lines past the checkpoint we resume from (no duplicates)."""
     if not path.exists():
         return
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     if resume_from is not None:
         trainer = HerdTrainer.from_checkpoint(str(resume_from), num_procs=args.num_procs)
         trainer.config.iterations = config.iterations
-        _trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
+        trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
     else:
         trainer = HerdTrainer(config)
     (run_dir / "config.json").write_text(json.dumps(trainer.config.to_dict(), indent=2) + "\n")

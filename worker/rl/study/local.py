@@ -167,7 +167,7 @@ def execute_step(sd: StudyDir, step: Step, num_procs: int = 1) -> dict[str, Any]
 
 
 def _train(sd: StudyDir, step: Step, num_procs: int) -> dict[str, Any]:
-    from worker.rl.cli_train import _trim_metrics, train_loop
+    from worker.rl.cli_train import trim_metrics, train_loop
     from worker.rl.trainer import HerdTrainer
 
     config = TrainConfig.from_dict({**step.config, "num_procs": num_procs}).validate()
@@ -181,7 +181,7 @@ def _train(sd: StudyDir, step: Step, num_procs: int) -> dict[str, Any]:
             trainer = HerdTrainer.from_checkpoint(str(latest), num_procs=num_procs)
             _check_same_run(trainer.config, config, latest)
             trainer.config.iterations = config.iterations
-            _trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
+            trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
             resumed_from = trainer.iteration
         else:
             trainer = HerdTrainer(config)
