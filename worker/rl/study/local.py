@@ -167,7 +167,7 @@ def execute_step(sd: StudyDir, step: Step, num_procs: int = 1) -> dict[str, Any]
 
 
 def _train(sd: StudyDir, step: Step, num_procs: int) -> dict[str, Any]:
-    from worker.rl.cli_train import trim_metrics, train_loop
+    from worker.rl.cli_train import train_loop, trim_metrics
     from worker.rl.trainer import HerdTrainer
 
     config = TrainConfig.from_dict({**step.config, "num_procs": num_procs}).validate()
