@@ -226,3 +226,26 @@ def test_a_collection_may_run_past_the_noise_window() -> None:
         r = engine.collect(req, w)
     assert r.episode_lengths[0] == [5] * (n_steps // 5)
     assert r.partial_lengths[0] == n_steps % 5
+
+
+def test_an_interrupted_collection_closes_its_processes_at_once() -> None:
+    """A forced cancel raises inside `collect`; the processes, still stepping, are killed."""
+    import signal
+    import time
+
+    def interrupt(_signum: int, _frame: object) -> None:
+        raise TimeoutError("cancel")
+
+    old = signal.signal(signal.SIGALRM, interrupt)
+    engine = RolloutEngine("HalfCheetah-v5", num_procs=2)
+    req = CollectRequest(adversary=np.full(2, NO_ADVERSARY), seed=0, n_steps=500_000)
+    try:
+        signal.setitimer(signal.ITIMER_REAL, 3.0)
+        with pytest.raises(TimeoutError):
+            engine.collect(req, _cheetah_agent())
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+        start = time.monotonic()
+        engine.close()
+    assert time.monotonic() - start < 2.0  # not the 5 s join per process of a polite stop

@@ -181,6 +181,7 @@ class ProcessEngine(RolloutEngine):
         self._conns: list[Any] = []
         self._procs: list[Any] = []
         self._owner: dict[int, int] = {}
+        self._in_flight = False
         ctx = mp.get_context("spawn")
         for _ in range(self.num_procs):
             parent, child = ctx.Pipe()
@@ -192,6 +193,7 @@ class ProcessEngine(RolloutEngine):
             self._procs.append(proc)
 
     def _call(self, messages: list[tuple[int, tuple[str, Any]]]) -> list[Any]:
+        self._in_flight = True  # stays set if an exception (a cancel) cuts the call short
         for proc, msg in messages:
             self._conns[proc].send(msg)
         results = []
@@ -200,6 +202,7 @@ class ProcessEngine(RolloutEngine):
             if status != "ok":
                 raise RuntimeError(f"rollout process {proc} failed: {payload}")
             results.append(payload)
+        self._in_flight = False
         return results
 
     def _slices(self, req: CollectRequest) -> list[np.ndarray]:
@@ -243,6 +246,11 @@ class ProcessEngine(RolloutEngine):
         self._call(messages)
 
     def close(self) -> None:
+        """Stop the processes: asked to, or killed at once when a call was cut short
+        (an interrupted collection runs on in them and would not read the request)."""
+        if self._in_flight:
+            for proc in self._procs:
+                proc.kill()
         for conn in self._conns:
             with contextlib.suppress(BrokenPipeError, OSError):
                 conn.send(None)
