@@ -146,11 +146,11 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = p.parse_args()
-    rng = np.random.default_rng(args.seed)
     rows: list[dict[str, Any]] = []
-    for name, law in LAWS.items():
+    for i, (name, law) in enumerate(LAWS.items()):
         for n in (int(x) for x in args.windows.split(",")):
-            r = herd_ratios(law, n, rng)
+            # each cell its own stream: a figure does not depend on which others were asked
+            r = herd_ratios(law, n, np.random.default_rng([args.seed, i, n]))
             rows.append({"law": name, "window": n, **{k: summary(v) for k, v in r.items()}})
     if args.json:
         print(json.dumps(rows, indent=1))

@@ -219,15 +219,8 @@ def member_return(
     None when the member acted on no step. `ages`: `step_ages(rollout)`, all
     columns, when already computed.
     """
-    assert rollout.rewards is not None and rollout.terminated is not None
-    assert rollout.members is not None
-    mask = rollout.members == member
-    if not mask.any():
-        return None
-    ages = step_ages(rollout) if ages is None else ages
-    return _masked_estimate(
-        rollout.rewards[mask], ages[mask], rollout.terminated[mask], horizon, prior
-    )
+    mask, ages = _member_steps(rollout, member, ages)
+    return _steps_estimate(rollout, mask, ages, horizon, prior) if mask.any() else None
 
 
 def member_jackknife_error(
@@ -239,23 +232,33 @@ def member_jackknife_error(
 ) -> float | None:
     """Leave-one-env-out jackknife error of `member_return`, over the envs that drew the
     member (None: fewer than two)."""
-    assert rollout.rewards is not None and rollout.terminated is not None
-    assert rollout.members is not None
-    mask = rollout.members == member
+    mask, ages = _member_steps(rollout, member, ages)
     envs = np.flatnonzero(mask.any(axis=0))
     if len(envs) < 2:
         return None
-    ages = step_ages(rollout) if ages is None else ages
     values = []
     for e in envs:
         keep = mask.copy()
         keep[:, e] = False
-        values.append(
-            _masked_estimate(
-                rollout.rewards[keep], ages[keep], rollout.terminated[keep], horizon, prior
-            )
-        )
+        values.append(_steps_estimate(rollout, keep, ages, horizon, prior))
     return _jackknife(values)
+
+
+def _member_steps(
+    rollout: Rollout, member: int, ages: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(T, E) mask of the steps `member` acted on, and every step's age."""
+    assert rollout.members is not None
+    return rollout.members == member, step_ages(rollout) if ages is None else ages
+
+
+def _steps_estimate(
+    rollout: Rollout, mask: np.ndarray, ages: np.ndarray, horizon: int, prior: HazardPrior | None
+) -> float:
+    assert rollout.rewards is not None and rollout.terminated is not None
+    return _masked_estimate(
+        rollout.rewards[mask], ages[mask], rollout.terminated[mask], horizon, prior
+    )
 
 
 def _masked_estimate(

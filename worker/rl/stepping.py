@@ -77,6 +77,7 @@ class _HerdForward:
     def __init__(self, weights: _Torchified, adversary: np.ndarray) -> None:
         self.n_envs = len(adversary)
         self.draw = np.flatnonzero(adversary == DRAW_MEMBER)
+        self.draw_rows = torch.from_numpy(self.draw)  # made once, indexed every step
         self.all_layers = weights.herd
         self.m = len(weights.herd_std)
         herd_envs = np.flatnonzero(adversary >= 0)
@@ -98,7 +99,7 @@ class _HerdForward:
         out_dim = self.all_layers[-1][0].shape[-1]
         full = np.zeros((self.n_envs, out_dim), np.float32)
         if len(self.draw):
-            full[self.draw] = self._drawn(x[torch.from_numpy(self.draw)], member[self.draw])
+            full[self.draw] = self._drawn(x[self.draw_rows], member[self.draw])
         if not self.groups:
             return full
         if self.stacked:
