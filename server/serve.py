@@ -34,6 +34,7 @@ from server.settings import (
     ensure_token,
     parse_command,
 )
+from worker.rl.cores import usable_cores
 
 if TYPE_CHECKING:
     import uvicorn
@@ -45,10 +46,6 @@ FLAGS: dict[str, str] = {}
 
 def default_workers() -> int:
     return max(1, (os.cpu_count() or 2) // 2)
-
-
-def usable_cores() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
 
 
 def cores_per_worker(settings: Settings, workers: int) -> int:

@@ -22,6 +22,7 @@ from server import jobqueue
 from server.files import FileMismatch, UnsafePath, sha256_file, verified_file
 from server.models import Checkpoint, JobKind
 from worker.context import DiskFull, JobContext, check_quota, register_artifacts, retry_while_busy
+from worker.rl.cores import usable_cores
 from worker.rl.jsonsafe import json_safe
 
 log = logging.getLogger("rolah.worker")
@@ -41,7 +42,7 @@ def run_job(ctx: JobContext) -> dict[str, Any]:
 
 def job_cores(ctx: JobContext) -> int:
     """The cores this worker's job may use (ROLAH_WORKER_CORES; 0: all this process may)."""
-    return ctx.settings.worker_cores or max(1, len(os.sched_getaffinity(0)))
+    return ctx.settings.worker_cores or usable_cores()
 
 
 def run_train(ctx: JobContext) -> dict[str, Any]:

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from server.serve import Supervisor, cores_per_worker, usable_cores
+from server.serve import Supervisor, cores_per_worker
 from server.settings import Settings
+from worker.rl.cores import usable_cores
 
 
 def test_each_worker_gets_its_share_of_the_cores(tmp_path) -> None:

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from worker.rl.config import TrainConfig
+from worker.rl.cores import usable_cores
 from worker.rl.envs import ENV_SPECS, build_model, reset_data
 from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
 from worker.rl.rollout import CollectRequest, HerdWeights, Rollout, RolloutEngine
@@ -127,7 +128,7 @@ def bench_gym_loop(env_id: str, steps: int, n_envs: int = 8) -> float:
         obs, *_ = envs.step(np.clip(action.numpy(), -1, 1))
     elapsed = time.perf_counter() - t
     envs.close()
-    torch.set_num_threads(len(os.sched_getaffinity(0)))
+    torch.set_num_threads(usable_cores())
     return steps * n_envs / elapsed
 
 
@@ -181,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--steps: at least 10")
     if args.iterations < 1:
         p.error("--iterations: at least 1")
-    procs = args.procs or len(os.sched_getaffinity(0))
+    procs = args.procs or usable_cores()
     engine, rollout, req = bench_engine(args.env, procs, args.steps)
     physics = bench_physics(args.env, procs, rollout, req)
     gym_loop = bench_gym_loop(args.env, max(100, args.steps))

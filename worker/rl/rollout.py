@@ -29,12 +29,12 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import os
 from typing import Any
 
 import numpy as np
 import torch
 
+from worker.rl.cores import usable_cores
 from worker.rl.stepping import EnvSlice
 from worker.rl.trajectories import (
     NO_ADVERSARY,
@@ -61,7 +61,7 @@ __all__ = [
 
 
 def default_num_procs() -> int:
-    return max(1, len(os.sched_getaffinity(0)))
+    return usable_cores()
 
 
 class RolloutEngine:

@@ -349,7 +349,7 @@ class HerdTrainer:
         after, errors = self._estimates(rollout, cols[: self.m]) if self.m else ([], [])
         chosen = adversaries_for_agent(c.method, after, c.k)
         part = self._agent_rollout(timings, chosen, rollout, req)
-        if part is not rollout and self._fresh_batch(chosen):
+        if self._fresh_batch(chosen):  # the fresh rollout's states count for the normalizer
             assert part.obs is not None
             observations.append(part.obs.reshape(-1, self.task.obs_dim))
         stats, n_samples = self._update_agent(part, timings)
