@@ -46,11 +46,17 @@ def test_expected_length_of_known_hazards() -> None:
     assert expected_length(np.full(bins, h), H) == pytest.approx(geometric, rel=1e-9)
 
 
-def test_an_empty_prior_has_no_hazard() -> None:
+def test_an_empty_prior_has_no_hazard_and_a_prior_survives_its_state() -> None:
     prior = HazardPrior(H)
     assert not prior.hazard().any()
-    prior.load_state_dict(HazardPrior(H).state_dict())
-    assert prior.at_risk.shape == prior.events.shape
+    envs = RenewalEnvs(LAWS["falls near 60"], 4, np.random.default_rng(1))
+    rollout = envs.window(250)
+    assert rollout.terminated is not None
+    prior.observe(step_ages(rollout), rollout.terminated)
+    assert prior.hazard().any()
+    restored = HazardPrior(H)
+    restored.load_state_dict(prior.state_dict())
+    np.testing.assert_array_equal(restored.hazard(), prior.hazard())
 
 
 @pytest.mark.parametrize("window", [100, 250, 334, 1000])
