@@ -61,9 +61,10 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
         else:
             trainer = HerdTrainer.from_checkpoint(str(path), num_procs=cores)
     from worker.live.job import live_view, save_artifacts
+    from worker.metric_files import job_sinks, register_metric_files
 
     last: dict[str, Any] = {}
-    with trainer, live_view(ctx, trainer) as live:
+    with trainer, live_view(ctx, trainer) as live, job_sinks(ctx, trainer.iteration) as sinks:
         resumed_from = trainer.iteration
         while trainer.iteration < config.iterations:
             ctx.check()
@@ -72,10 +73,12 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
             last = json_safe(metrics.to_dict())
             iteration = int(last["iteration"])
             retry_while_busy(jobqueue.record_metric, ctx.db, ctx.lease, iteration, last)
+            sinks.write(last)  # DATA_DIR/jobs/<id>/metrics/ (worker/metric_files.py)
             live.on_iteration(last, trainer)
             if iteration % config.checkpoint_interval == 0 or iteration >= config.iterations:
                 save_checkpoint(ctx, trainer.save_checkpoint, iteration)
         save_artifacts(ctx, live, trainer)
+    register_metric_files(ctx)
     return {
         "iterations": trainer.iteration,
         "resumed_from": resumed_from,

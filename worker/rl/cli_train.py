@@ -1,6 +1,8 @@
 """`rolah train`: train an agent against an adversarial herd from the command line.
 
-Writes DIR/config.json, DIR/metrics.jsonl (one IterationMetrics per line) and
+Writes DIR/config.json, DIR/metrics.jsonl (one IterationMetrics per line), the
+same numbers as DIR/metrics.csv and TensorBoard event files in DIR
+(worker/rl/metrics_sinks.py; `tensorboard --logdir DIR`), and
 DIR/checkpoints/iter-NNNNNN.pt; `--resume` continues from the latest
 checkpoint in DIR.
 """
@@ -14,6 +16,7 @@ from pathlib import Path
 
 from worker.rl.config import ConfigError, TrainConfig
 from worker.rl.env_catalog import ENV_SPECS
+from worker.rl.metrics_sinks import CSV_NAME, MetricsSinks
 from worker.rl.options import add_arguments, values_from_args
 from worker.rl.options import flag_of as _flag_of
 from worker.rl.run_dir import checkpoint_path, latest_checkpoint_file
@@ -87,11 +90,14 @@ def train_loop(trainer, run_dir: Path, progress: bool) -> None:
 
     c = trainer.config
     bar = tqdm(total=c.iterations, initial=trainer.iteration, disable=not progress, unit="it")
-    with open(run_dir / "metrics.jsonl", "a") as log:
+    sinks = MetricsSinks(run_dir / CSV_NAME, run_dir, start=trainer.iteration)
+    with sinks, open(run_dir / "metrics.jsonl", "a") as log:
         while trainer.iteration < c.iterations:
             m = trainer.run_iteration()
-            log.write(json.dumps(m.to_dict()) + "\n")
+            record = m.to_dict()
+            log.write(json.dumps(record) + "\n")
             log.flush()
+            sinks.write(record)
             if m.iteration % c.checkpoint_interval == 0 or m.iteration == c.iterations:
                 trainer.save_checkpoint(str(checkpoint_path(run_dir, m.iteration)))
             bar.set_postfix_str(_summary(m), refresh=False)
