@@ -1,5 +1,8 @@
 """The job queue as plain functions over the database (procrastinate's shape).
 
+A job may need others (`job_dependencies`, a study's steps): it is claimed only after all
+of them succeeded, and is cancelled while queued when one of them fails or is cancelled.
+
 enqueue, claim, heartbeat, finish, release, request_cancel, reap, and the
 fenced effects record_metric / record_checkpoint / record_artifact /
 set_live_port. Every
@@ -36,6 +39,7 @@ from server.models import (
     Artifact,
     Checkpoint,
     Job,
+    JobDependency,
     JobEvent,
     JobStatus,
     Metric,
@@ -86,9 +90,11 @@ def _now(now: float | None) -> float:
 
 JOBS = cast(Table, Job.__table__)  # Core: the ORM costs most of a claim otherwise
 EVENTS = cast(Table, JobEvent.__table__)
+DEPS = cast(Table, JobDependency.__table__)
+NEEDED = JOBS.alias("needed")
 
 
-def _event(
+def add_event(
     s: Session, job_id: int, old: str | None, new: str, attempt: int, at: float, msg: str | None
 ) -> None:
     values = {
@@ -162,7 +168,7 @@ def enqueue(
             )
             s.add(job)
             s.flush()
-            _event(s, job.id, None, JobStatus.queued, 0, t, "submitted")
+            add_event(s, job.id, None, JobStatus.queued, 0, t, "submitted")
         return job, True
     except IntegrityError:
         if idempotency_key is None:
@@ -189,9 +195,10 @@ def request_cancel(db: Database, job_id: int, now: float | None = None) -> Job:
             raise JobFinished(f"job {job_id} already {job.status}")
         if job.status == JobStatus.queued:
             job.status, job.finished_at = JobStatus.cancelled, t
-            _event(s, job_id, JobStatus.queued, JobStatus.cancelled, job.attempt, t, "cancelled")
+            add_event(s, job_id, JobStatus.queued, JobStatus.cancelled, job.attempt, t, "cancelled")
+            cancel_dependents(s, job_id, JobStatus.cancelled, t)
         elif not job.cancel_requested:
-            _event(s, job_id, job.status, job.status, job.attempt, t, "cancel requested")
+            add_event(s, job_id, job.status, job.status, job.attempt, t, "cancel requested")
         job.cancel_requested, job.updated_at = True, t
     return job
 
@@ -207,7 +214,7 @@ def claim(
     token = secrets.token_hex(16)
     oldest = (
         select(JOBS.c.id)
-        .where(JOBS.c.status == JobStatus.queued.value)
+        .where(JOBS.c.status == JobStatus.queued.value, ~_waiting())
         .order_by(JOBS.c.id)
         .limit(1)
         .with_for_update(skip_locked=True)  # PostgreSQL; SQLite's write lock does this
@@ -233,8 +240,41 @@ def claim(
         if row is None:
             return None
         job = Job(**row._asdict())
-        _event(s, job.id, JobStatus.queued, JobStatus.running, job.attempt, t, worker_id)
+        add_event(s, job.id, JobStatus.queued, JobStatus.running, job.attempt, t, worker_id)
     return Lease(job.id, job.attempt, token), job
+
+
+def _waiting() -> ColumnElement[bool]:
+    """The candidate job (JOBS) needs a job that has not succeeded yet."""
+    unmet = (
+        select(DEPS.c.job_id)
+        .join(NEEDED, NEEDED.c.id == DEPS.c.needs_job_id)
+        .where(DEPS.c.job_id == JOBS.c.id, NEEDED.c.status != JobStatus.succeeded.value)
+    )
+    return unmet.exists()
+
+
+def cancel_dependents(s: Session, job_id: int, cause: str, t: float) -> list[int]:
+    """Cancel the queued jobs that need `job_id` (which ended `cause`: failed or cancelled),
+    and theirs in turn; returns their ids. A running dependent cannot exist (it was claimed
+    only after `job_id` succeeded)."""
+    out: list[int] = []
+    frontier = [job_id]
+    while frontier:
+        needed = frontier.pop()
+        dependents = s.scalars(
+            select(Job)
+            .join(JobDependency, JobDependency.job_id == Job.id)
+            .where(JobDependency.needs_job_id == needed, Job.status == JobStatus.queued)
+        ).all()
+        for job in dependents:
+            job.status, job.finished_at, job.updated_at = JobStatus.cancelled, t, t
+            job.cancel_requested = True
+            job.error = f"job {needed} it needs ended {cause}"
+            add_event(s, job.id, JobStatus.queued, JobStatus.cancelled, job.attempt, t, job.error)
+            out.append(job.id)
+            frontier.append(job.id)
+    return out
 
 
 def heartbeat(db: Database, lease: Lease, lease_s: float, now: float | None = None) -> bool:
@@ -269,7 +309,9 @@ def finish(
             lease_token=None,
             lease_expires_at=None,
         )
-        _event(s, lease.job_id, JobStatus.running, status, lease.attempt, t, error)
+        add_event(s, lease.job_id, JobStatus.running, status, lease.attempt, t, error)
+        if status != JobStatus.succeeded:
+            cancel_dependents(s, lease.job_id, status, t)
 
 
 def release(db: Database, lease: Lease, reason: str, now: float | None = None) -> None:
@@ -277,7 +319,7 @@ def release(db: Database, lease: Lease, reason: str, now: float | None = None) -
     t = _now(now)
     with db.write() as s:
         _touch(s, lease, t, status=JobStatus.queued, lease_token=None, lease_expires_at=None)
-        _event(s, lease.job_id, JobStatus.running, JobStatus.queued, lease.attempt, t, reason)
+        add_event(s, lease.job_id, JobStatus.running, JobStatus.queued, lease.attempt, t, reason)
 
 
 def set_live_port(db: Database, lease: Lease, port: int | None, now: float | None = None) -> None:
@@ -475,7 +517,9 @@ def _reap_one(s: Session, job: Job, t: float) -> Reaped:
     if new != JobStatus.queued:
         job.finished_at = t
         job.error = msg if new == JobStatus.failed else job.error
-    _event(s, job.id, JobStatus.running, new, job.attempt, t, msg)
+    add_event(s, job.id, JobStatus.running, new, job.attempt, t, msg)
+    if new != JobStatus.queued:
+        cancel_dependents(s, job.id, new, t)
     return Reaped(job.id, job.attempt, new)
 
 

@@ -1,4 +1,5 @@
-"""ORM models: jobs, their events, metrics, checkpoints, artifacts and workers.
+"""ORM models: jobs, their dependencies and events, metrics, checkpoints, artifacts, workers
+and studies.
 
 Times are Unix seconds (float): the queue compares them in SQL and tests
 drive them with a fake clock.
@@ -81,6 +82,44 @@ class Job(Base):
     finished_at: Mapped[float | None] = mapped_column(Float)
     live_port: Mapped[int | None] = mapped_column(Integer)
     """Port of the running attempt's viser live view on 127.0.0.1; None when there is none."""
+    study_id: Mapped[int | None] = mapped_column(
+        ForeignKey("studies.id", ondelete="CASCADE", name="fk_jobs_study_id"), index=True
+    )
+    """The study this job is a step of (None: a job submitted alone)."""
+    study_step: Mapped[str | None] = mapped_column(String(300))
+    """The step's id in its study's plan (worker/rl/study/steps.py)."""
+
+
+class JobDependency(Base):
+    """`job_id` is claimed only after `needs_job_id` succeeded; if that one fails or is
+    cancelled, `job_id` is cancelled while still queued (jobqueue)."""
+
+    __tablename__ = "job_dependencies"
+    __table_args__ = (Index("ix_job_dependencies_needs", "needs_job_id"),)
+
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    needs_job_id: Mapped[int] = mapped_column(
+        ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True
+    )
+
+
+class Study(Base):
+    """A comparison (envs x methods x seeds, worker/rl/study/spec.py) expanded into jobs.
+
+    Its status is its jobs' (server/studies.py); only the cancel request is its own.
+    """
+
+    __tablename__ = "studies"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    spec: Mapped[dict[str, Any]] = mapped_column(JSON)
+    """The validated StudySpec (to_dict): every default filled in."""
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200), unique=True)
+    request_hash: Mapped[str | None] = mapped_column(String(64))
+    created_at: Mapped[float] = mapped_column(Float)
+    updated_at: Mapped[float] = mapped_column(Float)
 
 
 class JobEvent(Base):

@@ -148,10 +148,13 @@ def run_evaluate(ctx: JobContext) -> dict[str, Any]:
     from worker.rl.evaluation import evaluate_checkpoint
 
     spec = ctx.job.spec
-    path = _checkpoint_by_id(ctx, int(spec["checkpoint_id"]))
+    path = _agent_checkpoint(ctx, spec, "checkpoint_id", "checkpoint_of_job")
+    if path is None:
+        raise RuntimeError("the evaluate spec names no agent (checkpoint_id)")
     tests = {**spec["tests"], "num_procs": job_cores(ctx)}
-    if spec.get("cross_herd_checkpoint_id") is not None:
-        tests["cross_herd"] = str(_checkpoint_by_id(ctx, int(spec["cross_herd_checkpoint_id"])))
+    cross = _agent_checkpoint(ctx, spec, "cross_herd_checkpoint_id", "cross_herd_of_job")
+    if cross is not None:
+        tests["cross_herd"] = str(cross)
     out_dir = ctx.job_dir("artifacts", f"attempt-{ctx.lease.attempt}")
 
     def progress(*_args: Any, **_kwargs: Any) -> None:
@@ -160,7 +163,35 @@ def run_evaluate(ctx: JobContext) -> dict[str, Any]:
     with ctx.interrupt_window():
         result = evaluate_checkpoint(str(path), tests, str(out_dir), progress)
     register_artifacts(ctx, out_dir)
+    if ctx.job.study_id is not None:
+        refresh_study_report(ctx)
     return dict(json_safe(result))
+
+
+def refresh_study_report(ctx: JobContext) -> None:
+    """Regenerate the report of the study this evaluation is a step of (with this step
+    counted as finished); a failure is logged, never the evaluation's."""
+    from worker.study_report import refresh_report
+
+    try:
+        refresh_report(ctx.db, ctx.root, int(ctx.job.study_id or 0), finishing=ctx.job.id)
+    except Exception:
+        log.exception("job %s: study %s's report not regenerated", ctx.job.id, ctx.job.study_id)
+
+
+def _agent_checkpoint(
+    ctx: JobContext, spec: dict[str, Any], by_id: str, of_job: str
+) -> Path | None:
+    """The checkpoint a spec names: a checkpoint row's id, or (a study's steps) the final
+    checkpoint of a train job, which succeeded before this job was claimed."""
+    if spec.get(by_id) is not None:
+        return _checkpoint_by_id(ctx, int(spec[by_id]))
+    if spec.get(of_job) is None:
+        return None
+    row = jobqueue.latest_checkpoint_row(ctx.db, int(spec[of_job]))
+    if row is None:
+        raise RuntimeError(f"job {spec[of_job]} has no checkpoint ({of_job})")
+    return _verified_checkpoint(ctx, row)
 
 
 def _checkpoint_by_id(ctx: JobContext, checkpoint_id: int) -> Path:

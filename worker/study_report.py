@@ -1,0 +1,104 @@
+"""A service study's report: DATA_DIR/studies/ID/ kept as a study directory
+(worker/rl/study/local.py's StudyDir) filled from the database, and its report regenerated.
+
+    DATA_DIR/studies/ID/study.json, steps.json    the spec and its plan
+    DATA_DIR/studies/ID/steps/<id>.json           a record per succeeded step (the database
+                                                  is the truth: records of steps that are
+                                                  not succeeded are removed)
+    DATA_DIR/studies/ID/report/                   report.md, report.json, the PNGs
+
+An evaluation record points at its job's results.json artifact; a train step's job gets
+its metrics.jsonl (from the metrics table) beside its checkpoints, where the report reads
+the herd diagnostics. So `write_study_report` gives the same tables as `rolah study run`
+for the same spec. One writer at a time: an exclusive flock on DATA_DIR/studies/ID/.lock
+(two workers finishing evaluations at once: the second waits, then sees both).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select
+
+from server import studies
+from server.db import Database
+from server.models import Artifact, Job, JobStatus, Metric
+from worker.rl.study.local import StudyDir, write_study_report
+from worker.rl.study.spec import StudySpec
+from worker.rl.study.steps import Step
+
+
+def study_dir(root: Path, study_id: int) -> Path:
+    return root / "studies" / str(study_id)
+
+
+@contextlib.contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def refresh_report(
+    db: Database, root: Path, study_id: int, finishing: int | None = None
+) -> dict[str, Any] | None:
+    """Sync the study directory's records with the jobs (`finishing`: a job about to succeed,
+    counted as succeeded) and regenerate the report; None before any evaluation finished."""
+    study = studies.get_study(db, study_id)
+    rows = studies.study_jobs(db, study)
+    folder = study_dir(root, study_id)
+    with _locked(folder):
+        sd = StudyDir(folder)
+        sd.write_plan(StudySpec.from_dict(study.spec))
+        for r in rows:
+            if r.job.status == JobStatus.succeeded or r.job.id == finishing:
+                _write_record(db, root, sd, r.step, r.job)
+            else:
+                with contextlib.suppress(FileNotFoundError):
+                    sd.record_path(r.step).unlink()
+        return write_study_report(folder)
+
+
+def _write_record(db: Database, root: Path, sd: StudyDir, step: Step, job: Job) -> None:
+    wall = (job.finished_at or 0.0) - (job.started_at or 0.0) if job.finished_at else None
+    body: dict[str, Any] = {"job_id": job.id, "attempt": job.attempt}
+    if step.kind == "train":
+        export_metrics(db, job.id, root / "jobs" / str(job.id) / "metrics.jsonl")
+    else:
+        results = _results_artifact(db, job.id)
+        if results is None:
+            return  # not registered yet (an attempt killed before): no record
+        body["results"] = os.path.relpath(root / results, sd.root)
+    sd.write_record(step, body, wall or 0.0)
+
+
+def _results_artifact(db: Database, job_id: int) -> str | None:
+    with db.read() as s:
+        return s.scalar(
+            select(Artifact.path).where(Artifact.job_id == job_id, Artifact.name == "results.json")
+        )
+
+
+def export_metrics(db: Database, job_id: int, path: Path) -> None:
+    """The job's metrics rows as metrics.jsonl (rolah train's format), once: a succeeded
+    job's metrics do not change."""
+    if path.is_file():
+        return
+    with db.read() as s:
+        rows = s.scalars(
+            select(Metric.data).where(Metric.job_id == job_id).order_by(Metric.iteration)
+        ).all()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(json.dumps(d) + "\n" for d in rows))
+    os.replace(tmp, path)
