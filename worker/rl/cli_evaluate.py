@@ -1,5 +1,7 @@
 """`rolah evaluate CHECKPOINT --out DIR`: the robustness tests of Section 4 on one checkpoint.
 
+CHECKPOINT may also be a policy trained elsewhere: an SB3 .zip, an ONNX file or (with
+`--policy-format torchscript`) a TorchScript module, with `--env` (docs/interop.md).
 Writes DIR/results.json, DIR/heatmap.png and DIR/histogram.png (with a grid) and
 DIR/worst_adversary.png (with a worst-adversary test); see docs/evaluation.md for
 every number in them.
@@ -62,11 +64,57 @@ class Bar:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rolah evaluate", description=__doc__)
-    p.add_argument("checkpoint", metavar="CHECKPOINT", help="a checkpoint file (iter-*.pt)")
+    p.add_argument(
+        "checkpoint",
+        metavar="CHECKPOINT",
+        help="a checkpoint file (iter-*.pt), or an outside policy (.zip: sb3, .onnx: onnx, "
+        "or as --policy-format says)",
+    )
     add_spec_arguments(p)
+    add_policy_arguments(p)
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
+
+
+def add_policy_arguments(p: argparse.ArgumentParser) -> None:
+    from worker.rl.outside_policy import FORMATS
+
+    g = p.add_argument_group("outside policies (docs/interop.md)")
+    g.add_argument(
+        "--policy-format",
+        choices=FORMATS,
+        default=None,
+        help="CHECKPOINT is a policy of this format (default: from its suffix, .zip sb3, "
+        ".onnx onnx; else a ROLAH checkpoint); torchscript runs the module's code",
+    )
+    g.add_argument("--env", default=None, help="the task of an outside policy (Hopper-v5, ...)")
+    g.add_argument(
+        "--obs-norm",
+        default=None,
+        metavar="JSON",
+        help="observation normalization applied before the policy (VecNormalize statistics: "
+        "obs_mean, obs_var, epsilon, clip_obs)",
+    )
+
+
+def _evaluate(parser: argparse.ArgumentParser, args: argparse.Namespace, spec: dict, bar: Bar):
+    """Evaluate the checkpoint, or the outside policy the flags name."""
+    from worker.rl.evaluation import evaluate_checkpoint, evaluate_policy
+    from worker.rl.outside_policy import PolicyError, format_of, load_policy_file
+
+    fmt = format_of(args.checkpoint, args.policy_format)
+    if fmt is None:
+        if args.env is not None or args.obs_norm is not None:
+            parser.error("--env, --obs-norm: only for an outside policy (--policy-format)")
+        return evaluate_checkpoint(args.checkpoint, spec, args.out, bar)
+    if args.env is None:
+        parser.error(f"--env: required for a {fmt} policy")
+    try:
+        policy = load_policy_file(args.checkpoint, fmt, args.env, args.obs_norm)
+    except PolicyError as exc:
+        parser.error(f"CHECKPOINT: {exc}")
+    return evaluate_policy(policy, args.checkpoint, spec, args.out, bar)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,12 +124,13 @@ def main(argv: list[str] | None = None) -> int:
     check_spec(parser, spec)
     if not os.path.isfile(args.checkpoint):
         parser.error(f"CHECKPOINT: no such file: {args.checkpoint}")
+    if args.obs_norm is not None and not os.path.isfile(args.obs_norm):
+        parser.error(f"--obs-norm: no such file: {args.obs_norm}")
     from worker.rl.checkpoint import CheckpointError
-    from worker.rl.evaluation import evaluate_checkpoint
 
     bar = Bar(not args.no_progress)
     try:
-        results = evaluate_checkpoint(args.checkpoint, spec, args.out, bar)
+        results = _evaluate(parser, args, spec, bar)
     except CheckpointError as exc:
         parser.error(f"CHECKPOINT: {exc}")
     except SpecError as exc:
@@ -95,8 +144,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def summary(results: dict[str, Any]) -> str:
     norm = results["normalization"]
+    at = results["iteration"]
     lines = [
-        f"{results['env_id']} {results['method']} iteration {results['iteration']}; "
+        f"{results['env_id']} {results['method']} "
+        f"{'(outside policy)' if at is None else f'iteration {at}'}; "
         f"normalized = return / {norm['reference']:.1f} ({norm['normalization']})"
     ]
     for name, d in results["disturbances"].items():

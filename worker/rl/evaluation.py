@@ -48,8 +48,9 @@ from worker.rl.evaluator import (
 )
 from worker.rl.jsonsafe import json_safe
 from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
+from worker.rl.outside_policy import OutsideAgent, OutsidePolicy
 from worker.rl.rollout import RolloutEngine
-from worker.rl.trajectories import NO_ADVERSARY, RANDOM_ADVERSARY, HerdWeights
+from worker.rl.trajectories import NO_ADVERSARY, RANDOM_ADVERSARY
 from worker.rl.worst_adversary import StopRule, run_worst_adversary
 
 FORMAT = "rolah-evaluation"
@@ -107,19 +108,24 @@ def renormalized(
 
 
 def herd_test(
-    ev: Evaluator, herd: list[GaussianMLPPolicy], source: TrainConfig, norm: Normalization
+    ev: Evaluator,
+    herd: list[GaussianMLPPolicy],
+    source: TrainConfig,
+    norm: Normalization,
+    herd_normalizer: RunningNormalizer | None = None,
 ) -> dict[str, Any]:
     """The agent against every member of a trained herd, with the herd's bodies and bound.
 
     Every member is scored as the worst adversary is (`score_adversaries`); the
-    worst member (lowest return) is the result, `members` lists every member's.
+    worst member (lowest return) is the result, `members` lists every member's. The
+    herd reads observations through `herd_normalizer` (default: the agent's).
     """
     bodies = source.bodies
     bound = source.max_force * source.adv_fraction
     same = bodies == ev.bodies and bound == ev.force_bound
     engine = ev.engine if same else RolloutEngine(source.env_id, bodies, bound, ev.spec.num_procs)
     try:
-        weights = HerdWeights.pack(ev.agent.normalizer, ev.agent.policy, herd)
+        weights = ev.pack(herd, herd_normalizer)
         scores = score_adversaries(ev, weights, len(herd), engine, ev.spec.adversary_action)
     finally:
         if not same:
@@ -154,6 +160,8 @@ def run_cross_herd(ev: Evaluator, path: str, norm: Normalization) -> dict[str, A
         raise SpecError("cross_herd", f"{path}: the run ({other.method}) has no herd")
     src = RunningNormalizer(herd[0].obs_dim)
     src.load_state_dict(archive["normalizer"])
+    if ev.outside:  # the agent reads raw observations: the herd keeps its own normalizer
+        return {**herd_test(ev, herd, other, norm, herd_normalizer=src), "source": path}
     herd = [renormalized(p, src, ev.agent.normalizer) for p in herd]
     return {**herd_test(ev, herd, other, norm), "source": path}
 
@@ -302,16 +310,22 @@ def run_all(
     }
 
 
-def _header(path: str, agent: Agent, ev: Evaluator, disturbances: dict[str, Any]) -> dict[str, Any]:
-    """What was evaluated and how. `adversary` is the run's own setting (the preset, bodies
-    and bound it trained against, `TrainConfig.adversary_setting`); `force_bound` and
-    `bodies` are what this evaluation's random and worst adversaries pushed with (the run's
-    unless the spec's force_bound overrides it: `force_bound_from`); `force_bounds` is the
-    bound each disturbance actually used (a herd test uses its herd's run's)."""
+def _identity(path: str, agent: Agent | OutsideAgent) -> dict[str, Any]:
+    """What was evaluated: the checkpoint's run, or the outside policy (`policy`)."""
+    if isinstance(agent, OutsideAgent):
+        return {
+            "checkpoint": None,
+            "policy": {"path": os.path.abspath(path), **agent.policy.describe()},
+            "env_id": agent.policy.env_id,
+            "method": agent.policy.format,
+            "optimizer": "outside",
+            "train_seed": None,
+            "iteration": None,
+            "config": None,
+            "adversary": None,
+        }
     c = agent.config
     return {
-        "format": FORMAT,
-        "version": VERSION,
         "checkpoint": os.path.abspath(path),
         "env_id": c.env_id,
         "method": c.method,
@@ -319,9 +333,25 @@ def _header(path: str, agent: Agent, ev: Evaluator, disturbances: dict[str, Any]
         "train_seed": c.seed,
         "iteration": agent.iteration,
         "config": c.to_dict(),
+        "adversary": c.adversary_setting(),
+    }
+
+
+def _header(
+    path: str, agent: Agent | OutsideAgent, ev: Evaluator, disturbances: dict[str, Any]
+) -> dict[str, Any]:
+    """What was evaluated and how. `adversary` is the run's own setting (the preset, bodies
+    and bound it trained against, `TrainConfig.adversary_setting`; None for an outside
+    policy); `force_bound` and `bodies` are what this evaluation's random and worst
+    adversaries pushed with (the run's unless the spec's force_bound overrides it:
+    `force_bound_from`); `force_bounds` is the bound each disturbance actually used (a herd
+    test uses its herd's run's)."""
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        **_identity(path, agent),
         "spec": ev.spec.to_dict(),
         "horizon": ev.horizon,
-        "adversary": c.adversary_setting(),
         "force_bound": ev.force_bound,
         "force_bound_from": "spec" if ev.spec.force_bound else "run",
         "force_bounds": {
@@ -330,6 +360,22 @@ def _header(path: str, agent: Agent, ev: Evaluator, disturbances: dict[str, Any]
         "bodies": list(ev.bodies),
         "agent_action": "mean (deterministic)",
     }
+
+
+def _checked_spec(spec: dict[str, Any]) -> EvalSpec:
+    s = EvalSpec.from_dict(spec)
+    if s.cross_herd is not None and not os.path.isfile(s.cross_herd):
+        raise SpecError("cross_herd", f"no such file: {s.cross_herd}")
+    return s
+
+
+def _check_mass_body(s: EvalSpec, env_id: str) -> None:
+    if s.grid is not None and s.grid.mass_body is not None:
+        names = ENV_SPECS[env_id].body_names
+        if s.grid.mass_body not in names:
+            raise SpecError(
+                "grid", f"mass-body: unknown body {s.grid.mass_body!r}; one of {list(names)}"
+            )
 
 
 def evaluate_checkpoint(
@@ -343,24 +389,48 @@ def evaluate_checkpoint(
     Raises SpecError (a ValueError naming the key) for a bad spec, CheckpointError for a
     file that is not a checkpoint.
     """
-    s = EvalSpec.from_dict(spec)
-    if s.cross_herd is not None and not os.path.isfile(s.cross_herd):
-        raise SpecError("cross_herd", f"no such file: {s.cross_herd}")
+    s = _checked_spec(spec)
     agent = load_agent(path)
-    if s.grid is not None and s.grid.mass_body is not None:
-        names = ENV_SPECS[agent.config.env_id].body_names
-        if s.grid.mass_body not in names:
-            raise SpecError(
-                "grid", f"mass-body: unknown body {s.grid.mass_body!r}; one of {list(names)}"
-            )
+    _check_mass_body(s, agent.config.env_id)
+    herd_size = len(load_checkpoint(path)["herd"]) if s.own_herd else 0
+    return _evaluate(agent, s, path, herd_size, out_dir, progress)
+
+
+def evaluate_policy(
+    policy: OutsidePolicy,
+    path: str,
+    spec: dict[str, Any],
+    out_dir: str,
+    progress: ProgressFn | None = None,
+) -> dict[str, Any]:
+    """`evaluate_checkpoint` for an outside policy (worker/rl/outside_policy.py) loaded from
+    `path`: the same tests and results, but own_herd (it has no herd) is refused."""
+    s = _checked_spec(spec)
+    if s.own_herd:
+        raise SpecError(
+            "own_herd",
+            f"a {policy.format} policy has no herd of its own: set own_herd false "
+            "(cross_herd takes a ROLAH checkpoint's herd)",
+        )
+    _check_mass_body(s, policy.env_id)
+    return _evaluate(OutsideAgent.of(policy), s, path, 0, out_dir, progress)
+
+
+def _evaluate(
+    agent: Agent | OutsideAgent,
+    s: EvalSpec,
+    path: str,
+    herd_size: int,
+    out_dir: str,
+    progress: ProgressFn | None,
+) -> dict[str, Any]:
     os.makedirs(out_dir, exist_ok=True)
     start = time.perf_counter()
-    herd_size = len(load_checkpoint(path)["herd"]) if s.own_herd else 0
     ev = Evaluator(agent, s)
     try:
         units = _plan_units(ev, herd_size)
         prog = Progress(sum(units.values()), progress)
-        prog.report(f"evaluating {agent.config.method} on {agent.config.env_id}")
+        prog.report(f"evaluating {_title_of(_identity(path, agent))}")
         body = run_all(ev, path, prog, units)
     finally:
         ev.close()
@@ -371,13 +441,19 @@ def evaluate_checkpoint(
     return results
 
 
+def _title_of(results: dict[str, Any]) -> str:
+    """ "Hopper-v5 rolah (iteration 4)", or for an outside policy "Hopper-v5 sb3 (outside)"."""
+    at = "outside" if results.get("iteration") is None else f"iteration {results['iteration']}"
+    return f"{results['env_id']} {results['method']} ({at})"
+
+
 def write_outputs(results: dict[str, Any], out_dir: str) -> list[str]:
     """results.json, heatmap.png and histogram.png (with a grid), worst_adversary.png (with
     a worst-adversary test: its training curves, the scores and the herd gap)."""
     from worker.rl.eval_plots import grid_heatmap, grid_histogram, worst_adversary_plot
 
     files = ["results.json"]
-    title = f"{results['env_id']} {results['method']} (iteration {results['iteration']})"
+    title = _title_of(results)
     if results.get("grid") is not None:
         grid_heatmap(results["grid"], os.path.join(out_dir, "heatmap.png"), title)
         grid_histogram(results["grid"], os.path.join(out_dir, "histogram.png"), title)

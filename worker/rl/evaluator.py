@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,6 +21,10 @@ from worker.rl.envs import Physics
 from worker.rl.eval_spec import REFERENCE_SOURCE, EvalSpec, reference_score
 from worker.rl.rollout import RolloutEngine
 from worker.rl.trajectories import CollectRequest, HerdWeights
+
+if TYPE_CHECKING:
+    from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
+    from worker.rl.outside_policy import OutsideAgent
 
 ProgressFn = Callable[[float, str], None]
 
@@ -72,14 +76,23 @@ class Progress:
 class Evaluator:
     """One agent, one spec, one engine: runs the batched evaluations."""
 
-    def __init__(self, agent: Agent, spec: EvalSpec) -> None:
+    def __init__(self, agent: Agent | OutsideAgent, spec: EvalSpec) -> None:
         c = agent.config
         self.agent, self.spec, self.config = agent, spec, c
+        self.outside = not isinstance(agent, Agent)
+        """An outside policy (worker/rl/outside_policy.py): it reads raw observations."""
         self.horizon = spec.horizon or c.horizon
         self.bodies = c.bodies
         self.force_bound = spec.force_bound or c.max_force * c.adv_fraction
         self.engine = RolloutEngine(c.env_id, self.bodies, self.force_bound, spec.num_procs)
-        self.weights = HerdWeights.pack(agent.normalizer, agent.policy, [])
+        self.weights = self.pack([])
+
+    def pack(
+        self, herd: list[GaussianMLPPolicy], normalizer: RunningNormalizer | None = None
+    ) -> HerdWeights:
+        """The agent and a herd; the herd reads observations through `normalizer` (default the
+        agent's; an outside agent's is only the adversaries')."""
+        return HerdWeights.pack(normalizer or self.agent.normalizer, self.agent.policy, herd)
 
     def episodes(
         self,

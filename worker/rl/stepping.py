@@ -54,6 +54,7 @@ class _Torchified:
         self.agent_std = np.exp(w.agent_log_std.astype(np.float64)).astype(np.float32)
         self.herd_std = np.exp(w.herd_log_std.astype(np.float64)).astype(np.float32)
         self.mean, self.inv_std, self.clip = w.obs_mean, w.obs_inv_std, w.obs_clip
+        self.agent_fn = w.agent_fn
 
 
 def _agent_mean(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
@@ -320,7 +321,9 @@ class _SliceRun:
         k = t - self.noise_start
         x = torch.from_numpy(np.clip((obs - w.mean) * w.inv_std, -w.clip, w.clip))
         with torch.inference_mode():
-            mean = _agent_mean(w.agent, x).numpy()
+            mean = (
+                _agent_mean(w.agent, x).numpy() if w.agent_fn is None else w.agent_fn.act_raw(obs)
+            )
             herd_mean = self.herd(x, self.member)
         sample = mean + w.agent_std * self.agent_noise[k]
         ctrl = np.clip(sample, -1.0, 1.0).astype(np.float64)

@@ -12,7 +12,7 @@ are the engine's.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -28,6 +28,18 @@ DRAW_MEMBER = -3
 from its own generator, and keeps it for the whole episode (`Rollout.members`)."""
 
 
+@runtime_checkable
+class RawPolicy(Protocol):
+    """An agent that acts on raw observations itself (an outside policy,
+    worker/rl/outside_policy.py): the engine calls it instead of the agent's MLP."""
+
+    act_dim: int
+
+    def act_raw(self, obs: np.ndarray) -> np.ndarray:
+        """Mean actions (E, act_dim), unclipped, for raw float32 observations (E, obs_dim)."""
+        ...
+
+
 @dataclass
 class HerdWeights:
     """Weights of the agent and the herd as float32 arrays, ready to send to processes."""
@@ -41,15 +53,22 @@ class HerdWeights:
     """Per layer: W of shape (m, in, out) and b of shape (m, 1, out)."""
     herd_log_std: np.ndarray
     """(m, adversary_dim)."""
+    agent_fn: RawPolicy | None = None
+    """An outside agent (then `agent` is empty); the normalizer is then the adversaries' only."""
 
     @classmethod
     def pack(
         cls,
         normalizer: RunningNormalizer,
-        agent: GaussianMLPPolicy,
+        agent: GaussianMLPPolicy | RawPolicy,
         herd: list[GaussianMLPPolicy],
     ) -> HerdWeights:
         mean, inv_std = normalizer.scale()
+        if isinstance(agent, RawPolicy):
+            agent_layers, agent_log_std = [], np.zeros(agent.act_dim, np.float32)
+        else:
+            agent_layers = agent.mlp_weights()
+            agent_log_std = agent.log_std.detach().numpy().astype(np.float32)
         layers = [policy.mlp_weights() for policy in herd]
         stacked = [
             (np.stack([p[i][0] for p in layers]), np.stack([p[i][1] for p in layers])[:, None])
@@ -64,10 +83,11 @@ class HerdWeights:
             obs_mean=mean,
             obs_inv_std=inv_std,
             obs_clip=normalizer.clip,
-            agent=agent.mlp_weights(),
-            agent_log_std=agent.log_std.detach().numpy().astype(np.float32),
+            agent=agent_layers,
+            agent_log_std=agent_log_std,
             herd=stacked,
             herd_log_std=log_std,
+            agent_fn=agent if isinstance(agent, RawPolicy) else None,
         )
 
 

@@ -171,8 +171,7 @@ class WorstAdversaryTrainer:
         )
 
     def weights(self) -> HerdWeights:
-        agent = self.ev.agent
-        return HerdWeights.pack(agent.normalizer, agent.policy, self.herd)
+        return self.ev.pack(self.herd)
 
     def iteration(self) -> dict[int, float]:
         """One collection of the seeds still training, one update each; {seed index: R-hat
