@@ -1,0 +1,82 @@
+"""A study through the service with a real worker (in process): every step runs after the
+steps it needs, the report appears and fills in, and its tables equal `rolah study run`'s
+for the same spec (worker/study_report.py, worker/rl/study/local.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from server.db import Database
+from server.models import Job, JobEvent
+from worker.rl.study.local import run_study
+from worker.rl.study.spec import StudySpec
+from worker.runner import Runner
+
+SMOKE = Path(__file__).resolve().parents[2] / "studies" / "smoke.json"
+
+
+def tables(report: dict[str, Any]) -> dict[str, Any]:
+    """What a study's report says about the agents: Table 1, its tests, the cross table, the
+    herd gap and the herd diagnostics (less where each run's directory lies)."""
+    diagnostics = json.loads(json.dumps(report["herd_diagnostics"]))
+    for d in diagnostics:
+        for run in d["runs"]:
+            run.pop("run_dir")
+    return {
+        "table": report["table"],
+        "comparisons": report["comparisons"],
+        "cross": report["cross_validation"]["table"],
+        "herd_gap": report["herd_gap"],
+        "herd_diagnostics": diagnostics,
+    }
+
+
+def claim_order(db: Database) -> list[tuple[str, float]]:
+    """(step, time it was claimed) of every study job, by claim time."""
+    from sqlalchemy import select
+
+    with db.read() as s:
+        rows = s.execute(
+            select(Job.study_step, JobEvent.at)
+            .join(JobEvent, JobEvent.job_id == Job.id)
+            .where(JobEvent.to_status == "running")
+            .order_by(JobEvent.id)
+        ).all()
+    return [(str(step), float(at)) for step, at in rows]
+
+
+def test_a_study_runs_through_a_worker_and_matches_the_local_runner(client, db, settings, tmp_path):
+    spec = json.loads(SMOKE.read_text())
+    r = client.post("/api/v1/studies", json=spec)
+    assert r.status_code == 201, r.text
+    study = r.json()
+    assert client.get(f"/api/v1/studies/{study['id']}/report").status_code == 404
+
+    Runner(settings, "w1").run(once=True)
+
+    got = client.get(f"/api/v1/studies/{study['id']}").json()
+    assert got["status"] == "succeeded", [(s["id"], s["status"]) for s in got["steps"]]
+    assert got["progress"]["done"] == got["progress"]["steps"] == 12
+    assert all(s["attempt"] == 1 for s in got["steps"])
+    # every step was claimed after each step it needs had finished
+    finished = {s["id"]: s["finished_at"] for s in got["steps"]}
+    claimed = dict(claim_order(db))
+    for s in got["steps"]:
+        assert all(claimed[s["id"]] >= finished[n] for n in s["needs"]), s["id"]
+
+    rep = client.get(f"/api/v1/studies/{study['id']}/report").json()
+    assert {"report.md", "report.json"} <= set(rep["files"])
+    assert any(name.endswith(".png") for name in rep["files"])
+    md = client.get(rep["files"]["report.md"])
+    assert md.status_code == 200 and "## Study smoke: 12/12 steps done" in md.text
+    service = rep["report"]
+    cells = [c for row in service["table"]["rows"] for c in row["cells"].values() if c]
+    assert cells and all(c["n"] == 2 for c in cells)  # both seeds of each method
+
+    local = run_study(StudySpec.from_dict(spec), tmp_path / "local", jobs=1, progress=False)
+    assert local.done == 12
+    local_report = json.loads((tmp_path / "local" / "report" / "report.json").read_text())
+    assert service["herd_diagnostics"], "the service's runs' metrics reached the report"
+    assert tables(service) == tables(local_report)
