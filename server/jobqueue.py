@@ -343,7 +343,10 @@ def record_metric(
             "created_at": t,
         }
         stmt = _insert_ignore(s, Metric, values, ["job_id", "iteration"])
-        return bool(cast(CursorResult[Any], s.execute(stmt)).rowcount)
+        # preserve_rowcount: psycopg's rowcount of an INSERT is -1 (true) once SQLAlchemy
+        # has closed the cursor; SQLite's stays. A replay must read 0 on both.
+        result = s.execute(stmt, execution_options={"preserve_rowcount": True})
+        return bool(cast(CursorResult[Any], result).rowcount)
 
 
 def _insert_ignore(s: Session, model: type, values: dict[str, Any], keys: list[str]) -> Any:
