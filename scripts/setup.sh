@@ -5,7 +5,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(curl libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 chromium)
+# postgresql: the server the tests start for their PostgreSQL pass (tests/helpers/postgres.py)
+APT_PACKAGES=(curl libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 chromium postgresql)
 
 missing=()
 for pkg in "${APT_PACKAGES[@]}"; do
