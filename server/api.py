@@ -156,7 +156,7 @@ def submit_job(
     if isinstance(payload, TrainJobCreate):
         spec, total = train_spec(payload.config), payload.config.iterations
     else:
-        spec, total = evaluate_spec(db, payload), None
+        spec, total = evaluate_spec(db, payload, settings.ensure_data_dir()), None
     body = json.dumps(payload.model_dump(mode="json"), sort_keys=True)
     try:
         job, created = jobqueue.enqueue(

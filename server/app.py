@@ -25,6 +25,7 @@ from starlette.websockets import WebSocketClose
 
 from server import __version__, jobqueue
 from server.api import errors, public, router
+from server.api_policies import router as policies_router
 from server.api_studies import router as studies_router
 from server.db import Database, upgrade
 from server.live_proxy import router as live_router
@@ -228,6 +229,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     install_redaction(app.state.token)
     app.include_router(public)
     app.include_router(router)
+    app.include_router(policies_router)
     app.include_router(studies_router)
     app.include_router(session_router, responses=errors(400, 401, 503))
     app.include_router(live_router, responses=LIVE_RESPONSES)

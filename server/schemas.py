@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from worker.rl.config import TrainConfig
 from worker.rl.eval_spec import EvalSpec
@@ -114,11 +114,19 @@ class EvaluateJobCreate(BaseModel):
 
     kind: Literal["evaluate"]
     name: str | None = Field(default=None, max_length=200)
-    checkpoint_id: int = Field(ge=1, le=2**62)
+    checkpoint_id: int | None = Field(default=None, ge=1, le=2**62)
     """Id of a checkpoint row (GET /jobs/{id}/checkpoints), the agent to evaluate."""
+    policy_id: str | None = Field(default=None, pattern=r"^[0-9a-f]{64}$")
+    """Or id of an outside policy (POST /policies), the agent to evaluate; exactly one."""
     cross_herd_checkpoint_id: int | None = Field(default=None, ge=1, le=2**62)
     """Id of another run's checkpoint whose herd the agent faces (cross-validation)."""
     tests: EvalTests = EvalTests()
+
+    @model_validator(mode="after")
+    def _one_agent(self) -> EvaluateJobCreate:
+        if (self.checkpoint_id is None) == (self.policy_id is None):
+            raise ValueError("checkpoint_id, policy_id: give exactly one of the two")
+        return self
 
 
 JobCreate = Annotated[TrainJobCreate | EvaluateJobCreate, Field(discriminator="kind")]

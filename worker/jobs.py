@@ -21,6 +21,7 @@ import worker.live  # noqa: F401  (MUJOCO_GL=egl by default, before MuJoCo loads
 from server import jobqueue
 from server.files import FileMismatch, UnsafePath, sha256_file, verified_file
 from server.models import Checkpoint, JobKind
+from server.policy_store import load_stored as load_stored_policy
 from worker.context import DiskFull, JobContext, check_quota, register_artifacts, retry_while_busy
 from worker.rl.cores import usable_cores
 from worker.rl.jsonsafe import json_safe
@@ -145,10 +146,14 @@ def save_checkpoint(ctx: JobContext, save: Callable[[str], None], iteration: int
 
 
 def run_evaluate(ctx: JobContext) -> dict[str, Any]:
-    from worker.rl.evaluation import evaluate_checkpoint
+    from worker.rl.evaluation import evaluate_checkpoint, evaluate_policy
 
     spec = ctx.job.spec
-    path = _agent_checkpoint(ctx, spec, "checkpoint_id", "checkpoint_of_job")
+    policy, path = None, None  # or an outside policy (POST /policies), checked by its sha256
+    if spec.get("policy_id") is not None:
+        path, policy = load_stored_policy(ctx.root, str(spec["policy_id"]))
+    else:
+        path = _agent_checkpoint(ctx, spec, "checkpoint_id", "checkpoint_of_job")
     if path is None:
         raise RuntimeError("the evaluate spec names no agent (checkpoint_id)")
     tests = {**spec["tests"], "num_procs": job_cores(ctx)}
@@ -161,7 +166,10 @@ def run_evaluate(ctx: JobContext) -> dict[str, Any]:
         ctx.check()
 
     with ctx.interrupt_window():
-        result = evaluate_checkpoint(str(path), tests, str(out_dir), progress)
+        if policy is None:
+            result = evaluate_checkpoint(str(path), tests, str(out_dir), progress)
+        else:
+            result = evaluate_policy(policy, str(path), tests, str(out_dir), progress)
     register_artifacts(ctx, out_dir)
     if ctx.job.study_id is not None:
         refresh_study_report(ctx)
