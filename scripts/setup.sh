@@ -32,6 +32,6 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/pip install -q --upgrade pip
   # torch is pinned in pyproject.toml (the CPU build on this disk); install it first
   .venv/bin/pip install -q "torch==2.13.0"
-  .venv/bin/pip install -q -e ".[dev]"
+  .venv/bin/pip install -q -e ".[dev,interop]"  # interop: outside policies' tests (SB3, ONNX)
   touch "$stamp"
 fi
