@@ -43,7 +43,7 @@ SUFFIXES = {".zip": "sb3", ".onnx": "onnx"}
 MAX_POLICY_BYTES = 64 * 2**20
 """Largest file any loader reads; the API's uploads are also bounded by ROLAH_MAX_BODY_BYTES."""
 MAX_ZIP_MEMBERS = 32
-MAX_UNZIPPED_BYTES = 256 * 2**20
+MAX_UNZIPPED_BYTES = 64 * 2**20
 """An SB3 zip may inflate to no more than this in all (a zip bomb is refused unread)."""
 OBS_NORM_MEMBER = "rolah_obs_norm.json"
 ENV_DIMS = {"Hopper-v5": (11, 3), "Walker2d-v5": (17, 6), "HalfCheetah-v5": (17, 6)}
@@ -434,7 +434,12 @@ def load_policy(
         raise PolicyError(f"{fmt}: the file is empty")
     if len(data) > MAX_POLICY_BYTES:
         raise PolicyError(f"{fmt}: {len(data)} bytes, more than {MAX_POLICY_BYTES}")
-    actor, info, member_norm = _actor(data, fmt, obs_dim, act_dim)
+    try:
+        actor, info, member_norm = _actor(data, fmt, obs_dim, act_dim)
+    except PolicyError:
+        raise
+    except Exception as exc:  # a malformed file may break any step: say so, never crash
+        raise PolicyError(f"{fmt}: unreadable ({type(exc).__name__}: {exc!s:.200})") from exc
     if obs_norm is not None and member_norm is not None:
         raise PolicyError(f"observation normalization given twice (and in {OBS_NORM_MEMBER})")
     given = obs_norm if obs_norm is not None else member_norm
