@@ -188,7 +188,9 @@ def request_cancel(db: Database, job_id: int, now: float | None = None) -> Job:
     """Cancel a queued job at once; flag a running one (its worker stops within an iteration)."""
     t = _now(now)
     with db.write() as s:
-        job = s.get(Job, job_id)
+        # FOR UPDATE: on PostgreSQL a claim committing meanwhile is waited for and re-read,
+        # not overwritten (SQLite's BEGIN IMMEDIATE already serializes the two)
+        job = s.get(Job, job_id, with_for_update=True)
         if job is None:
             raise JobNotFound(f"no job {job_id}")
         if job.status in TERMINAL:
@@ -494,7 +496,11 @@ def reap(
     out: list[Reaped] = []
     with db.write() as s:
         expired = s.scalars(
-            select(Job).where(Job.status == JobStatus.running, Job.lease_expires_at < t)
+            select(Job)
+            .where(Job.status == JobStatus.running, Job.lease_expires_at < t)
+            # PostgreSQL: a row a worker is writing (heartbeat, finish) is left to the next
+            # round, and a row it changed meanwhile is re-checked, never overwritten
+            .with_for_update(skip_locked=True)
         ).all()
         for job in expired:
             out.append(_reap_one(s, job, t))
