@@ -51,7 +51,7 @@ def read_meta(root: Path, policy_id: str) -> dict[str, Any] | None:
     try:
         path = resolve_inside(root, f"{FOLDER}/{policy_id}.json")
         meta: dict[str, Any] = json.loads(path.read_text())
-    except (FileNotFoundError, UnsafePath, ValueError):
+    except (FileNotFoundError, UnsafePath, FileMismatch, ValueError):
         return None
     return meta
 
