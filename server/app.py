@@ -27,7 +27,7 @@ from server import __version__, jobqueue
 from server.api import errors, public, router
 from server.api_policies import router as policies_router
 from server.api_studies import router as studies_router
-from server.db import Database, upgrade
+from server.db import Database, is_transient, upgrade
 from server.live_proxy import router as live_router
 from server.live_proxy import session as session_router
 from server.logs import install_redaction, quiet
@@ -168,8 +168,8 @@ class Dashboard(StaticFiles):
 
 
 async def _db_busy(request: Request, exc: Exception) -> JSONResponse:
-    text = str(exc).lower()
-    if "locked" in text or "busy" in text:
+    """503 for a database busy (SQLite) or unreachable or timed out (PostgreSQL: a restart)."""
+    if is_transient(exc):
         return JSONResponse(
             {"detail": "database busy; retry shortly"},
             status_code=503,
