@@ -6,6 +6,9 @@
 // The job page polls every 2 s. One refresh runs at a time, and each navigation starts a new
 // epoch: a refresh checks after every await that its epoch is still the page's, and stops
 // otherwise, so a slow answer can neither duplicate points nor bring in another job's.
+//
+// Pages: one <section> each in index.html, routed on the URL fragment (`addPage`, at the end).
+// A page in its own file (compare.js: the runs comparison) registers itself the same way.
 "use strict";
 
 const API = "/api/v1";
@@ -13,8 +16,7 @@ const TOKEN_KEY = "rolah_token";
 const METRICS_PAGE = 1000;
 const state = {
   kind: "train", schemas: null, timer: null, jobId: null, metrics: [], after: 0,
-  epoch: 0, inflight: null, again: false, listing: null, session: null, sessionOk: false,
-  media: [],
+  epoch: 0, slots: {}, again: false, session: null, sessionOk: false, media: [],
 };
 const $ = (sel) => document.querySelector(sel);
 
@@ -292,13 +294,14 @@ function jobRow(job) {
 // Runs task(current) unless one runs in `slot` already; current() turns false once the page
 // moves on (route() starts a new epoch), and the task must then stop touching the page.
 function single(slot, task) {
-  if (state[slot]) return state[slot];
+  const slots = state.slots;
+  if (slots[slot]) return slots[slot];
   const epoch = state.epoch;
   const current = () => epoch === state.epoch;
   const run = task(current)
     .catch((err) => { if (current()) banner(String(err)); })
-    .finally(() => { if (state[slot] === run) state[slot] = null; });
-  state[slot] = run;
+    .finally(() => { if (slots[slot] === run) slots[slot] = null; });
+  slots[slot] = run;
   return run;
 }
 
@@ -333,40 +336,59 @@ function seriesOf(metrics) {
 }
 
 function drawCurves(metrics) {
+  const lines = seriesOf(metrics).map((s) => ({
+    ...s, points: metrics.map((r) => [r.iteration, s.get(r.data)]) }));
   const canvas = $("#curves");
+  canvas.dataset.iterations = metrics.map((r) => r.iteration).join(",");  // for the browser tests
+  plotLines(canvas, lines);
+  $("#legend").replaceChildren(...lines.map(legendItem));
+}
+
+function legendItem(line) {
+  const swatch = el("i");
+  swatch.style.background = line.color;
+  return el("span", {}, swatch, line.label);
+}
+
+function extent(values) {
+  return values.reduce(([lo, hi], v) => [Math.min(lo, v), Math.max(hi, v)], [Infinity, -Infinity]);
+}
+
+// Lines of [x, y] points on a canvas (a y that is no number breaks the line). With `expose`,
+// what is drawn is also the canvas's data-series, [{key, points}] with the numeric points (for
+// the browser tests; the job page's many adversary lines leave it out).
+function plotLines(canvas, lines, { empty = "no metrics yet", expose = false } = {}) {
   const ctx = canvas.getContext("2d");
   const W = canvas.width, H = canvas.height, pad = 40;
   ctx.clearRect(0, 0, W, H);
-  const series = seriesOf(metrics);
-  const xs = metrics.map((r) => r.iteration);
-  canvas.dataset.iterations = xs.join(",");  // what is drawn, for the browser tests
-  const ys = metrics.flatMap((r) => series.map((s) => s.get(r.data))).filter((v) => typeof v === "number");
-  $("#legend").replaceChildren(...series.map((s) => {
-    const swatch = el("i"); swatch.style.background = s.color;
-    return el("span", {}, swatch, s.label);
-  }));
-  if (!xs.length || !ys.length) { ctx.fillStyle = "#6b7280"; ctx.fillText("no metrics yet", pad, H / 2); return; }
-  const [x0, x1] = [Math.min(...xs), Math.max(...xs, Math.min(...xs) + 1)];
-  let [y0, y1] = [Math.min(...ys), Math.max(...ys)];
+  const drawn = lines.map((l) => ({
+    key: l.key ?? l.label, points: l.points.filter(([, y]) => typeof y === "number") }));
+  if (expose) canvas.dataset.series = JSON.stringify(drawn);
+  const all = drawn.flatMap((l) => l.points);
+  if (!all.length) { ctx.fillStyle = "#6b7280"; ctx.fillText(empty, pad, H / 2); return; }
+  const [x0, xMax] = extent(all.map((p) => p[0]));
+  const x1 = Math.max(xMax, x0 + 1);
+  let [y0, y1] = extent(all.map((p) => p[1]));
   if (y1 - y0 < 1e-9) { y0 -= 1; y1 += 1; }
   const px = (x) => pad + ((x - x0) / (x1 - x0)) * (W - 2 * pad);
   const py = (y) => H - pad - ((y - y0) / (y1 - y0)) * (H - 2 * pad);
   ctx.strokeStyle = "#ccc"; ctx.strokeRect(pad, pad, W - 2 * pad, H - 2 * pad);
   ctx.fillStyle = "#6b7280";
-  ctx.fillText(y1.toFixed(1), 2, pad + 4); ctx.fillText(y0.toFixed(1), 2, H - pad);
+  ctx.fillText(fmtAxis(y1), 2, pad + 4); ctx.fillText(fmtAxis(y0), 2, H - pad);
   ctx.fillText(`iteration ${x0}`, pad, H - pad + 16); ctx.fillText(String(x1), W - pad - 10, H - pad + 16);
-  for (const s of [...series].reverse()) {
-    ctx.strokeStyle = s.color; ctx.lineWidth = s.width; ctx.beginPath();
+  for (const l of [...lines].reverse()) {
+    ctx.strokeStyle = l.color; ctx.lineWidth = l.width || 1.5; ctx.beginPath();
     let pen = false;
-    for (const r of metrics) {
-      const v = s.get(r.data);
-      if (typeof v !== "number") { pen = false; continue; }
-      if (pen) ctx.lineTo(px(r.iteration), py(v)); else ctx.moveTo(px(r.iteration), py(v));
+    for (const [x, y] of l.points) {
+      if (typeof y !== "number") { pen = false; continue; }
+      if (pen) ctx.lineTo(px(x), py(y)); else ctx.moveTo(px(x), py(y));
       pen = true;
     }
     ctx.stroke();
   }
 }
+
+function fmtAxis(v) { return Math.abs(v) >= 10 ? v.toFixed(1) : v.toPrecision(3); }
 
 function drawRanking(metrics) {
   const last = metrics.length ? metrics[metrics.length - 1].data : {};
@@ -489,23 +511,32 @@ async function showHead(job, current) {
   if (info.available) link.href = info.url;  // the cookie carries the token (startSession)
 }
 
+// A job's metric records with iteration > after, every page of them; null once the page moved on.
+async function metricsAfter(id, after, current) {
+  const out = [];
+  for (;;) {
+    const page = await apiJson(`/jobs/${id}/metrics?after=${after}&limit=${METRICS_PAGE}`);
+    if (!current()) return null;
+    const fresh = page.items.filter((r) => r.iteration > after);
+    out.push(...fresh);
+    if (fresh.length) after = fresh[fresh.length - 1].iteration;
+    if (page.next_after === null || page.items.length < METRICS_PAGE) return out;
+  }
+}
+
 // New metrics only: one refresh at a time per page, so `after` and `metrics` are this job's.
 async function showMetrics(id, current) {
-  for (;;) {
-    const page = await apiJson(`/jobs/${id}/metrics?after=${state.after}&limit=${METRICS_PAGE}`);
-    if (!current()) return;
-    const fresh = page.items.filter((r) => r.iteration > state.after);
-    state.metrics.push(...fresh);
-    if (fresh.length) state.after = fresh[fresh.length - 1].iteration;
-    if (page.next_after === null || page.items.length < METRICS_PAGE) break;
-  }
+  const fresh = await metricsAfter(id, state.after, current);
+  if (fresh === null) return;
+  state.metrics.push(...fresh);
+  if (fresh.length) state.after = fresh[fresh.length - 1].iteration;
   drawCurves(state.metrics);
   drawRanking(state.metrics);
 }
 
 // One refresh of the job page at a time; `again` (after a cancel) asks for one more at its end.
 function refreshJob(again = false) {
-  if (state.inflight && again) state.again = true;
+  if (state.slots.inflight && again) state.again = true;
   return single("inflight", async (current) => {
     const id = state.jobId;
     const job = await apiJson(`/jobs/${id}`);
@@ -514,7 +545,7 @@ function refreshJob(again = false) {
     if (!current()) return;
     await showFiles(job, current);
   }).then(() => {
-    if (state.again && !state.inflight) { state.again = false; return refreshJob(); }
+    if (state.again && !state.slots.inflight) { state.again = false; return refreshJob(); }
     return undefined;
   });
 }
@@ -527,33 +558,49 @@ async function cancelJob() {
   return refreshJob(true);
 }
 
-// --- routing -------------------------------------------------------------------------------
+// --- routing: a page per URL fragment --------------------------------------------------
+
+const PAGES = [];
+
+// A page: its <section>, a pattern on location.hash, and enter(match) (after the page shows).
+function addPage(section, pattern, enter) { PAGES.push({ section, pattern, enter }); }
+
+// refresh() now and every `ms` while the page stays (route() clears the timer).
+function poll(refresh, ms = 2000) {
+  refresh();
+  state.timer = setInterval(refresh, ms);
+}
+
+function enterJob(match) {
+  state.jobId = Number(match[1]);
+  drawCurves(state.metrics); drawRanking(state.metrics);
+  $("#checkpoints").replaceChildren(); $("#artifacts").replaceChildren(); $("#events").replaceChildren();
+  $("#job-live").hidden = true; $("#job-replay").hidden = true;
+  poll(() => refreshJob());
+}
+
+const LIST_PAGE = { section: "page-list", pattern: /^/, enter: () => poll(() => refreshJobs()) };
+addPage("page-job", /^#\/jobs\/(\d+)/, enterJob);
 
 function route() {
   clearInterval(state.timer);
   state.epoch += 1;  // whatever is in flight for the previous page stops at its next await
-  state.inflight = null; state.listing = null; state.again = false;
-  const match = location.hash.match(/^#\/jobs\/(\d+)/);
-  $("#page-list").hidden = Boolean(match);
-  $("#page-job").hidden = !match;
-  state.metrics = []; state.after = 0;
+  state.slots = {}; state.again = false;
+  state.metrics = []; state.after = 0; state.jobId = null;
   clearMedia();
-  if (match) {
-    state.jobId = Number(match[1]);
-    drawCurves(state.metrics); drawRanking(state.metrics);
-    $("#checkpoints").replaceChildren(); $("#artifacts").replaceChildren(); $("#events").replaceChildren();
-    $("#job-live").hidden = true; $("#job-replay").hidden = true;
-    refreshJob();
-    state.timer = setInterval(() => refreshJob(), 2000);
-  } else {
-    state.jobId = null;
-    refreshJobs();
-    state.timer = setInterval(() => refreshJobs(), 2000);
-  }
+  const hash = location.hash;
+  const page = PAGES.find((p) => p.pattern.test(hash)) || LIST_PAGE;
+  for (const p of [...PAGES, LIST_PAGE]) $(`#${p.section}`).hidden = p !== page;
+  document.querySelectorAll("nav a[data-page]").forEach((a) =>
+    a.classList.toggle("active", a.dataset.page === page.section));
+  page.enter(hash.match(page.pattern));
 }
 
-setupToken();
-setupForm();
-$("#job-cancel").addEventListener("click", () => { cancelJob(); });
-window.addEventListener("hashchange", route);
-route();
+// After every script of index.html ran, so pages from other files (compare.js) are added.
+document.addEventListener("DOMContentLoaded", () => {
+  setupToken();
+  setupForm();
+  $("#job-cancel").addEventListener("click", () => { cancelJob(); });
+  window.addEventListener("hashchange", route);
+  route();
+});
