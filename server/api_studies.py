@@ -70,6 +70,9 @@ class StudyPublic(BaseModel):
     spec: dict[str, Any]
     progress: StudyProgress
     report_url: str
+    report_steps: int
+    """Succeeded steps the report counts (it is regenerated after each; equal to
+    progress.done once it caught up)."""
     steps: list[StudyStep] | None = None
     """The steps and their jobs (GET /studies/{id} only)."""
 
@@ -121,6 +124,7 @@ def study_public(db: Database, study: Study, with_steps: bool) -> StudyPublic:
         spec=study.spec,
         progress=_progress(rows),
         report_url=f"{API}/studies/{study.id}/report",
+        report_steps=study.reported_steps,
         steps=steps if with_steps else None,
     )
 

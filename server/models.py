@@ -116,6 +116,9 @@ class Study(Base):
     spec: Mapped[dict[str, Any]] = mapped_column(JSON)
     """The validated StudySpec (to_dict): every default filled in."""
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    reported_steps: Mapped[int] = mapped_column(Integer, default=0)
+    """Succeeded steps the report in DATA_DIR/studies/ID/report/ counts; fewer than the
+    study's succeeded jobs: the report is stale (an idle worker regenerates it)."""
     idempotency_key: Mapped[str | None] = mapped_column(String(200), unique=True)
     request_hash: Mapped[str | None] = mapped_column(String(64))
     created_at: Mapped[float] = mapped_column(Float)

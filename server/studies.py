@@ -21,7 +21,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import func, insert, select
+from sqlalchemy import func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
 from server import jobqueue
@@ -88,6 +88,7 @@ def create_study(
                 name=spec.name,
                 spec=spec.to_dict(),
                 cancel_requested=False,
+                reported_steps=0,
                 idempotency_key=idempotency_key,
                 request_hash=request_hash,
                 created_at=t,
@@ -199,3 +200,36 @@ def list_studies(db: Database, limit: int, offset: int) -> tuple[list[Study], in
         count = s.scalar(select(func.count()).select_from(Study)) or 0
         rows = s.scalars(select(Study).order_by(Study.id.desc()).limit(limit).offset(offset))
         return list(rows), count
+
+
+def succeeded_steps() -> Any:
+    """The number of the study's (Study) succeeded jobs, as a correlated subquery."""
+    return (
+        select(func.count())
+        .select_from(Job)
+        .where(Job.study_id == Study.id, Job.status == JobStatus.succeeded)
+        .scalar_subquery()
+    )
+
+
+def stale_reports(db: Database, limit: int = 10) -> list[int]:
+    """Studies whose report counts fewer succeeded steps than they have (a worker died between
+    a job's finish and its report), oldest first."""
+    with db.read() as s:
+        rows = s.scalars(
+            select(Study.id)
+            .where(Study.reported_steps < succeeded_steps())
+            .order_by(Study.id)
+            .limit(limit)
+        )
+        return list(rows)
+
+
+def mark_reported(db: Database, study_id: int, steps: int) -> None:
+    """The report now counts `steps` succeeded steps (never lowered: reports only grow)."""
+    with db.write() as s:
+        s.execute(
+            update(Study)
+            .where(Study.id == study_id, Study.reported_steps < steps)
+            .values(reported_steps=steps)
+        )

@@ -171,20 +171,7 @@ def run_evaluate(ctx: JobContext) -> dict[str, Any]:
         else:
             result = evaluate_policy(policy, str(path), tests, str(out_dir), progress)
     register_artifacts(ctx, out_dir)
-    if ctx.job.study_id is not None:
-        refresh_study_report(ctx)
     return dict(json_safe(result))
-
-
-def refresh_study_report(ctx: JobContext) -> None:
-    """Regenerate the report of the study this evaluation is a step of (with this step
-    counted as finished); a failure is logged, never the evaluation's."""
-    from worker.study_report import refresh_report
-
-    try:
-        refresh_report(ctx.db, ctx.root, int(ctx.job.study_id or 0), finishing=ctx.job.id)
-    except Exception:
-        log.exception("job %s: study %s's report not regenerated", ctx.job.id, ctx.job.study_id)
 
 
 def _agent_checkpoint(

@@ -51,6 +51,7 @@ class Runner:
         self.current: JobContext | None = None
         self.jobs_done = 0
         self.last_reap = float("-inf")
+        self.last_repair = float("-inf")
         self.owns_signals = False
         """True once this runner handles the process's signals (it may then signal itself)."""
 
@@ -67,6 +68,7 @@ class Runner:
                 if claimed is None:
                     if self._reap_if_due():
                         continue  # a lost worker's job is queued again: claim it
+                    self._repair_reports()
                     if once:
                         break
                     self.stopping.wait(self.settings.poll_interval_s)
@@ -113,6 +115,8 @@ class Runner:
         log.info("job %s attempt %s: started", job.id, lease.attempt)
         try:
             self._finish(ctx, JobStatus.succeeded, result=run_job(ctx))
+            if job.study_id is not None:
+                self._refresh_report(int(job.study_id))
         except Cancelled:
             self._finish(ctx, JobStatus.cancelled, error="cancelled by request")
         except (Stopping, Interrupted):
@@ -128,6 +132,33 @@ class Runner:
         finally:
             self.current = None
             self._seen(WorkerState.idle)
+
+    def _refresh_report(self, study_id: int) -> None:
+        """Regenerate a study's report (worker/study_report.py); a failure is logged, and an
+        idle worker tries again (the report stays stale in the database until then)."""
+        from worker.study_report import refresh_report
+
+        try:
+            refresh_report(self.db, self.root, study_id)
+        except Exception:
+            log.exception("study %s: report not regenerated", study_id)
+
+    def _repair_reports(self) -> None:
+        """Idle, at most every reaper interval: regenerate the reports that count fewer steps
+        than have succeeded."""
+        from server.studies import stale_reports
+
+        now = time.monotonic()
+        if now - self.last_repair < self.settings.reaper_interval_s:
+            return
+        self.last_repair = now
+        try:
+            stale = stale_reports(self.db)
+        except OperationalError as e:
+            log.warning("stale reports: %s", e)
+            return
+        for study_id in stale:
+            self._refresh_report(study_id)
 
     def _finish(self, ctx: JobContext, status: JobStatus, **kw: Any) -> None:
         try:

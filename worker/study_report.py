@@ -7,7 +7,9 @@
                                                   not succeeded are removed)
     DATA_DIR/studies/ID/report/                   report.md, report.json, the PNGs
 
-An evaluation record points at its job's results.json artifact; a train step's job gets
+Regenerated after each study job finished and by idle workers for stale reports (a worker
+killed between a job's finish and its report). An evaluation record points at its job's
+results.json artifact; a train step's job gets
 its metrics.jsonl (from the metrics table) beside its checkpoints, where the report reads
 the herd diagnostics. So `write_study_report` gives the same tables as `rolah study run`
 for the same spec. One writer at a time: an exclusive flock on DATA_DIR/studies/ID/.lock
@@ -49,37 +51,40 @@ def _locked(folder: Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def refresh_report(
-    db: Database, root: Path, study_id: int, finishing: int | None = None
-) -> dict[str, Any] | None:
-    """Sync the study directory's records with the jobs (`finishing`: a job about to succeed,
-    counted as succeeded) and regenerate the report; None before any evaluation finished."""
-    study = studies.get_study(db, study_id)
-    rows = studies.study_jobs(db, study)
+def refresh_report(db: Database, root: Path, study_id: int) -> dict[str, Any] | None:
+    """Sync the study directory's records with its jobs and regenerate the report; None
+    before any evaluation finished. Run after a study job finished (worker/runner.py), and
+    by idle workers for every study whose report is stale (`studies.stale_reports`)."""
     folder = study_dir(root, study_id)
     with _locked(folder):
+        study = studies.get_study(db, study_id)  # read under the lock: a later writer sees more
+        rows = studies.study_jobs(db, study)
         sd = StudyDir(folder)
         sd.write_plan(StudySpec.from_dict(study.spec))
+        succeeded = 0
         for r in rows:
-            if r.job.status == JobStatus.succeeded or r.job.id == finishing:
+            if r.job.status == JobStatus.succeeded:
+                succeeded += 1
                 _write_record(db, root, sd, r.step, r.job)
             else:
                 with contextlib.suppress(FileNotFoundError):
                     sd.record_path(r.step).unlink()
-        return write_study_report(folder)
+        report = write_study_report(folder)
+        studies.mark_reported(db, study_id, succeeded)
+        return report
 
 
 def _write_record(db: Database, root: Path, sd: StudyDir, step: Step, job: Job) -> None:
-    wall = (job.finished_at or 0.0) - (job.started_at or 0.0) if job.finished_at else None
+    wall = (job.finished_at or 0.0) - (job.started_at or 0.0)
     body: dict[str, Any] = {"job_id": job.id, "attempt": job.attempt}
     if step.kind == "train":
         export_metrics(db, job.id, root / "jobs" / str(job.id) / "metrics.jsonl")
     else:
         results = _results_artifact(db, job.id)
         if results is None:
-            return  # not registered yet (an attempt killed before): no record
+            raise RuntimeError(f"job {job.id} succeeded without a results.json artifact")
         body["results"] = os.path.relpath(root / results, sd.root)
-    sd.write_record(step, body, wall or 0.0)
+    sd.write_record(step, body, wall)
 
 
 def _results_artifact(db: Database, job_id: int) -> str | None:

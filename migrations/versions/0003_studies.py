@@ -25,6 +25,7 @@ def upgrade() -> None:
         sa.Column("name", sa.String(200), nullable=False),
         sa.Column("spec", sa.JSON(), nullable=False),
         sa.Column("cancel_requested", sa.Boolean(), nullable=False),
+        sa.Column("reported_steps", sa.Integer(), nullable=False),
         sa.Column("idempotency_key", sa.String(200), nullable=True, unique=True),
         sa.Column("request_hash", sa.String(64), nullable=True),
         sa.Column("created_at", sa.Float(), nullable=False),

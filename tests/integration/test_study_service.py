@@ -5,11 +5,14 @@ for the same spec (worker/study_report.py, worker/rl/study/local.py)."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
+from sqlalchemy import select, update
+
 from server.db import Database
-from server.models import Job, JobEvent
+from server.models import Job, JobEvent, Study
 from worker.rl.study.local import run_study
 from worker.rl.study.spec import StudySpec
 from worker.runner import Runner
@@ -35,8 +38,6 @@ def tables(report: dict[str, Any]) -> dict[str, Any]:
 
 def claim_order(db: Database) -> list[tuple[str, float]]:
     """(step, time it was claimed) of every study job, by claim time."""
-    from sqlalchemy import select
-
     with db.read() as s:
         rows = s.execute(
             select(Job.study_step, JobEvent.at)
@@ -80,3 +81,14 @@ def test_a_study_runs_through_a_worker_and_matches_the_local_runner(client, db, 
     local_report = json.loads((tmp_path / "local" / "report" / "report.json").read_text())
     assert service["herd_diagnostics"], "the service's runs' metrics reached the report"
     assert tables(service) == tables(local_report)
+
+    # a worker killed between a job's finish and its report: an idle worker regenerates it
+    report_dir = settings.data_dir / "studies" / str(study["id"]) / "report"
+    shutil.rmtree(report_dir)
+    with db.write() as s:
+        s.execute(update(Study).values(reported_steps=11))
+    Runner(settings, "w2").run(once=True)
+    again = json.loads((report_dir / "report.json").read_text())
+    assert tables(again) == tables(service)
+    with db.read() as s:
+        assert s.scalar(select(Study.reported_steps)) == 12

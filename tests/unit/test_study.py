@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -131,9 +132,30 @@ def test_the_cli_refuses_a_bad_spec_naming_the_field(
     assert not (tmp_path / "out").exists()
 
 
-def test_submit_is_not_yet(capsys: pytest.CaptureFixture[str]) -> None:
-    assert study_main(["submit", str(STUDIES / "smoke.json")]) == 2
-    assert "not yet" in capsys.readouterr().err
+def test_submit_names_an_unreachable_server_and_a_missing_token(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("ROLAH_TOKEN", raising=False)
+    smoke = str(STUDIES / "smoke.json")
+    missing = str(tmp_path / "no-token")
+    assert study_main(["submit", smoke, "--token-file", missing]) == 1
+    assert "--token-file: cannot read" in capsys.readouterr().err
+    monkeypatch.setenv("ROLAH_TOKEN", "t" * 20)
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert study_main(["submit", smoke, "--server", f"http://127.0.0.1:{port}"]) == 1
+    assert "--server: cannot reach" in capsys.readouterr().err
+
+
+def test_submit_refuses_a_bad_spec_before_sending(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(with_(seeds=[])))
+    with pytest.raises(SystemExit) as info:
+        study_main(["submit", str(path), "--server", "http://127.0.0.1:9"])
+    assert info.value.code == 2 and "seeds" in capsys.readouterr().err
 
 
 def test_per_method_overrides_apply_to_that_method_only() -> None:

@@ -3,7 +3,7 @@
     rolah study run SPEC.json --out DIR [--jobs N]   train, evaluate, cross-validate; resumable
     rolah study report DIR                           regenerate DIR/report/ from finished steps
     rolah study check SPEC.json                      validate a spec, list its steps
-    rolah study submit SPEC.json --server URL        not yet (the service's study jobs)
+    rolah study submit SPEC.json --server URL [--wait]   queue it on a server's workers
 
 `run` skips every step whose result DIR/steps/<id>.json exists, resumes a train step from
 its run's latest checkpoint, and regenerates DIR/report/ (report.md, report.json, PNGs)
@@ -62,23 +62,42 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="validate a spec and list its steps")
     check.add_argument("spec", metavar="SPEC.json")
     check.add_argument("--json", action="store_true", help="the steps as JSON")
-    submit = sub.add_parser("submit", help="send a study to a server (not yet)")
+    submit = sub.add_parser("submit", help="queue the study on a server (POST /api/v1/studies)")
     submit.add_argument("spec", metavar="SPEC.json")
-    submit.add_argument("--server", default="http://127.0.0.1:8000")
+    submit.add_argument("--server", default="http://127.0.0.1:8000", help="the API's URL")
+    submit.add_argument(
+        "--token-file",
+        default="rolah-data/token",
+        help="the server's token file (default ./rolah-data/token); ROLAH_TOKEN wins",
+    )
+    submit.add_argument("--wait", action="store_true", help="wait until every step has ended")
     return p
+
+
+def run_submit(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from worker.study_client import SubmitError, read_token, submit, wait
+
+    spec = load_spec(parser, args.spec)  # a bad spec is named before anything is sent
+    try:
+        token = read_token(args.token_file)
+        study = submit(args.server, token, spec.to_dict())
+        print(
+            f"study {study['id']} ({study['name']}): {study['progress']['steps']} steps queued; "
+            f"{args.server.rstrip('/')}/api/v1/studies/{study['id']}"
+        )
+        if args.wait:
+            study = wait(args.server, token, int(study["id"]))
+    except SubmitError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0 if study["status"] in ("queued", "running", "succeeded") else 1
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "submit":
-        load_spec(parser, args.spec)  # a bad spec is still named
-        print(
-            "rolah study submit: not yet: the service's study jobs come with issue 14's "
-            "service part; run it here with `rolah study run SPEC.json --out DIR`",
-            file=sys.stderr,
-        )
-        return 2
+        return run_submit(parser, args)
     if args.command == "check":
         from worker.rl.study.steps import plan
 
