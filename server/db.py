@@ -4,7 +4,11 @@ SQLite (the default) runs in WAL mode with a busy timeout; read transactions
 start with a deferred `BEGIN`, write transactions with `BEGIN IMMEDIATE`
 (docs/service.md, "What the queue guarantees"): pysqlite defers BEGIN, and a
 read-then-write transaction would otherwise fail with "database is locked"
-whatever the busy timeout. PostgreSQL needs none of this.
+whatever the busy timeout. PostgreSQL needs none of this; its connections get a
+statement timeout and an idle-in-transaction timeout (a frozen client's locks
+are freed), TCP keepalives and a ping at checkout (a restarted server's dead
+connections are replaced). `is_transient` names the errors worth retrying
+(docs/deploy.md).
 """
 
 from __future__ import annotations
@@ -16,14 +20,71 @@ from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, make_url
+from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 WRITE = {"rolah_begin": "BEGIN IMMEDIATE"}
+PG_STATEMENT_TIMEOUT_MS = 30_000
+PG_IDLE_IN_TRANSACTION_TIMEOUT_MS = 10_000
+PG_CONNECT_ARGS = {
+    "connect_timeout": 10,
+    "keepalives": 1,
+    "keepalives_idle": 10,
+    "keepalives_interval": 5,
+    "keepalives_count": 3,
+}
+"""libpq: give up a connect after 10 s; a server gone silent is noticed in about 25 s."""
+PG_TRANSIENT = {"40001", "40P01", "55P03", "57014", "57P01", "57P02", "57P03", "25P03"}
+"""SQLSTATEs worth a retry: serialization failure, deadlock, lock not available, statement
+cancelled (statement_timeout), server shutting down / crashed / starting up, session ended by
+idle_in_transaction_session_timeout. Class 08 (connection exceptions) too."""
+MIGRATION_LOCK = 7_210_001
+"""pg_advisory_xact_lock key: one process at a time runs the migrations."""
+
+
+def with_pg_timeouts(url: str, statement_ms: int, idle_ms: int) -> str:
+    """A postgresql URL with statement_timeout and idle_in_transaction_session_timeout in its
+    libpq `options`, ahead of any it has (its own `-c` comes later and wins); others as given."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "postgresql":
+        return url
+    ours = f"-c statement_timeout={statement_ms} -c idle_in_transaction_session_timeout={idle_ms}"
+    theirs = parsed.query.get("options")
+    theirs = " ".join(theirs) if isinstance(theirs, tuple) else theirs
+    options = f"{ours} {theirs}" if theirs else ours
+    return parsed.update_query_dict({"options": options}).render_as_string(hide_password=False)
+
+
+def is_transient(exc: BaseException) -> bool:
+    """A database error a retry may cure: SQLite busy or locked; on PostgreSQL a connection
+    lost or refused (a restart), a statement cut by a timeout, a deadlock. Not a constraint
+    violation or bad SQL."""
+    if not isinstance(exc, DBAPIError):
+        return False
+    if exc.connection_invalidated:
+        return True
+    orig = exc.orig
+    if type(orig).__module__.startswith("sqlite3"):
+        text = str(orig).lower()
+        return "locked" in text or "busy" in text
+    state = getattr(orig, "sqlstate", None)
+    if state is None:  # psycopg: the connection failed before the server said why
+        return isinstance(exc, OperationalError)
+    return state in PG_TRANSIENT or state.startswith("08")
 
 
 def make_engine(url: str, busy_timeout_ms: int = 5000) -> Engine:
-    """An engine for `url`; SQLite gets WAL, busy_timeout, synchronous=NORMAL, foreign keys."""
+    """An engine for `url`; SQLite gets WAL, busy_timeout, synchronous=NORMAL, foreign keys;
+    PostgreSQL the timeouts (these defaults unless the URL sets them), keepalives, pre-ping."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() == "postgresql":
+        if parsed.drivername == "postgresql":  # SQLAlchemy's default driver is psycopg2
+            parsed = parsed.set(drivername="postgresql+psycopg")
+        url = parsed.render_as_string(hide_password=False)
+        if "statement_timeout" not in str(parsed.query.get("options", "")):
+            url = with_pg_timeouts(url, PG_STATEMENT_TIMEOUT_MS, PG_IDLE_IN_TRANSACTION_TIMEOUT_MS)
+        return create_engine(url, pool_pre_ping=True, connect_args=PG_CONNECT_ARGS)
     if not url.startswith("sqlite"):
         return create_engine(url, pool_pre_ping=True)
     if url.startswith("sqlite:///") and ":memory:" not in url:
@@ -94,5 +155,7 @@ def upgrade(db: Database, revision: str = "head") -> None:
     cfg = Config()
     cfg.set_main_option("script_location", next(iter(migrations.__path__)))
     with db.engine.execution_options(**WRITE).begin() as conn:
+        if conn.dialect.name == "postgresql":  # SQLite's BEGIN IMMEDIATE does this
+            conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({MIGRATION_LOCK})")
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, revision)

@@ -11,6 +11,8 @@ from pathlib import Path
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from server.db import PG_IDLE_IN_TRANSACTION_TIMEOUT_MS, PG_STATEMENT_TIMEOUT_MS, with_pg_timeouts
+
 TOKEN_FILE = "token"
 
 
@@ -52,6 +54,12 @@ class Settings(BaseSettings):
     cancel_grace_s: float = Field(default=30.0, gt=0)
     """A running job that ignores its cancel flag this long is stopped by force."""
     busy_timeout_ms: int = Field(default=5000, ge=0)
+    """SQLite: how long a write waits for the write lock before it is a 503."""
+    pg_statement_timeout_ms: int = Field(default=PG_STATEMENT_TIMEOUT_MS, ge=0)
+    """PostgreSQL: a statement running (or waiting for a lock) longer is cancelled; 0: never."""
+    pg_idle_in_transaction_timeout_ms: int = Field(default=PG_IDLE_IN_TRANSACTION_TIMEOUT_MS, ge=0)
+    """PostgreSQL: a session idle inside a transaction this long (a frozen worker) is ended,
+    its locks freed; 0: never (docs/deploy.md)."""
     cors_origins: list[str] = []
     """Browser origins allowed by CORS; none by default."""
     allowed_hosts: list[str] = ["127.0.0.1", "localhost", "::1"]
@@ -70,8 +78,14 @@ class Settings(BaseSettings):
 
     @property
     def resolved_database_url(self) -> str:
+        """database_url (a PostgreSQL one with the two timeouts in its `options`), or the
+        SQLite file in the data dir."""
         if self.database_url:
-            return self.database_url
+            return with_pg_timeouts(
+                self.database_url,
+                self.pg_statement_timeout_ms,
+                self.pg_idle_in_transaction_timeout_ms,
+            )
         return f"sqlite:///{(self.data_dir / 'rolah.db').resolve()}"
 
     def ensure_data_dir(self) -> Path:

@@ -3,13 +3,15 @@
 `JobContext` carries the attempt's lease, settings and stop signals; the job
 runners (`worker.jobs`) and the live view (`worker.live.job`) both take one.
 Their writes go through the fenced queue functions, each wrapped in
-`retry_while_busy`; files become the job's artifacts through
+`retry_while_busy` (a busy SQLite, a PostgreSQL restart); files become the job's artifacts through
 `register_artifacts`, which refuses them (`DiskFull`) past the data-dir quota.
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
+import logging
 import mimetypes
 import shutil
 import threading
@@ -19,17 +21,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ParamSpec, TypeVar
 
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import DBAPIError
 
 from server import jobqueue
-from server.db import Database
+from server.db import Database, is_transient
 from server.files import sha256_file
 from server.models import Job
 from server.settings import Settings
 
 T = TypeVar("T")
 P = ParamSpec("P")
-RETRIES = 5
+RETRY_S = 60.0
+"""How long a queue call is retried while the database is busy or unreachable (a PostgreSQL
+restart takes seconds); then its error is raised."""
+log = logging.getLogger("rolah.worker")
 
 
 class Cancelled(Exception):
@@ -45,16 +50,22 @@ class DiskFull(RuntimeError):
 
 
 def retry_while_busy(call: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
-    """Run a queue call, retrying (with backoff) while the database stays busy past
-    busy_timeout; any other error, or a database still busy after RETRIES tries, is raised."""
-    for attempt in range(RETRIES):
+    """Run a queue call, retrying with backoff (0.25 s doubling, at most 2 s) for RETRY_S
+    while the error is transient (`server.db.is_transient`: SQLite busy past busy_timeout,
+    a PostgreSQL connection lost or refused, a statement cut by a timeout); any other error,
+    or one that lasts, is raised. The queue's writes are fenced and idempotent, so a write
+    whose commit went through before the connection broke is harmless to repeat."""
+    deadline = time.monotonic() + RETRY_S
+    for attempt in itertools.count():
         try:
             return call(*args, **kwargs)
-        except OperationalError as e:
-            busy = "locked" in str(e).lower() or "busy" in str(e).lower()
-            if not busy or attempt == RETRIES - 1:
+        except DBAPIError as e:
+            if not is_transient(e) or time.monotonic() >= deadline:
                 raise
-            time.sleep(0.5 * 2**attempt)
+            pause = min(0.25 * 2**attempt, 2.0)
+            first = str(e.orig).strip().splitlines()[0] if str(e.orig).strip() else type(e)
+            log.warning("database busy or unreachable (%s); retrying in %.2f s", first, pause)
+            time.sleep(pause)
     raise AssertionError("unreachable")
 
 

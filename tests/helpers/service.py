@@ -1,4 +1,8 @@
-"""A real `rolah serve` (uvicorn + worker subprocesses) on a temp data dir, 127.0.0.1 only."""
+"""A real `rolah serve` (uvicorn + worker subprocesses) on a temp data dir, 127.0.0.1 only.
+
+Its database is the data dir's SQLite file, or, when the tests run on PostgreSQL
+(tests/conftest.py, --backend postgresql), a fresh database on the session's server.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +19,8 @@ from typing import Any
 
 import httpx
 
+from tests.helpers import postgres
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -30,10 +36,17 @@ class Service:
     log_path: Path
     token: str = ""
     seen_pids: set[int] = field(default_factory=set)
+    database_url: str | None = None
+    """ROLAH_DATABASE_URL it runs with; None: the data dir's SQLite file."""
 
     @property
     def base(self) -> str:
         return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def url(self) -> str:
+        """Its database's SQLAlchemy URL (for a test's own `Database`)."""
+        return self.database_url or f"sqlite:///{(self.data_dir / 'rolah.db').resolve()}"
 
     def client(self) -> httpx.Client:
         headers = {"Authorization": f"Bearer {self.token}"}
@@ -92,11 +105,17 @@ def start_service(
     workers: int = 2,
     flags: list[str] | None = None,
     extra_env: dict[str, str] | None = None,
+    database_url: str | None = None,
 ) -> Service:
-    """`rolah serve` as a subprocess on a free port; returns once its workers registered."""
+    """`rolah serve` as a subprocess on a free port; returns once its workers registered.
+
+    database_url: the database to use (a restarted service passes its first one's); default
+    a fresh one on the tests' PostgreSQL server, or the data dir's SQLite file."""
     port = free_port()
+    database_url = database_url or postgres.fresh_database(data_dir.parent.name)
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
     env |= {"ROLAH_DATA_DIR": str(data_dir), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env |= {"ROLAH_DATABASE_URL": database_url} if database_url else {}
     env |= extra_env or {}
     cmd = [
         sys.executable,
@@ -115,7 +134,7 @@ def start_service(
     ]
     with open(log_path, "ab") as log:
         proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
-    service = Service(proc, port, data_dir, log_path)
+    service = Service(proc, port, data_dir, log_path, database_url=database_url)
 
     def healthy() -> bool:
         if proc.poll() is not None:

@@ -1,4 +1,5 @@
-"""Fixtures: a real SQLite file in a temp dir, the app in process (tests/helpers/api.py)."""
+"""Fixtures: a real database (a SQLite file in a temp dir, or a fresh PostgreSQL database under
+--backend postgresql: tests/conftest.py), the app in process (tests/helpers/api.py)."""
 
 from __future__ import annotations
 
@@ -22,9 +23,10 @@ def allow_testclient_host(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 @pytest.fixture
-def settings(tmp_path: Path) -> Settings:
+def settings(tmp_path: Path, database_url: str | None) -> Settings:
     return Settings(
         data_dir=tmp_path / "data",
+        database_url=database_url,
         token=TOKEN,
         allowed_hosts=TEST_HOSTS,
         lease_s=3.0,

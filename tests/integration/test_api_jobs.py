@@ -319,6 +319,9 @@ ROUTES = [
     ("GET", "/api/v1/jobs/1/artifacts"),
     ("GET", "/api/v1/jobs/1/artifacts/1"),
     ("GET", "/api/v1/workers"),
+    ("GET", "/api/v1/policies"),
+    ("POST", "/api/v1/policies"),
+    ("GET", "/api/v1/policies/" + "0" * 64),
     ("GET", "/api/v1/studies"),
     ("POST", "/api/v1/studies"),
     ("GET", "/api/v1/studies/1"),
@@ -415,6 +418,7 @@ def test_openapi_docs_are_served(client):
 
 
 @pytest.mark.promise(8)
+@pytest.mark.sqlite_only  # on PostgreSQL: test_postgres.py's statement-timeout test
 def test_locked_database_is_503_with_retry_after(tmp_path):
     import sqlite3
 

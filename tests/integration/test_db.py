@@ -9,6 +9,8 @@ from sqlalchemy import text
 
 from server.db import Database
 
+pytestmark = pytest.mark.sqlite_only  # PostgreSQL's counterparts: test_postgres.py
+
 
 @pytest.fixture
 def sqlite_db(tmp_path):

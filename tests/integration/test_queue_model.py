@@ -24,6 +24,7 @@ from sqlalchemy import func, select
 from server import jobqueue
 from server.db import Database, upgrade
 from server.models import TERMINAL, Job, JobStatus, Metric
+from tests.helpers import postgres
 
 LEASE = 10.0
 MAX_RETRIES = 2
@@ -33,7 +34,8 @@ class QueueMachine(RuleBasedStateMachine):
     def __init__(self) -> None:
         super().__init__()
         self.tmp = tempfile.TemporaryDirectory()
-        self.db = Database(f"sqlite:///{Path(self.tmp.name) / 'q.db'}")
+        self.url = postgres.fresh_database("queue_model")  # under --backend postgresql
+        self.db = Database(self.url or f"sqlite:///{Path(self.tmp.name) / 'q.db'}")
         upgrade(self.db)
         self.now = 1_000.0
         self.leases: list[jobqueue.Lease] = []  # every lease ever handed out
@@ -44,6 +46,8 @@ class QueueMachine(RuleBasedStateMachine):
     def teardown(self) -> None:
         self.db.dispose()
         self.tmp.cleanup()
+        if self.url is not None:
+            postgres.drop_database(self.url)
 
     def _jobs(self) -> list[Job]:
         with self.db.read() as s:

@@ -309,6 +309,7 @@ def test_serve_flags_errors_name_the_flag(capsys, tmp_path, monkeypatch):
 
 
 @pytest.mark.promise(8)
+@pytest.mark.sqlite_only  # on PostgreSQL: test_postgres.py's frozen-transaction tests
 def test_worker_writes_outlast_a_lock_held_past_the_busy_timeout(tmp_path):
     import sqlite3
 
