@@ -117,6 +117,8 @@ def job_public(job: Job) -> JobPublic:
         started_at=job.started_at,
         finished_at=job.finished_at,
         lease_expires_at=job.lease_expires_at,
+        study_id=job.study_id,
+        study_step=job.study_step,
     )
 
 

@@ -157,6 +157,10 @@ class JobPublic(BaseModel):
     started_at: float | None
     finished_at: float | None
     lease_expires_at: float | None
+    study_id: int | None = None
+    """The study this job is a step of (GET /studies/{id}); None for a job submitted alone."""
+    study_step: str | None = None
+    """Its step's id in the study (`train/Hopper-v5/rolah/seed0`)."""
 
 
 class JobsPublic(BaseModel):

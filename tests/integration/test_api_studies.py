@@ -106,6 +106,7 @@ def test_a_failed_train_cancels_the_steps_that_need_it(client, db):
     assert status["evaluate/Hopper-v5/rolah/seed0"] == "queued"
     job = client.get(f"/api/v1/jobs/{got['steps'][2]['job_id']}").json()
     assert "ended failed" in (job["error"] or "")
+    assert (job["study_id"], job["study_step"]) == (study["id"], got["steps"][2]["id"])
     assert got["status"] == "running"  # something left to run
 
 
