@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import psycopg
+from sqlalchemy import make_url
 
 ROLE = "rolah"
 BIN_ENV = "ROLAH_PG_BIN"
@@ -165,13 +166,15 @@ def active() -> str | None:
     return _ADMIN[0] if _ADMIN else None
 
 
-def _conninfo(url: str) -> str:
-    return url.replace("postgresql+psycopg://", "postgresql://", 1)
+def conninfo(url: str) -> str:
+    """A libpq URI for psycopg.connect from a SQLAlchemy URL, without its query (options)."""
+    plain = make_url(url).set(drivername="postgresql", query={})
+    return plain.render_as_string(hide_password=False)
 
 
 def create_database(admin_url: str, name: str) -> str:
     """CREATE DATABASE name; returns its URL (the admin URL with the database swapped)."""
-    with psycopg.connect(_conninfo(admin_url), autocommit=True) as conn:
+    with psycopg.connect(conninfo(admin_url), autocommit=True) as conn:
         conn.execute(f'CREATE DATABASE "{name}"')
     return admin_url.rsplit("/", 1)[0] + f"/{name}"
 
@@ -179,7 +182,7 @@ def create_database(admin_url: str, name: str) -> str:
 def drop_database(url: str) -> None:
     """DROP DATABASE ... WITH (FORCE): sessions still on it (a killed worker's) are ended."""
     base, name = url.rsplit("/", 1)
-    with psycopg.connect(_conninfo(base + "/postgres"), autocommit=True) as conn:
+    with psycopg.connect(conninfo(base + "/postgres"), autocommit=True) as conn:
         conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
     _CREATED.discard(url)
 
