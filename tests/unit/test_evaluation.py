@@ -157,6 +157,7 @@ def test_normalization_is_applied_as_recorded(trained: str, tmp_path: Path) -> N
             "heatmap.png",
             "histogram.png",
             "worst_adversary.png",
+            "worst_adversary.pt",
         ]
         assert results["herd_gap"]["value"] is None  # no herd of its own
         for png in ("heatmap.png", "histogram.png", "worst_adversary.png"):

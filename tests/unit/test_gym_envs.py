@@ -8,6 +8,7 @@ from collections.abc import Iterator
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
 from tests.helpers.configs import tiny_config
@@ -170,3 +171,50 @@ def test_physics_coefficients_reach_the_env() -> None:
     model = env.env.model  # type: ignore[attr-defined]
     np.testing.assert_allclose(model.body_mass, nominal.model.body_mass * 1.5)  # type: ignore[attr-defined]
     np.testing.assert_allclose(model.geom_friction, nominal.model.geom_friction * 0.5)  # type: ignore[attr-defined]
+
+
+@pytest.fixture(scope="module")
+def worst_adversary(checkpoint: str, tmp_path_factory: pytest.TempPathFactory) -> str:
+    """The worst adversary an evaluation of `checkpoint` trained (worst_adversary.pt)."""
+    from worker.rl.evaluation import evaluate_checkpoint
+
+    out = tmp_path_factory.mktemp("eval")
+    spec = {
+        "episodes": 1,
+        "grid": None,
+        "noise": 0.0,
+        "random_adversary": False,
+        "own_herd": False,
+        "worst_adversary_seeds": 2,
+        "worst_adversary_iterations": 2,
+        "worst_adversary_batch_size": 200,
+    }
+    results = evaluate_checkpoint(checkpoint, spec, str(out))
+    return str(out / results["disturbances"]["worst_adversary"]["archive"])
+
+
+def test_the_evaluations_worst_adversary_is_the_envs_adversary(worst_adversary: str) -> None:
+    from worker.rl.adversary_archive import load_adversary
+
+    saved = load_adversary(worst_adversary)
+    env = gym.make("rolah/HopperAdv-v5", adversary_checkpoint=worst_adversary)
+    assert env.unwrapped.bodies == ("foot",)  # type: ignore[attr-defined]
+    assert env.unwrapped.force_bound == saved.force_bound == 5.0  # type: ignore[attr-defined]
+    obs, _ = env.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        x = torch.from_numpy(saved.normalizer.normalize(obs[None]))
+        with torch.no_grad():
+            expected = np.clip(saved.policy.mean(x).numpy()[0], -1, 1) * saved.force_bound
+        action = rng.uniform(-1, 1, size=3).astype(np.float32)
+        obs, _, terminated, truncated, info = env.step(action)
+        np.testing.assert_allclose(np.ravel(info["adversary_force"]), expected, rtol=1e-6)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*infinity.*")
+        check_env(env.unwrapped)
+    with pytest.raises(ValueError, match="adversary_index"):
+        gym.make("rolah/HopperAdv-v5", adversary_checkpoint=worst_adversary, adversary_index=1)
+    with pytest.raises(ValueError, match="an adversary of Hopper-v5"):
+        gym.make("rolah/Walker2dAdv-v5", adversary_checkpoint=worst_adversary)

@@ -191,3 +191,36 @@ def test_no_herd_gap_without_a_worst_adversary(herd_checkpoint: str, tmp_path: P
     assert results["disturbances"]["own_herd"]["herd_size"] == 3
     assert results["herd_gap"]["value"] is None
     assert "worst_adversary" in results["herd_gap"]["reason"]
+
+
+def test_the_worst_adversary_is_saved_and_scores_as_in_the_results(
+    herd_checkpoint: str, tmp_path: Path
+) -> None:
+    from worker.rl.adversary_archive import load_adversary
+    from worker.rl.checkpoint import load_agent
+
+    spec = {
+        "episodes": 2,
+        "grid": None,
+        "noise": 0.0,
+        "random_adversary": False,
+        "own_herd": False,
+        "worst_adversary_seeds": 3,
+        "worst_adversary_iterations": 2,
+        "worst_adversary_batch_size": 160,
+    }
+    results = evaluate_checkpoint(herd_checkpoint, spec, str(tmp_path))
+    worst = results["disturbances"]["worst_adversary"]
+    assert worst["archive"] == "worst_adversary.pt" and "worst_adversary.pt" in results["files"]
+    saved = load_adversary(tmp_path / "worst_adversary.pt")
+    assert (saved.env_id, saved.bodies) == (results["env_id"], tuple(worst["bodies"]))
+    assert saved.force_bound == worst["force_bound"] == 30.0
+    assert saved.source["seed"] == worst["seeds"][worst["worst_seed"]]
+    # scored alone, it gives the strongest seed's mean-action returns, episode for episode
+    ev = Evaluator(load_agent(herd_checkpoint), EvalSpec.from_dict(spec))
+    try:
+        alone = score_adversaries(ev, ev.pack([saved.policy], saved.normalizer), 1, mode="mean")
+    finally:
+        ev.close()
+    got = alone["deterministic_episode_returns"][0]
+    assert got == worst["deterministic_episode_returns"][worst["worst_seed"]]

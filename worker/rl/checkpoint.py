@@ -44,11 +44,15 @@ def system_info() -> dict[str, str]:
 
 
 def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> None:
-    """Write atomically: a temp file in the same folder, fsync, os.replace, fsync the folder."""
+    """Write atomically (`atomic_save`) with the format, version and system stamped."""
+    atomic_save(path, {"format": FORMAT, "version": VERSION, "system": system_info(), **payload})
+
+
+def atomic_save(path: str | os.PathLike[str], archive: dict[str, Any]) -> None:
+    """torch.save to a temp file in the same folder, fsync, os.replace, fsync the folder."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    archive = {"format": FORMAT, "version": VERSION, "system": system_info(), **payload}
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
     try:
         with os.fdopen(fd, "wb") as f:

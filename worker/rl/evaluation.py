@@ -55,6 +55,8 @@ from worker.rl.worst_adversary import StopRule, run_worst_adversary
 
 FORMAT = "rolah-evaluation"
 VERSION = 1
+WORST_ADVERSARY_FILE = "worst_adversary.pt"
+"""The strongest fresh adversary, beside results.json (worker/rl/adversary_archive.py)."""
 
 
 def grid_physics(grid: Grid, episodes: int) -> list[Physics]:
@@ -256,6 +258,7 @@ def _stages(
     norm: Normalization,
     progress: Progress,
     units: dict[str, float],
+    out_dir: str | None = None,
 ):
     s = ev.spec
     stages: list[tuple[str, Callable[[], dict[str, Any]]]] = []
@@ -265,8 +268,9 @@ def _stages(
         stages.append(("random_adversary", lambda: _random_stage(ev, norm)))
     if s.worst_adversary_seeds > 0:
         share, rule = units["worst_adversary"], StopRule.from_spec(s)
+        save = None if out_dir is None else os.path.join(out_dir, WORST_ADVERSARY_FILE)
         stages.append(
-            ("worst_adversary", lambda: run_worst_adversary(ev, norm, progress, share, rule))
+            ("worst_adversary", lambda: run_worst_adversary(ev, norm, progress, share, rule, save))
         )
     if units["own_herd"] > 0:
         stages.append(("own_herd", lambda: run_own_herd(ev, path, norm)))
@@ -276,9 +280,14 @@ def _stages(
 
 
 def run_all(
-    ev: Evaluator, path: str, progress: Progress, units: dict[str, float]
+    ev: Evaluator,
+    path: str,
+    progress: Progress,
+    units: dict[str, float],
+    out_dir: str | None = None,
 ) -> dict[str, Any]:
-    """Every stage the spec asks for, in order; returns the results dict (without files)."""
+    """Every stage the spec asks for, in order; returns the results dict (without files).
+    With `out_dir`, the worst adversary is saved there (WORST_ADVERSARY_FILE)."""
     s, timing = ev.spec, {}
     t = time.perf_counter()
     none = ev.episodes(np.full(s.episodes, NO_ADVERSARY))
@@ -286,7 +295,7 @@ def run_all(
     disturbances: dict[str, Any] = {"none": summarize(none, norm)}
     timing["none"] = time.perf_counter() - t
     progress.report(f"undisturbed return {none.mean():.1f}", units["none"])
-    for name, stage in _stages(ev, path, norm, progress, units):
+    for name, stage in _stages(ev, path, norm, progress, units, out_dir):
         progress.report(f"{name} ...")
         t = time.perf_counter()
         disturbances[name] = stage()
@@ -431,7 +440,7 @@ def _evaluate(
         units = _plan_units(ev, herd_size)
         prog = Progress(sum(units.values()), progress)
         prog.report(f"evaluating {_title_of(_identity(path, agent))}")
-        body = run_all(ev, path, prog, units)
+        body = run_all(ev, path, prog, units, out_dir)
     finally:
         ev.close()
     header = _header(path, agent, ev, body["disturbances"])
@@ -468,6 +477,8 @@ def write_outputs(results: dict[str, Any], out_dir: str) -> list[str]:
             title,
         )
         files.append("worst_adversary.png")
+        if disturbances["worst_adversary"].get("archive"):
+            files.append(disturbances["worst_adversary"]["archive"])
     results["files"] = files
     with open(os.path.join(out_dir, "results.json"), "w") as f:
         json.dump(json_safe(results), f, indent=1)

@@ -38,12 +38,21 @@ DEFAULT_FORCE_BOUND = 5.0
 
 
 class _FrozenAdversary:
-    """A herd member of a checkpoint with the run's observation normalizer: mean actions."""
+    """A herd member of a checkpoint with the run's observation normalizer, or an
+    evaluation's worst adversary (worker/rl/adversary_archive.py): mean actions."""
 
     def __init__(self, path: str, index: int, env_id: str) -> None:
+        from worker.rl.adversary_archive import is_adversary_archive, load_adversary
         from worker.rl.checkpoint import load_checkpoint, load_herd
         from worker.rl.networks import RunningNormalizer
 
+        try:
+            raw = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception:  # not a torch file: load_checkpoint names the problem
+            raw = None
+        if is_adversary_archive(raw):
+            self._from_adversary_archive(load_adversary(path), path, index, env_id)
+            return
         archive = load_checkpoint(path)
         config = archive["config"]
         if config.env_id != env_id:
@@ -60,6 +69,17 @@ class _FrozenAdversary:
         self.normalizer.load_state_dict(archive["normalizer"])
         self.bodies: tuple[str, ...] = tuple(config.bodies)
         self.force_bound = float(config.force_bound)
+
+    def _from_adversary_archive(self, a: Any, path: str, index: int, env_id: str) -> None:
+        if a.env_id != env_id:
+            raise ValueError(
+                f"adversary_checkpoint: {path} is an adversary of {a.env_id}, this env is {env_id}"
+            )
+        if index != 0:
+            raise ValueError(f"adversary_index {index}: {path} holds one adversary (index 0)")
+        self.policy, self.normalizer = a.policy, a.normalizer
+        self.bodies = tuple(a.bodies)
+        self.force_bound = float(a.force_bound)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         x = torch.from_numpy(self.normalizer.normalize(obs[None]))

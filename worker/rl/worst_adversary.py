@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -208,9 +209,15 @@ class WorstAdversaryTrainer:
 
 
 def run_worst_adversary(
-    ev: Evaluator, norm: Normalization, progress: Progress, units: float, rule: StopRule
+    ev: Evaluator,
+    norm: Normalization,
+    progress: Progress,
+    units: float,
+    rule: StopRule,
+    save_to: str | None = None,
 ) -> dict[str, Any]:
-    """Train until each seed stops, then score; reports `units` of progress in all."""
+    """Train until each seed stops, then score; reports `units` of progress in all.
+    `save_to`: write the strongest seed's adversary there (worker/rl/adversary_archive.py)."""
     s = ev.spec
     batch = s.worst_adversary_batch_size or ev.config.adversary_batch_size
     trainer = WorstAdversaryTrainer(ev, s.worst_adversary_seeds, batch, rule)
@@ -235,7 +242,10 @@ def run_worst_adversary(
     out = summarize(per_seed, norm)
     out["seed_returns"] = out.pop("returns")
     worst = int(np.argmin(per_seed))
+    if save_to is not None:
+        _save_worst(ev, trainer, worst, float(per_seed[worst]), save_to)
     return {
+        "archive": None if save_to is None else os.path.basename(save_to),
         **out,
         "std_over": "adversary seeds (each seed's lower mean over episodes)",
         "seeds": trainer.seeds,
@@ -264,3 +274,26 @@ def run_worst_adversary(
         "bodies": list(ev.bodies),
         "optimizer": ev.config.optimizer,
     }
+
+
+def _save_worst(
+    ev: Evaluator, trainer: WorstAdversaryTrainer, worst: int, value: float, path: str
+) -> None:
+    from worker.rl.adversary_archive import AdversaryArchive, save_adversary
+
+    source = {
+        "trained_against": "the evaluated agent (results.json beside this file)",
+        "seed": trainer.seeds[worst],
+        "iterations": len(trainer.curves[worst]),
+        "agent_return": value,
+        "optimizer": ev.config.optimizer,
+    }
+    archive = AdversaryArchive(
+        env_id=ev.config.env_id,
+        bodies=tuple(ev.bodies),
+        force_bound=float(ev.force_bound),
+        policy=trainer.herd[worst],
+        normalizer=ev.agent.normalizer,
+        source=source,
+    )
+    save_adversary(path, archive)
