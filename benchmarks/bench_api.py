@@ -41,11 +41,15 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
 
-def start_api(data_dir: Path, log: Path | None = None) -> tuple[subprocess.Popen[bytes], str]:
-    """`rolah serve --workers 0` on a free 127.0.0.1 port; stderr to `log` (or dropped)."""
+def start_api(
+    data_dir: Path, log: Path | None = None, database_url: str | None = None
+) -> tuple[subprocess.Popen[bytes], str]:
+    """`rolah serve --workers 0` on a free 127.0.0.1 port; stderr to `log` (or dropped).
+    database_url: ROLAH_DATABASE_URL (default the data dir's SQLite file)."""
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
     env["ROLAH_DATA_DIR"] = str(data_dir)
+    env |= {"ROLAH_DATABASE_URL": database_url} if database_url else {}
     cmd = [
         sys.executable,
         "-m",

@@ -119,14 +119,16 @@ def worker_loop(url: str, name: str, until: float, out: mp.Queue) -> None:  # ty
     out.put((dict(ops), locked))
 
 
-def run_load(duration: float, clients: int, workers: int) -> dict[str, Any]:
-    """One load run; returns its figures."""
+def run_load(
+    duration: float, clients: int, workers: int, database_url: str | None = None
+) -> dict[str, Any]:
+    """One load run; returns its figures. database_url: default a SQLite file in a temp dir."""
     with tempfile.TemporaryDirectory() as tmp:
         data, log = Path(tmp) / "data", Path(tmp) / "api.log"
-        proc, base = start_api(data, log)
+        proc, base = start_api(data, log, database_url)
         try:
             token = (data / "token").read_text().strip()
-            url = f"sqlite:///{(data / 'rolah.db').resolve()}"
+            url = database_url or f"sqlite:///{(data / 'rolah.db').resolve()}"
             until = time.monotonic() + duration
             ctx = mp.get_context("spawn")
             out = ctx.Queue()

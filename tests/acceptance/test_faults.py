@@ -181,7 +181,7 @@ def test_sigkill_during_checkpoint_saves_loses_nothing_and_resumes_bit_exactly(
     service = start_service(
         tmp_path / "data", tmp_path / "serve.log", workers=1, flags=FLAGS, extra_env=NO_LIVE
     )
-    db = Database(f"sqlite:///{service.data_dir / 'rolah.db'}")
+    db = Database(service.url)
     kills: list[dict[str, Any]] = []
     try:
         with service.client() as c:
@@ -298,7 +298,7 @@ def test_restarting_the_service_while_jobs_run_loses_no_job(tmp_path: Path, stop
             else:
                 _hard_stop(c, first)
 
-        db = Database(f"sqlite:///{data / 'rolah.db'}")
+        db = Database(first.url)
         with db.read() as s:
             at_stop = {i: s.get(Job, i) for i in ids}
             resume_points = {
@@ -315,7 +315,11 @@ def test_restarting_the_service_while_jobs_run_loses_no_job(tmp_path: Path, stop
             assert (row.status, row.crash_count) == want, (i, row.status)
 
         second = start_service(
-            data, tmp_path / "serve-2.log", flags=RESTART_FLAGS, extra_env=NO_LIVE
+            data,
+            tmp_path / "serve-2.log",
+            flags=RESTART_FLAGS,
+            extra_env=NO_LIVE,
+            database_url=first.database_url,
         )
         services.append(second)
         with second.client() as c:

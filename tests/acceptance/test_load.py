@@ -18,8 +18,8 @@ from tests.helpers.service import start_service, stop_service
 
 
 @pytest.mark.promise(8)
-def test_clients_and_workers_together_see_no_lock_error_and_no_5xx(figures):
-    f = run_load(duration=20.0, clients=6, workers=3)
+def test_clients_and_workers_together_see_no_lock_error_and_no_5xx(figures, database_url):
+    f = run_load(duration=20.0, clients=6, workers=3, database_url=database_url)
     assert f["http_5xx"] == 0, f["http_failures"]
     assert f["database_locked_errors"] == 0, f["worker_errors"]
     assert f["http_status"].get("201", 0) > 0 and f["jobs_finished"] > 0

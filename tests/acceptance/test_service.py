@@ -126,15 +126,21 @@ def test_a_killed_workers_job_is_requeued_and_resumes_from_its_checkpoint(
         assert load_checkpoint(file)["iteration"] == row["iteration"]
 
 
-def _stop_outside_a_write(pid: int, db_path: Path, tries: int = 20) -> None:
+def _stop_outside_a_write(pid: int, service: Service, tries: int = 20) -> None:
     """SIGSTOP `pid` at a moment it holds no SQLite write lock.
 
     A process stopped inside a write transaction keeps SQLite's one write lock, so no
     other process can write (reap, claim) until it runs again: 1 to 2 stops in 100 at
     a random moment land there (benchmarks/frozen_writer.py). SQLite cannot break a
     live process's lock; that case is the busy database's 503 (promise 8), not
-    fencing, so this test avoids it.
+    fencing, so this test avoids it. PostgreSQL ends a session frozen inside a
+    transaction (idle_in_transaction_session_timeout, tests/integration/test_postgres.py):
+    any moment does there.
     """
+    if service.database_url is not None:
+        os.kill(pid, signal.SIGSTOP)
+        return
+    db_path = service.data_dir / "rolah.db"
     probe = sqlite3.connect(db_path, timeout=1.0, isolation_level=None)
     try:
         for _ in range(tries):
@@ -159,7 +165,7 @@ def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None
         wait_for(lambda: c.get(f"/api/v1/jobs/{job_id}/metrics").json()["items"], 120, "a metric")
         running = get_job(c, job_id)
         (victim,) = [w for w in service.workers(c) if w["id"] == running["worker_id"]]
-        _stop_outside_a_write(victim["pid"], service.data_dir / "rolah.db")
+        _stop_outside_a_write(victim["pid"], service)
         try:
             wait_for(lambda: get_job(c, job_id)["attempt"] == 2, 30, "another worker's claim")
         finally:
@@ -255,7 +261,7 @@ def test_sigterm_stops_the_api_and_every_worker_and_gives_jobs_back(service: Ser
     from server.db import Database
     from server.models import Job
 
-    db = Database(f"sqlite:///{service.data_dir / 'rolah.db'}")
+    db = Database(service.url)
     with db.read() as s:
         row = s.get(Job, job["id"])
         assert row is not None and (row.status, row.crash_count) == ("queued", 0)

@@ -31,9 +31,11 @@ def _job(db: Database, job_id: int) -> Job:
 
 
 @pytest.mark.promise(6)
-def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(tmp_path: Path) -> None:
+def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(
+    tmp_path: Path, database_url: str | None
+) -> None:
     data = tmp_path / "data"
-    db = Database(f"sqlite:///{data / 'rolah.db'}")
+    db = Database(database_url or f"sqlite:///{data / 'rolah.db'}")
     upgrade(db)
     config = {**TINY_TRAIN, "batch_size": 200_000, "adversary_batch_size": 100_000}
     config["hidden_sizes"] = tuple(config["hidden_sizes"])
@@ -41,6 +43,7 @@ def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(tmp_path: Pat
     spec.pop("num_procs")
     job_id = jobqueue.enqueue(db, "train", spec)[0].id
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
+    env |= {"ROLAH_DATABASE_URL": database_url} if database_url else {}
     cmd = [
         sys.executable,
         "-m",
