@@ -1,12 +1,15 @@
 """Write docs/promises.md: each promise of the service, the tests that check it, their last
-outcome and the figures they measured (faults injected, bad inputs tried, load held).
+outcome on each database backend and the figures they measured (faults injected, bad inputs
+tried, load held).
 
-    .venv/bin/python scripts/promise_table.py            # runs every promise test (slow too)
-    .venv/bin/python scripts/promise_table.py --report runs/promise-report.json [MORE.json]
+    .venv/bin/python scripts/promise_table.py            # runs every promise test, both backends
+    .venv/bin/python scripts/promise_table.py --report runs/promise-report.json \
+        runs/promise-report-postgresql.json [MORE.json]
 
 The tests carry `@pytest.mark.promise(n, ...)`; `pytest --promise-report FILE` (see
-tests/conftest.py; scripts/test.sh passes it) records their outcomes and figures. The
-load test's figures come from docs/promises/load.json (benchmarks/load_test.py --json).
+tests/conftest.py; scripts/test.sh passes it, one report per backend) records their
+outcomes and figures, and the backend it ran on (`--backend`); each backend gets a column.
+The load test's figures come from docs/promises/load.json (benchmarks/load_test.py --json).
 tests/unit/test_promise_table.py fails when a promise has no test or the table misses one.
 """
 
@@ -24,6 +27,10 @@ ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "promises.md"
 LOAD = ROOT / "docs" / "promises" / "load.json"
 DEFAULT_REPORT = ROOT / "runs" / "promise-report.json"
+PG_REPORT = ROOT / "runs" / "promise-report-postgresql.json"
+BACKENDS = {"sqlite": "SQLite", "postgresql": "PostgreSQL"}
+"""Column order and titles; a report without a `backend` is SQLite's (the suite's default)."""
+Results = dict[str, dict[str, Any]]
 
 PROMISES = {
     1: "At-least-once attempts, effects once",
@@ -66,13 +73,30 @@ def marked_tests(root: Path = ROOT) -> dict[str, list[int]]:
     return found
 
 
-def run_promise_tests(report: Path) -> None:
-    cmd = [sys.executable, "-m", "pytest", "-q", "-m", "promise", f"--promise-report={report}"]
-    print("$", " ".join(cmd), flush=True)
-    subprocess.run(cmd, cwd=ROOT, check=False)
+def run_promise_tests(report: Path, pg_report: Path) -> None:
+    """Every promise test on SQLite; those with a database (integration, acceptance) again on
+    PostgreSQL (a temp server the session starts: tests/conftest.py)."""
+    base = [sys.executable, "-m", "pytest", "-q", "-m", "promise"]
+    pg = ["--backend=postgresql", "tests/integration", "tests/acceptance"]
+    for cmd in (
+        [*base, f"--promise-report={report}"],
+        [*base, f"--promise-report={pg_report}", *pg],
+    ):
+        print("$", " ".join(cmd), flush=True)
+        subprocess.run(cmd, cwd=ROOT, check=False)
 
 
-def outcomes(*reports: Path) -> tuple[dict[str, dict[str, Any]], str]:
+def by_backend(*reports: Path) -> dict[str, tuple[Results, str]]:
+    """backend -> outcomes() of its reports, in BACKENDS' order."""
+    grouped: dict[str, list[Path]] = {}
+    for report in reports:
+        backend = json.loads(report.read_text()).get("backend", "sqlite")
+        grouped.setdefault(backend, []).append(report)
+    order = [b for b in BACKENDS if b in grouped] + [b for b in grouped if b not in BACKENDS]
+    return {b: outcomes(*grouped[b]) for b in order}
+
+
+def outcomes(*reports: Path) -> tuple[Results, str]:
     """Per test id (file::function, parameters merged): outcome, duration, figures.
     Of several reports, a later one's entry for a test case replaces an earlier one's."""
     entries: dict[str, dict[str, Any]] = {}
@@ -129,41 +153,66 @@ def _load_lines() -> list[str]:
     return lines
 
 
-def markdown(tests: dict[str, list[int]], results: dict[str, dict[str, Any]], when: str) -> str:
+def _outcome_cell(ids: list[str], results: Results) -> str:
+    """'3/4 passed, 1 skipped, 2 not run' over the tests `ids` in one backend's results."""
+    ran = [results[t] for t in ids if t in results]
+    passed = sum(o["outcome"] == "passed" for o in ran)
+    skipped = sum(o["outcome"] == "skipped" for o in ran)
+    text = f"{passed}/{len(ids)} passed"
+    text += f", {skipped} skipped" if skipped else ""
+    return text + (f", {len(ids) - len(ran)} not run" if len(ran) < len(ids) else "")
+
+
+def _figures_cell(ids: list[str], runs: dict[str, tuple[Results, str]]) -> str:
+    lines = []
+    for backend, (results, _) in runs.items():
+        prefix = f"*{BACKENDS.get(backend, backend)}*: " if len(runs) > 1 else ""
+        lines += [
+            prefix + _figures_text(results[t]["figures"])
+            for t in ids
+            if t in results and results[t]["figures"]
+        ]
+    return "<br>".join(lines) or "-"
+
+
+def markdown(tests: dict[str, list[int]], runs: dict[str, tuple[Results, str]]) -> str:
+    """The page: per promise its tests, an outcome column per backend, the figures."""
+    names = [BACKENDS.get(b, b) for b in runs]
+    when = "; ".join(f"{BACKENDS.get(b, b)} {w}" for b, (_, w) in runs.items())
+    first = next(iter(runs.values()), ({}, ""))[0]
     parts = [
         "# The promises and their tests",
         "",
         "Generated by `scripts/promise_table.py` from the test sources (`@pytest.mark.promise`)",
-        f"and the last promise-test report ({when}); do not edit by hand. The promises are",
+        f"and the last promise-test reports ({when}); do not edit by hand. The promises are",
         "the service's guarantees; each row lists every test that checks it, with its last",
-        "outcome and the figures it measured.",
+        "outcome on each database backend (`scripts/test.sh` runs the suite on SQLite, then the",
+        "integration and acceptance tests on PostgreSQL; a test about one backend is skipped",
+        "on the other, a unit test touches no database and is not run there) and the figures",
+        "it measured.",
         "",
-        "| # | promise | tests | last outcome | figures |",
-        "|---|---|---|---|---|",
+        f"| # | promise | tests | {' | '.join(names)} | figures |",
+        "|---|---|---|" + "---|" * len(names) + "---|",
     ]
     for n, title in PROMISES.items():
         ids = [t for t, ns in tests.items() if n in ns]
-        names = "<br>".join(_test_label(t, results.get(t)) for t in ids) or "NONE"
-        outs = [results.get(t) for t in ids]
-        ran = [o for o in outs if o is not None]
-        passed = sum(o["outcome"] == "passed" for o in ran)
-        outcome = f"{passed}/{len(ids)} passed" + (
-            f", {len(ids) - len(ran)} not in the report" if len(ran) < len(ids) else ""
-        )
-        figs = "<br>".join(
-            _figures_text(results[t]["figures"])
-            for t in ids
-            if t in results and results[t]["figures"]
-        )
-        parts.append(f"| {n} | {title} | {names} | {outcome} | {figs or '-'} |")
+        labels = "<br>".join(_test_label(t, first.get(t)) for t in ids) or "NONE"
+        cells = " | ".join(_outcome_cell(ids, results) for results, _ in runs.values())
+        parts.append(f"| {n} | {title} | {labels} | {cells} | {_figures_cell(ids, runs)} |")
     parts += ["", "## Load held (benchmarks/load_test.py)", "", *_load_lines(), ""]
-    parts += ["## Every promise test", "", "| test | promises | outcome | seconds |"]
-    parts += ["|---|---|---|---|"]
+    return "\n".join([*parts, *_every_test(tests, runs)]) + "\n"
+
+
+def _every_test(tests: dict[str, list[int]], runs: dict[str, tuple[Results, str]]) -> list[str]:
+    names = [BACKENDS.get(b, b) for b in runs]
+    lines = ["## Every promise test", "", f"| test | promises | {' | '.join(names)} | seconds |"]
+    lines.append("|---|---|" + "---|" * len(names) + "---|")
     for t, ns in sorted(tests.items()):
-        o = results.get(t)
-        state = (o["outcome"], f"{o['duration_s']:.1f}") if o else ("not in the report", "-")
-        parts.append(f"| `{t}` | {', '.join(map(str, ns))} | {state[0]} | {state[1]} |")
-    return "\n".join(parts) + "\n"
+        found = [results.get(t) for results, _ in runs.values()]
+        states = " | ".join(o["outcome"] if o else "not run" for o in found)
+        seconds = " / ".join(f"{o['duration_s']:.1f}" if o else "-" for o in found)
+        lines.append(f"| `{t}` | {', '.join(map(str, ns))} | {states} | {seconds} |")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -173,20 +222,25 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--out", default=str(DOC))
     args = p.parse_args(argv)
-    reports = [Path(r) for r in args.report] if args.report else [DEFAULT_REPORT]
     if args.report is None:
-        run_promise_tests(DEFAULT_REPORT)
+        run_promise_tests(DEFAULT_REPORT, PG_REPORT)
+    reports = [Path(r) for r in args.report] if args.report else [DEFAULT_REPORT, PG_REPORT]
     for report in reports:
         if not report.exists():
             p.error(f"--report: no such file: {report}")
-    results, when = outcomes(*reports)
+    runs = by_backend(*reports)
     tests = marked_tests()
-    Path(args.out).write_text(markdown(tests, results, when))
+    Path(args.out).write_text(markdown(tests, runs))
     missing = [n for n in PROMISES if not any(n in ns for ns in tests.values())]
-    failed = [t for t, o in results.items() if o["outcome"] == "failed"]
+    failed = [
+        f"{t} ({backend})"
+        for backend, (results, _) in runs.items()
+        for t, o in results.items()
+        if o["outcome"] == "failed"
+    ]
     print(
-        f"wrote {args.out}: {len(tests)} promise tests; no test for {missing or 'none'}; "
-        f"failed: {failed or 'none'}"
+        f"wrote {args.out}: {len(tests)} promise tests, backends {', '.join(runs)}; "
+        f"no test for {missing or 'none'}; failed: {failed or 'none'}"
     )
     return 1 if missing or failed else 0
 

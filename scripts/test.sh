@@ -1,11 +1,48 @@
 #!/usr/bin/env bash
 # Set up (scripts/setup.sh), run the static checks (scripts/check.sh: ruff, mypy) and the
-# test suite. Extra arguments go to pytest.
-# The promise tests' outcomes land in runs/promise-report.json for scripts/promise_table.py.
+# test suite on SQLite; then the integration and acceptance tests (every promise test that
+# touches a database) again on PostgreSQL: a temp server on a free 127.0.0.1 port
+# (tests/helpers/postgres.py: initdb, pg_ctl), stopped by the trap below whatever the tests do.
+# Extra arguments go to pytest, in both passes; test paths given as arguments limit the
+# PostgreSQL pass to those under tests/integration or tests/acceptance (none: no second pass).
+# ROLAH_TEST_BACKENDS=sqlite skips the PostgreSQL pass.
+# The promise tests' outcomes land in runs/promise-report.json (SQLite) and
+# runs/promise-report-postgresql.json for scripts/promise_table.py.
 # (`--promise-report=FILE`, one argument: pytest would otherwise take an existing FILE for a
 # test path before it loads tests/conftest.py, which defines the option.)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 bash scripts/check.sh
-exec .venv/bin/python -m pytest --promise-report=runs/promise-report.json "$@"
+
+paths=()
+for arg in "$@"; do
+  [ -e "${arg%%::*}" ] && paths+=("${arg%%::*}")
+done
+pg_paths=()
+if [ ${#paths[@]} -eq 0 ]; then
+  pg_paths=(tests/integration tests/acceptance)
+else
+  for p in "${paths[@]}"; do
+    case "$p" in tests/integration* | tests/acceptance*) pg_paths+=("$p") ;; esac
+  done
+fi
+
+status=0
+.venv/bin/python -m pytest --promise-report=runs/promise-report.json "$@" || status=$?
+
+if [[ " ${ROLAH_TEST_BACKENDS:-sqlite postgresql} " == *" postgresql "* ]] \
+  && [ ${#pg_paths[@]} -gt 0 ]; then
+  pgdir=$(mktemp -d /tmp/rolah-pg-XXXXXX)
+  trap '.venv/bin/python -m tests.helpers.postgres stop "$pgdir"; rm -rf "$pgdir"' EXIT
+  admin=$(.venv/bin/python -m tests.helpers.postgres start "$pgdir")
+  echo "test.sh: PostgreSQL pass on $admin: ${pg_paths[*]}"
+  args=()  # the options, not the paths: the PostgreSQL pass takes its own
+  for arg in "$@"; do
+    [ -e "${arg%%::*}" ] || args+=("$arg")
+  done
+  ROLAH_TEST_PG_URL=$admin .venv/bin/python -m pytest --backend=postgresql \
+    --promise-report=runs/promise-report-postgresql.json "${args[@]}" "${pg_paths[@]}" \
+    || status=$?
+fi
+exit $status
