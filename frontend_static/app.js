@@ -8,7 +8,8 @@
 // otherwise, so a slow answer can neither duplicate points nor bring in another job's.
 //
 // Pages: one <section> each in index.html, routed on the URL fragment (`addPage`, at the end).
-// A page in its own file (compare.js: the runs comparison) registers itself the same way.
+// A page in its own file (compare.js: the runs comparison; studies.js: the studies) registers
+// itself the same way.
 "use strict";
 
 const API = "/api/v1";
@@ -562,8 +563,9 @@ async function cancelJob() {
 
 const PAGES = [];
 
-// A page: its <section>, a pattern on location.hash, and enter(match) (after the page shows).
-function addPage(section, pattern, enter) { PAGES.push({ section, pattern, enter }); }
+// A page: its <section>, a pattern on location.hash, enter(match) (after the page shows), and
+// the nav entry it lights (its own section's by default).
+function addPage(section, pattern, enter, nav = section) { PAGES.push({ section, pattern, enter, nav }); }
 
 // refresh() now and every `ms` while the page stays (route() clears the timer).
 function poll(refresh, ms = 2000) {
@@ -579,8 +581,8 @@ function enterJob(match) {
   poll(() => refreshJob());
 }
 
-const LIST_PAGE = { section: "page-list", pattern: /^/, enter: () => poll(() => refreshJobs()) };
-addPage("page-job", /^#\/jobs\/(\d+)/, enterJob);
+const LIST_PAGE = { section: "page-list", nav: "page-list", pattern: /^/, enter: () => poll(() => refreshJobs()) };
+addPage("page-job", /^#\/jobs\/(\d+)/, enterJob, "page-list");
 
 function route() {
   clearInterval(state.timer);
@@ -592,11 +594,11 @@ function route() {
   const page = PAGES.find((p) => p.pattern.test(hash)) || LIST_PAGE;
   for (const p of [...PAGES, LIST_PAGE]) $(`#${p.section}`).hidden = p !== page;
   document.querySelectorAll("nav a[data-page]").forEach((a) =>
-    a.classList.toggle("active", a.dataset.page === page.section));
+    a.classList.toggle("active", a.dataset.page === page.nav));
   page.enter(hash.match(page.pattern));
 }
 
-// After every script of index.html ran, so pages from other files (compare.js) are added.
+// After every script of index.html ran, so pages from other files (compare.js, studies.js) are added.
 document.addEventListener("DOMContentLoaded", () => {
   setupToken();
   setupForm();

@@ -1,0 +1,289 @@
+"""In the browser, against a real server and two workers: the dashboard's study pages.
+
+studies/smoke.json goes to the service over HTTP; the study page, reached from the nav's
+Studies list, shows Table 1 while the study runs with its unfinished cells marked pending
+(their done/total seeds are the API's evaluate steps), then, once every step succeeded,
+every cell with n = 2 and the mean and interval of the API's report.json, each linking to
+the train jobs of its env and method; the cross-validation table the same way; a row per
+step with its job; the report's files (a download equal to the API's file) and its
+heatmaps inline; no token in any address the page asks for. A late answer for a study the
+user left must not paint the next one (frontend_static/studies.js). The spec form shows a
+422's field path. The finished page's screenshot is docs/img/study-page.png (tests/helpers/
+browser.py: ROLAH_SCREENSHOTS=docs/img).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.helpers.browser import CHROMIUM, LIVE_ENV, SCREENSHOTS
+from tests.helpers.service import Service, start_service, stop_service, wait_for
+
+SMOKE = Path(__file__).resolve().parents[2] / "studies" / "smoke.json"
+FINISH_S = 300  # the smoke study takes 30-60 s on two free cores; a busy machine is slower
+TABLES = {"evaluate": "#study-table", "cross": "#study-cross"}
+
+CELLS_JS = """node => [...node.querySelectorAll('td[data-column]')].map((td) => ({
+  env: td.dataset.env, row: td.dataset.row, column: td.dataset.column,
+  mean: td.dataset.mean ?? null, n: td.dataset.n ?? null, lower: td.dataset.lower ?? null,
+  upper: td.dataset.upper ?? null, done: Number(td.dataset.done), total: Number(td.dataset.total),
+  pending: td.classList.contains('pending'),
+  mark: (td.querySelector('.pending-mark') || {}).textContent || '',
+  runs: [...td.querySelectorAll('.runs a[data-job]')].map((a) => a.getAttribute('href')),
+}))"""
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    """This module's server: two workers, so the study's independent steps run side by side."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} not found: the browser tests need Debian's chromium")
+    pytest.importorskip("playwright", reason="the browser tests need playwright (pip)")
+    base = tmp_path_factory.mktemp("studies")
+    flags = ["--lease-seconds", "10", "--grace", "10"]
+    svc = start_service(
+        base / "data", base / "serve.log", workers=2, flags=flags, extra_env=LIVE_ENV
+    )
+    try:
+        yield svc
+    finally:
+        stop_service(svc)
+
+
+def smoke(**changes: Any) -> dict[str, Any]:
+    spec: dict[str, Any] = json.loads(SMOKE.read_text())
+    return {**spec, **changes}
+
+
+def submit(c: httpx.Client, spec: dict[str, Any]) -> dict[str, Any]:
+    r = c.post("/api/v1/studies", json=spec)
+    assert r.status_code == 201, r.text
+    body: dict[str, Any] = r.json()
+    return body
+
+
+@pytest.fixture(scope="module")
+def smoke_study(service: Service) -> int:
+    """studies/smoke.json submitted over HTTP (its id); the tests wait for it themselves."""
+    with service.client() as c:
+        return int(submit(c, smoke())["id"])
+
+
+def get_study(c: httpx.Client, study_id: int) -> dict[str, Any]:
+    body: dict[str, Any] = c.get(f"/api/v1/studies/{study_id}").json()
+    return body
+
+
+def fully_reported(c: httpx.Client, study_id: int) -> dict[str, Any] | None:
+    """The study once every step has ended and its report counts them all, else None."""
+    s = get_study(c, study_id)
+    if s["status"] in ("queued", "running") or s["report_steps"] < s["progress"]["done"]:
+        return None
+    return s
+
+
+def wait_finished(service: Service, study_id: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The succeeded study (with its steps) and its final GET /report answer."""
+    with service.client() as c:
+        s = wait_for(lambda: fully_reported(c, study_id), FINISH_S, "the study to end", every=1.0)
+        assert s["status"] == "succeeded", [(x["id"], x["status"]) for x in s["steps"]]
+        report: dict[str, Any] = c.get(f"/api/v1/studies/{study_id}/report").json()
+    return s, report
+
+
+def open_dashboard(page: Any, service: Service) -> None:
+    page.goto(service.base + "/")
+    page.fill("#token", service.token)
+    page.click("#token-form button")
+    page.wait_for_selector("#page-list:not([hidden])")
+
+
+def cells(page: Any, kind: str) -> list[dict[str, Any]]:
+    found: list[dict[str, Any]] = page.eval_on_selector(TABLES[kind], CELLS_JS)
+    return found
+
+
+def seed_steps(
+    steps: list[dict[str, Any]], kind: str, cell: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """The steps of kind behind a cell: its env and method (and herd source for cross)."""
+    source = cell["row"].removeprefix("cross_herd:") if kind == "cross" else None
+    return [
+        s
+        for s in steps
+        if s["kind"] == kind
+        and s["env_id"] == cell["env"]
+        and s["method"] == cell["column"].split(" ")[0]
+        and (source is None or s["source"] == source)
+    ]
+
+
+def run_links(steps: list[dict[str, Any]], cell: dict[str, Any]) -> list[str]:
+    trains = sorted(seed_steps(steps, "train", cell), key=lambda s: s["seed"])
+    return [f"#/jobs/{s['job_id']}" for s in trains]
+
+
+def test_a_bad_spec_shows_the_field_path_of_the_422(page: Any, service: Service) -> None:
+    open_dashboard(page, service)
+    page.click("nav a[data-page='page-studies']")
+    page.wait_for_selector("#page-studies:not([hidden])")
+    page.fill("#study-spec", "{not json")
+    page.click("#study-submit")
+    page.wait_for_selector("#study-errors li:has-text('not JSON')")
+    bad = smoke(train={**smoke()["train"], "batch_size": 0})
+    page.fill("#study-spec", json.dumps(bad))
+    page.click("#study-submit")
+    error = page.locator("#study-errors li[data-loc='train.batch_size']")
+    error.wait_for(timeout=10_000)
+    assert error.inner_text().startswith("train.batch_size: ")
+    assert "rejected (HTTP 422)" in page.inner_text("#study-submit-state")
+
+
+def test_the_study_page_fills_in_as_jobs_finish(
+    page: Any, service: Service, smoke_study: int
+) -> None:
+    asked: list[str] = []
+    page.on("request", lambda r: asked.append(r.url))
+    open_dashboard(page, service)
+    page.click("nav a[data-page='page-studies']")
+    page.click(f"#studies tr[data-study='{smoke_study}']", timeout=10_000)
+    assert page.evaluate("location.hash") == f"#/studies/{smoke_study}"
+    assert page.get_attribute("nav a.active", "data-page") == "page-studies"
+    page.wait_for_selector("#study-table td[data-column]", timeout=10_000)
+    check_running(page, service, smoke_study)
+
+    s, report = wait_finished(service, smoke_study)
+    tables = {"evaluate": report["report"]["table"], "cross": report["report"]["cross_validation"]}
+    for kind, want in (("evaluate", tables["evaluate"]), ("cross", tables["cross"]["table"])):
+        wait_for(partial(shows, page, kind, want), 30, f"the {kind} table to show the report")
+        check_finished(cells(page, kind), want, s["steps"], kind)
+    check_steps(page, s["steps"])
+    page.wait_for_function("document.querySelector('#study-heatmaps')?.naturalWidth > 0")
+    assert page.inner_text("#study-status") == "succeeded"
+    assert page.inner_text("#study-progress").startswith("12 of 12 steps done")
+    assert page.locator("#study-cancel").is_hidden()
+    check_download(page, service, smoke_study, "report.md")
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.evaluate("window.scrollTo(0, 0)")
+    page.screenshot(path=str(SCREENSHOTS / "study-page.png"), full_page=True)
+    hrefs = page.eval_on_selector_all("a[href]", "as => as.map((a) => a.getAttribute('href'))")
+    assert not [u for u in asked + hrefs if service.token in u or "token=" in u]
+
+
+def check_running(page: Any, service: Service, study_id: int) -> None:
+    """While the study runs, a cell whose evaluations have not all succeeded is marked pending
+    with its done/total seeds, which are never ahead of the API's (read after the page)."""
+    shown = cells(page, "evaluate")
+    with service.client() as c:
+        steps = get_study(c, study_id)["steps"]
+    assert {cell["column"] for cell in shown} == {"rarl", "rolah"}
+    for cell in shown:
+        mine = seed_steps(steps, "evaluate", cell)
+        succeeded = sum(s["status"] == "succeeded" for s in mine)
+        assert cell["total"] == len(mine) == 2
+        assert cell["done"] <= succeeded
+        assert cell["pending"] == (cell["done"] < 2)
+        assert cell["mark"] == (f"pending ({cell['done']}/2 seeds)" if cell["pending"] else "")
+        assert cell["runs"] == run_links(steps, cell)
+    assert any(cell["pending"] for cell in shown), "the study ended before the page showed it"
+
+
+def expected(table: dict[str, Any]) -> dict[tuple[str, str, str], dict[str, Any] | None]:
+    return {
+        (row["env_id"], row["row"], column): row["cells"][column]
+        for row in table["rows"]
+        for column in table["columns"]
+    }
+
+
+def shows(page: Any, kind: str, table: dict[str, Any]) -> bool:
+    """Whether the page's table has exactly the report's cells, with their means and n."""
+    shown = cells(page, kind)
+    got = {(c["env"], c["row"], c["column"]): (as_float(c["mean"]), c["n"]) for c in shown}
+    want = {
+        key: (None, None) if cell is None else (cell["mean"], str(cell["n"]))
+        for key, cell in expected(table).items()
+    }
+    return got == want and not any(c["pending"] for c in shown)
+
+
+def as_float(text: str | None) -> float | None:
+    return None if text in (None, "null") else float(str(text))
+
+
+def check_finished(
+    shown: list[dict[str, Any]], table: dict[str, Any], steps: list[dict[str, Any]], kind: str
+) -> None:
+    want = expected(table)
+    assert len(shown) == len(want) > 0
+    for cell in shown:
+        api = want[(cell["env"], cell["row"], cell["column"])]
+        assert not cell["pending"] and cell["mark"] == ""
+        if api is None:  # cross: a method is never tested against its own herd here
+            assert kind == "cross" and cell["total"] == 0 and cell["mean"] is None
+            assert cell["runs"] == []
+            continue
+        assert cell["n"] == "2" and api["n"] == 2
+        assert as_float(cell["mean"]) == api["mean"]
+        assert (as_float(cell["lower"]), as_float(cell["upper"])) == (api["lower"], api["upper"])
+        assert cell["done"] == cell["total"] == 2
+        assert cell["runs"] == run_links(steps, cell) and len(cell["runs"]) == 2
+
+
+def check_steps(page: Any, steps: list[dict[str, Any]]) -> None:
+    rows = page.eval_on_selector_all(
+        "#study-steps tbody tr",
+        "trs => trs.map((tr) => [tr.dataset.step, ...[...tr.cells].slice(1, 4).map((td) =>"
+        " td.textContent), tr.querySelector('a').getAttribute('href')])",
+    )
+    want = [
+        [s["id"], s["kind"], "succeeded", str(s["attempt"]), f"#/jobs/{s['job_id']}"] for s in steps
+    ]
+    assert rows == want and len(rows) == 12
+
+
+def check_download(page: Any, service: Service, study_id: int, name: str) -> None:
+    with page.expect_download() as info:
+        page.click(f"#study-files li[data-file='{name}'] a")
+    saved = Path(info.value.path()).read_bytes()
+    with service.client() as c:
+        assert saved == c.get(f"/api/v1/studies/{study_id}/report/files/{name}").content
+    assert info.value.suggested_filename == f"study-{study_id}-{name}"
+
+
+def test_a_late_answer_never_paints_the_next_study(
+    page: Any, service: Service, smoke_study: int
+) -> None:
+    wait_finished(service, smoke_study)
+    with service.client() as c:
+        other = submit(c, smoke(name="cancelled-at-once"))["id"]
+        assert c.post(f"/api/v1/studies/{other}/cancel").status_code == 200
+        wait_for(lambda: fully_reported(c, other), 60, "the second study to end")
+        assert c.get(f"/api/v1/studies/{other}/report").status_code == 404
+    held: list[Any] = []
+    page.route(f"**/api/v1/studies/{smoke_study}/report", lambda route: held.append(route))
+    open_dashboard(page, service)
+    page.goto(f"{service.base}/#/studies/{smoke_study}")
+    for _ in range(50):  # Playwright's sync API runs the route handler while the page waits
+        if held:
+            break
+        page.wait_for_timeout(200)
+    assert held, "the first study's report was never asked for"
+    page.goto(f"{service.base}/#/studies/{other}")
+    page.wait_for_selector("#study-title:has-text('cancelled-at-once')")
+    page.wait_for_selector("#study-steps tbody tr[data-step]")
+    for route in held:
+        route.continue_()
+    page.wait_for_timeout(3000)  # the released answer arrives; the second study is refreshed
+    assert "cancelled-at-once" in page.inner_text("#study-title")
+    shown = cells(page, "evaluate")
+    assert shown and all(cell["mean"] is None for cell in shown)
+    assert page.inner_text("#study-status") == "cancelled"
+    assert page.locator("#study-heatmaps").count() == 0
