@@ -9,6 +9,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import pytest
 from sqlalchemy import select, update
 
 from server.db import Database
@@ -33,6 +34,7 @@ def tables(report: dict[str, Any]) -> dict[str, Any]:
         "cross": report["cross_validation"]["table"],
         "herd_gap": report["herd_gap"],
         "herd_diagnostics": diagnostics,
+        "learning_curves": report["learning_curves"],
     }
 
 
@@ -80,6 +82,19 @@ def test_a_study_runs_through_a_worker_and_matches_the_local_runner(client, db, 
     assert local.done == 12
     local_report = json.loads((tmp_path / "local" / "report" / "report.json").read_text())
     assert service["herd_diagnostics"], "the service's runs' metrics reached the report"
+    # the learning curves: each iteration's mean over seeds of the runs' stored metrics
+    for entry in service["learning_curves"]:
+        jobs = [
+            s["job_id"]
+            for s in got["steps"]
+            if s["kind"] == "train" and s["method"] == entry["column"]
+        ]
+        last = [client.get(f"/api/v1/jobs/{j}/metrics").json()["items"][-1]["data"] for j in jobs]
+        curve = entry["curves"]["undisturbed_return"]
+        assert curve["iterations"][-1] == 3 and curve["n"][-1] == 2
+        expected = sum(m["undisturbed_return"] for m in last) / 2
+        assert curve["mean"][-1] == pytest.approx(expected, rel=1e-12)
+    assert "learning_curves.png" in rep["files"]
     assert tables(service) == tables(local_report)
 
     # a worker killed between a job's finish and its report: an idle worker regenerates it

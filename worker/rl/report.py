@@ -620,6 +620,7 @@ def build_report(
     run directories whose metrics carry the herd's diagnostics); interval: "student-t"
     (default) or "bootstrap" (cells of 5 seeds or more)."""
     from worker.rl.eval_plots import figure_rows, herd_diagnostics_figure, herd_gap_figure
+    from worker.rl.learning_curves import build_learning_curves, learning_curves_figure
 
     if not results:
         raise ValueError("no results to report")
@@ -640,7 +641,12 @@ def build_report(
     if diagnostics:
         herd_diagnostics_figure(diagnostics, os.path.join(out_dir, "herd_diagnostics.png"))
         figures.append("herd_diagnostics.png")
+    curves = build_learning_curves(run_groups(results))
+    if curves:
+        learning_curves_figure(curves, os.path.join(out_dir, "learning_curves.png"))
+        figures.append("learning_curves.png")
     md = _markdown(results, table, comparisons, gap, diagnostics, figures, out_dir, command)
+    md = md.replace("\n## Runs\n", "\n" + "\n".join(_curves_markdown(curves)) + "## Runs\n", 1)
     Path(out_dir, "report.md").write_text(md)
     report = {
         "format": FORMAT,
@@ -653,6 +659,7 @@ def build_report(
         "herd_diagnostics": [
             {**d, "runs": [_relative_run(run, out_dir) for run in d["runs"]]} for d in diagnostics
         ],
+        "learning_curves": curves,
         "figures": figures,
         "runs": [_run_summary(r, out_dir) for r in results],
     }
@@ -684,6 +691,44 @@ def _run_summary(r: dict[str, Any], out_dir: str) -> dict[str, Any]:
     out["normalized_means"] = {k: v["normalized_mean"] for k, v in r["disturbances"].items()}
     out["herd_gap"] = (r.get("herd_gap") or {}).get("value")
     return out
+
+
+def run_groups(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per env and method, the metrics.jsonl records of each of its runs that has a run
+    directory (a result counted once per run directory)."""
+    out = []
+    for env in sorted({r["env_id"] for r in results}):
+        for column in _column_order({column_of(r) for r in results if r["env_id"] == env}):
+            dirs = dict.fromkeys(
+                r["_run_dir"]
+                for r in results
+                if r["env_id"] == env and column_of(r) == column and r.get("_run_dir")
+            )
+            if dirs:
+                records = [read_metrics(d) for d in dirs]
+                label = column_label(column)
+                out.append({"env_id": env, "column": column, "label": label, "records": records})
+    return out
+
+
+def _curves_markdown(curves: list[dict[str, Any]]) -> list[str]:
+    from worker.rl.learning_curves import learning_curves_markdown
+
+    if not curves:
+        return []
+    return [
+        "## Learning curves over seeds",
+        "",
+        "From each run's metrics.jsonl: per training iteration the mean over the runs "
+        "(seeds) of the undisturbed return and of the worst-k mean (ROLAH, ROLAH-all), "
+        "band: the 95 % interval (Student's t over the seeds; none where one seed). The "
+        "table: the last iteration's cell, mean [95 % interval] (n = seeds).",
+        "",
+        *learning_curves_markdown(curves),
+        "",
+        "![learning curves](learning_curves.png)",
+        "",
+    ]
 
 
 def _markdown(
