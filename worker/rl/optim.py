@@ -22,7 +22,7 @@ and reports the baseline's last fit. docs/rl-core.md lists the deviations.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, replace
 from typing import Any, NamedTuple
 
@@ -39,6 +39,7 @@ from worker.rl.networks import (
     gaussian_kl,
     gaussian_log_prob,
 )
+from worker.rl.ppo_kernels import ClippedSurrogateGrad, FusedAdam, ValueLossGrad, clip_grad_norm
 
 FVP = Callable[[Tensor], Tensor]
 
@@ -436,7 +437,11 @@ class PPOConfig:
 class PPO:
     """Proximal policy optimization (Schulman et al. 2017), clipped surrogate.
 
-    Advantages are normalized once over the whole batch (not per minibatch).
+    Advantages are normalized once over the whole batch (not per minibatch). The
+    minibatch steps use hand-derived gradients and torch's fused Adam kernel
+    (`worker/rl/ppo_kernels.py`), autograd's math without its graph: the policy's
+    epochs first, then the critic's, each epoch on a fresh permutation from the
+    optimizer's generator.
     """
 
     algorithm = "ppo"
@@ -446,21 +451,18 @@ class PPO:
     ) -> None:
         self.policy, self.value_fn, self.cfg = policy, value_fn, cfg
         self.generator = torch.Generator().manual_seed(seed)
-        self.policy_optim = _adam(policy, cfg.lr)
-        self.critic_optim = _adam(value_fn, cfg.vf_lr)
+        self.policy_optim = FusedAdam(list(policy.parameters()), cfg.lr)
+        self.critic_optim = FusedAdam(list(value_fn.parameters()), cfg.vf_lr)
 
     def update(self, batch: PolicyBatch) -> UpdateStats:
         batch = _cast_batch(batch, _dtype(self.policy))
         adv = normalize_advantages(batch.advantages)
         old = _snapshot(self.policy, batch)
-        objective_before = self.clipped_objective(batch, adv, old).item()
-        self._policy_epochs(batch, adv, old)
         with torch.no_grad():
+            objective_before = self.clipped_objective(batch, adv, old).item()
+            self._policy_epochs(batch, adv, old)
             objective_after = self.clipped_objective(batch, adv, old).item()
-        cfg = self.cfg
-        v_before, v_after = fit_value_fn(
-            self.value_fn, self.critic_optim, batch, cfg.epochs, cfg.minibatch, self.generator
-        )
+            v_before, v_after = self._fit_critic(batch)
         return UpdateStats(
             kl=_mean_kl(self.policy, batch.obs, old),
             entropy=self.policy.entropy().item(),
@@ -483,18 +485,28 @@ class PPO:
         return torch.minimum(ratio * adv, clipped * adv).mean()
 
     def _policy_epochs(self, batch: PolicyBatch, adv: Tensor, old: _OldPolicy) -> None:
-        cfg, params = self.cfg, list(self.policy.parameters())
+        """Adam steps on -L^CLIP, the gradient's global norm clipped at max_grad_norm."""
+        cfg = self.cfg
+        grad = ClippedSurrogateGrad(self.policy, cfg.clip)
+        rows = (batch.obs, batch.actions, adv, old.logp)
         for _ in range(cfg.epochs):
-            perm = torch.randperm(batch.obs.shape[0], generator=self.generator)
-            for idx in perm.split(cfg.minibatch):
-                loss = -self.clipped_objective(batch, adv, old, idx)
-                self.policy_optim.zero_grad(set_to_none=True)
-                loss.backward()
-                nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-                self.policy_optim.step()
-            self.policy_optim.zero_grad(set_to_none=True)
+            for obs, actions, a, logp_old in _minibatches(rows, cfg.minibatch, self.generator):
+                grads = grad(obs, actions, a, logp_old)
+                clip_grad_norm(grads, cfg.max_grad_norm)
+                self.policy_optim.step(grads)
             if cfg.target_kl is not None and _mean_kl(self.policy, batch.obs, old) > cfg.target_kl:
                 break
+
+    def _fit_critic(self, batch: PolicyBatch) -> tuple[float, float]:
+        """`fit_value_fn`'s Adam epochs of MSE to the returns: (mse before, after)."""
+        dtype = _dtype(self.value_fn)
+        obs, returns = batch.obs.to(dtype), batch.returns.to(dtype)
+        before = _value_mse(self.value_fn, obs, returns)
+        grad = ValueLossGrad(self.value_fn)
+        for _ in range(self.cfg.epochs):
+            for o, r in _minibatches((obs, returns), self.cfg.minibatch, self.generator):
+                self.critic_optim.step(grad(o, r))
+        return before, _value_mse(self.value_fn, obs, returns)
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -509,6 +521,19 @@ class PPO:
         self.policy_optim.load_state_dict(state["policy_optim"])
         self.critic_optim.load_state_dict(state["critic_optim"])
         self.generator.set_state(state["generator"])
+
+
+def _minibatches(
+    tensors: tuple[Tensor, ...], minibatch: int, generator: torch.Generator
+) -> Iterator[tuple[Tensor, ...]]:
+    """One epoch: the rows in a fresh random order (`torch.randperm`), in minibatches.
+
+    The same rows as indexing with each of `randperm(n).split(minibatch)`, gathered
+    once per epoch instead of once per minibatch."""
+    perm = torch.randperm(tensors[0].shape[0], generator=generator)
+    shuffled = [t[perm] for t in tensors]
+    for start in range(0, len(perm), minibatch):
+        yield tuple(t[start : start + minibatch] for t in shuffled)
 
 
 def make_optimizer(
