@@ -128,3 +128,62 @@ def test_smoke_study_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert run_cli(SMOKE, tmp_path, out) == 0
     assert "(0 run now, 12 already done); all done" in capsys.readouterr().out
     assert mtimes(out) == before
+
+
+def _walk_strings(data: Any) -> list[str]:
+    if isinstance(data, dict):
+        return [s for v in data.values() for s in _walk_strings(v)]
+    if isinstance(data, list):
+        return [s for v in data for s in _walk_strings(v)]
+    return [data] if isinstance(data, str) else []
+
+
+def test_an_export_is_path_free_grows_step_by_step_and_reports_the_same(tmp_path: Path) -> None:
+    spec = {**FAST, "seeds": [0, 1], "train": {**FAST["train"], "iterations": 2}}
+    out, results = tmp_path / "study", tmp_path / "results"
+    # --max-steps 3: two trains of seed 0 and one evaluation; --export after each
+    assert run_cli(spec, tmp_path, out, "--max-steps", "3", "--export", str(results)) == 0
+    assert len(list((results / "steps").glob("*.json"))) == 3
+    assert run_cli(spec, tmp_path, out, "--export", str(results)) == 0
+    assert study_main(["export", str(out), "--to", str(results)]) == 0  # nothing new
+    assert len(list((results / "steps").glob("*.json"))) == 12
+    files = [p for p in results.rglob("*") if p.is_file()]
+    assert not [p for p in files if p.suffix == ".pt"], "no checkpoint in an export"
+    for p in files:
+        text = p.read_text()
+        assert str(tmp_path) not in text, f"{p} names the machine's paths"
+    evaluations = list(results.glob("evaluations/*/*/results.json"))
+    assert len(evaluations) == 8
+    for p in evaluations:
+        data = json.loads(p.read_text())
+        assert data["checkpoint"].startswith("runs/Hopper-v5/"), data["checkpoint"]
+        assert not [s for s in _walk_strings(data) if s.startswith("/")]
+    rep = write_study_report(results)
+    assert rep is not None
+    ours = json.loads((out / "report" / "report.json").read_text())
+    keys = ("table", "comparisons", "herd_gap", "cross_validation", "learning_curves")
+    for key in (*keys, "herd_diagnostics"):
+        assert rep[key] == ours[key], key
+    assert rep["learning_curves"] and rep["herd_diagnostics"]
+    again = (results / "report" / "report.md").read_text()
+    write_study_report(results)
+    assert (results / "report" / "report.md").read_text() == again  # byte for byte
+
+
+def test_reproduce_py_runs_a_study_exports_it_and_reports_from_the_export(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from benchmarks.reproduce import main as reproduce
+
+    spec = tmp_path / "fast.json"
+    spec.write_text(json.dumps({**FAST, "seeds": [0]}))
+    monkeypatch.chdir(tmp_path)
+    common = ["--spec", str(spec), "--results", str(tmp_path / "committed")]
+    assert reproduce(["run", *common, "--runs", str(tmp_path / "runs"), "--jobs", "1"]) == 0
+    assert (tmp_path / "runs" / "fast" / "steps.json").is_file()
+    exported = tmp_path / "committed" / "fast"
+    assert len(list((exported / "steps").glob("*.json"))) == 6
+    assert not list(exported.rglob("*.pt"))
+    assert reproduce(["report", *common]) == 0
+    md = (exported / "report" / "report.md").read_text()
+    assert "rolah study report committed/fast" in md and "## Table 1" in md

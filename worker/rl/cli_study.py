@@ -2,6 +2,7 @@
 
     rolah study run SPEC.json --out DIR [--jobs N]   train, evaluate, cross-validate; resumable
     rolah study report DIR                           regenerate DIR/report/ from finished steps
+    rolah study export DIR --to RESULTS              the finished steps' results, path-free
     rolah study check SPEC.json                      validate a spec, list its steps
     rolah study submit SPEC.json --server URL [--wait]   queue it on a server's workers
 
@@ -16,6 +17,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from worker.rl.study.spec import StudyError, StudySpec
 
@@ -57,6 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="start at most N pending steps, then stop (a later run goes on)",
     )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument(
+        "--export",
+        metavar="RESULTS",
+        help="after each finished step, export the results there (as `rolah study export`)",
+    )
+    export = sub.add_parser("export", help="copy the finished steps' results, path-free")
+    export.add_argument("dir", metavar="DIR")
+    export.add_argument("--to", required=True, metavar="RESULTS", help="where to (committable)")
     report = sub.add_parser("report", help="regenerate DIR/report/ from the finished steps")
     report.add_argument("dir", metavar="DIR")
     check = sub.add_parser("check", help="validate a spec and list its steps")
@@ -112,6 +122,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from worker.rl.study.local import StepError, run_study, write_study_report
 
+    if args.command == "export":
+        from worker.rl.study.export import export_study
+
+        try:
+            done = export_study(args.dir, args.to)
+        except StepError as exc:
+            parser.error(f"DIR: {exc}")
+        print(f"exported {len(done)} steps to {args.to}")
+        return 0
     if args.command == "report":
         try:
             rep = write_study_report(args.dir)
@@ -127,9 +146,21 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--jobs: must be at least 1")
     if args.max_steps is not None and args.max_steps < 0:
         parser.error("--max-steps: must be at least 0")
+    on_finished = None
+    if args.export:
+        from worker.rl.study.export import export_study
+
+        def on_finished(_step: Any) -> None:
+            export_study(args.out, args.export)
+
     try:
         outcome = run_study(
-            spec, args.out, jobs=args.jobs, max_steps=args.max_steps, progress=not args.no_progress
+            spec,
+            args.out,
+            jobs=args.jobs,
+            max_steps=args.max_steps,
+            progress=not args.no_progress,
+            on_finished=on_finished,
         )
     except StepError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -412,6 +412,7 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         column_of,
         comparisons_markdown,
         load_results,
+        run_dir_of,
         table_markdown,
     )
 
@@ -426,6 +427,8 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         if record is None:
             continue
         r = load_results(sd.root / record["results"])
+        if r["_run_dir"] is None and r.get("checkpoint") and not os.path.isabs(r["checkpoint"]):
+            r["_run_dir"] = run_dir_of(sd.root / r["checkpoint"])  # an export's relative path
         r["_study_step"] = s.id
         (evals if s.kind == "evaluate" else crosses).append(r)
     progress = progress_of(sd, steps)
