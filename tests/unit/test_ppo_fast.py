@@ -18,6 +18,7 @@ import torch
 from torch import nn
 from torch.nn.utils import parameters_to_vector
 
+from tests.helpers.learning import assert_learns, learning_config
 from worker.rl.networks import GaussianMLPPolicy, ValueMLP
 from worker.rl.optim import (
     PPO,
@@ -162,8 +163,9 @@ def test_grad_norm_clip_equals_torch(max_norm: float) -> None:
         p.grad = g
     norm = nn.utils.clip_grad_norm_(params, max_norm)
     with torch.no_grad():
-        ours = ClippedSurrogateGrad(policy, 0.2)(batch.obs, batch.actions, adv, old.logp)
-        clip_grad_norm(ours, max_norm)
+        grad = ClippedSurrogateGrad(policy, 0.2)
+        ours = grad(batch.obs, batch.actions, adv, old.logp)
+        clip_grad_norm(grad.flat, max_norm)
     assert (norm > max_norm) == (max_norm < 1.0)  # both the clipping and the passing case
     _assert_grads_close(ours, [p.grad for p in params if p.grad is not None])
 
@@ -313,3 +315,8 @@ def test_update_goes_on_from_a_torch_adam_checkpoint() -> None:
     _assert_same_parameters(ours, ref, rtol=1e-4, atol=1e-6)
     steps = [s["step"].item() for s in ours.policy_optim.state_dict()["state"].values()]
     assert steps == [32.0] * len(steps)  # 2 updates x 2 epochs x 8 minibatches
+
+
+def test_ppo_learns_on_a_short_hopper_run() -> None:
+    """The hand-derived steps train: 10 iterations of 2,000 steps raise the return 3 x."""
+    assert_learns(learning_config("none", optimizer="ppo"))

@@ -492,7 +492,7 @@ class PPO:
         for _ in range(cfg.epochs):
             for obs, actions, a, logp_old in _minibatches(rows, cfg.minibatch, self.generator):
                 grads = grad(obs, actions, a, logp_old)
-                clip_grad_norm(grads, cfg.max_grad_norm)
+                clip_grad_norm(grad.flat, cfg.max_grad_norm)
                 self.policy_optim.step(grads)
             if cfg.target_kl is not None and _mean_kl(self.policy, batch.obs, old) > cfg.target_kl:
                 break

@@ -13,7 +13,7 @@ Here each step is a few `addmm`/`mm` and elementwise ops under `no_grad`:
   `policy.parameters()` order.
 - `ValueLossGrad`: the gradient of the critic's MSE to the returns.
 - `clip_grad_norm`: `torch.nn.utils.clip_grad_norm_`'s rescaling of the
-  gradients' global 2-norm, on the buffers.
+  gradients' global 2-norm, on one flat buffer that holds them all.
 - `FusedAdam`: `torch.optim.Adam(fused=True)`'s step (the same kernel,
   `torch._fused_adam_`) and its `state_dict` format, so checkpoints written
   with torch's Adam load here and the other way round. It does not build a
@@ -30,6 +30,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.nn.utils import parameters_to_vector
 
 from worker.rl.networks import LOG_2PI, GaussianMLPPolicy, ValueMLP
 
@@ -40,16 +41,30 @@ def _linear(layer: nn.Module) -> nn.Linear:
     return layer
 
 
+def _views(params: list[Tensor], flat: Tensor | None) -> list[Tensor]:
+    """Gradient buffers shaped as `params`, consecutive views of one flat tensor."""
+    n = sum(p.numel() for p in params)
+    if flat is None:
+        flat = params[0].new_zeros(n)
+    if flat.numel() != n:
+        raise ValueError(f"flat gradient of {flat.numel()} elements for {n} parameters")
+    chunks = flat.split([p.numel() for p in params])
+    return [c.view_as(p) for c, p in zip(chunks, params, strict=True)]
+
+
 class MLPGrad:
     """Forward and hand-derived backward of a tanh MLP, on its parameters in place."""
 
-    def __init__(self, layers: nn.ModuleList) -> None:
+    def __init__(self, layers: nn.ModuleList, flat_grad: Tensor | None = None) -> None:
+        """flat_grad: where the gradients live (views of it, in parameter order); a new
+        buffer when None."""
         linears = [_linear(layer) for layer in layers]
         self.weights = [layer.weight.detach() for layer in linears]
         self.weights_t = [w.t() for w in self.weights]  # views: they follow in-place steps
         self.biases = [layer.bias.detach() for layer in linears]
-        self.grad_weights = [torch.zeros_like(w) for w in self.weights]
-        self.grad_biases = [torch.zeros_like(b) for b in self.biases]
+        params = [p for pair in zip(self.weights, self.biases, strict=True) for p in pair]
+        grads = _views(params, flat_grad)
+        self.grad_weights, self.grad_biases = grads[0::2], grads[1::2]
         self.inputs: list[Tensor] = []
 
     def grads(self) -> list[Tensor]:
@@ -90,9 +105,12 @@ class ClippedSurrogateGrad:
     """
 
     def __init__(self, policy: GaussianMLPPolicy, clip: float) -> None:
-        self.mlp = MLPGrad(policy.layers)
         self.log_std = policy.log_std.detach()
-        self.grad_log_std = torch.zeros_like(self.log_std)
+        self.flat = torch.zeros_like(parameters_to_vector(policy.parameters()).detach())
+        """Every gradient, in `policy.parameters()` order (what `clip_grad_norm` scales)."""
+        k = self.log_std.numel()
+        self.grad_log_std = self.flat[:k]
+        self.mlp = MLPGrad(policy.layers, self.flat[k:])
         self.clip = clip
 
     def grads(self) -> list[Tensor]:
@@ -131,11 +149,12 @@ class ValueLossGrad:
         return self.grads()
 
 
-def clip_grad_norm(grads: list[Tensor], max_norm: float) -> None:
-    """Scale `grads` in place so that their global 2-norm is at most max_norm, as
-    `torch.nn.utils.clip_grad_norm_` does (factor max_norm / (norm + 1e-6), at most 1)."""
-    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2.0)), 2.0)
-    torch._foreach_mul_(grads, (max_norm / (total + 1e-6)).clamp_(max=1.0))
+def clip_grad_norm(flat_grad: Tensor, max_norm: float) -> None:
+    """Scale the gradient in place so that its 2-norm is at most max_norm, as
+    `torch.nn.utils.clip_grad_norm_` does (factor max_norm / (norm + 1e-6), at most 1),
+    on all gradients at once (`ClippedSurrogateGrad.flat`)."""
+    total = torch.linalg.vector_norm(flat_grad)
+    flat_grad.mul_((max_norm / (total + 1e-6)).clamp_(max=1.0))
 
 
 class FusedAdam:
