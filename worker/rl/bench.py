@@ -11,6 +11,12 @@ Figures (env steps/s; one env step = frame_skip physics steps):
   10-member herd) evaluated on its own: how a gym-style RARL/RAP loop collects.
 - rolah_iteration_s: one full ROLAH iteration at paper settings.
 - trpo_update_s: one TRPO update on 4,000 samples (3 x 256).
+- ppo_steps_per_s: `--method none --optimizer ppo` at Stable-Baselines3's PPO
+  defaults (Hopper-v5, 20,480 steps, 1 env, 64 x 64, minibatch 64, 10 epochs),
+  a fresh process per run, 1 torch thread; sb3_ppo_steps_per_s: SB3's PPO on
+  the same settings, alternating with ours, when SB3 is installed, and
+  ppo_over_sb3 (`worker/rl/bench_ppo.py`; benchmarks/bench_ppo_sb3.py adds the
+  learning curves).
 """
 
 from __future__ import annotations
@@ -170,12 +176,24 @@ def bench_trpo(env_id: str, rollout: Rollout, repeats: int) -> float:
     return float(np.median(times))
 
 
+def bench_ppo_figures(reps: int) -> dict[str, float]:
+    """PPO at SB3's defaults on Hopper-v5 against SB3's PPO (when installed), alternating."""
+    if reps < 1:
+        return {}
+    from worker.rl import bench_ppo
+
+    return bench_ppo.throughput(bench_ppo.interleaved(reps))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="rolah bench", description=__doc__)
     p.add_argument("--env", default="Hopper-v5", choices=sorted(ENV_SPECS))
     p.add_argument("--procs", type=int, default=0, help="engine processes (0: one per core)")
     p.add_argument("--steps", type=int, default=500, help="steps per env for the engine")
     p.add_argument("--iterations", type=int, default=2, help="timed ROLAH iterations")
+    p.add_argument(
+        "--ppo-reps", type=int, default=1, help="PPO runs (ours, and SB3's if installed); 0: none"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
     if args.steps < 10:
@@ -188,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     gym_loop = bench_gym_loop(args.env, max(100, args.steps))
     trpo = bench_trpo(args.env, rollout, repeats=3)
     iteration = bench_iteration(args.env, procs, args.iterations)
+    ppo = bench_ppo_figures(args.ppo_reps)
     result = {
         "env": args.env,
         "procs": procs,
@@ -199,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         "engine_over_gym_loop": engine / gym_loop,
         "trpo_update_s": trpo,
         **iteration,
+        **ppo,
     }
     if args.json:
         print(json.dumps(result))

@@ -1,0 +1,111 @@
+"""Our PPO (`--method none --optimizer ppo`) against Stable-Baselines3's PPO at SB3's defaults.
+
+    .venv/bin/python benchmarks/bench_ppo_sb3.py --reps 3 --json docs/learning/ppo_sb3.json
+
+Hopper-v5, 20,480 steps per run (10 collections of 2,048 on 1 env, 64 x 64,
+minibatch 64, 10 epochs, lr 3e-4; `worker/rl/bench_ppo.py` has the settings),
+1 torch thread, each run a fresh spawned process. Runs alternate (ours seed 0,
+SB3 seed 0, ours seed 1, ...), so both see the same load; the machine's load
+average is printed before and after. Reports steps/s of each run (building the
+trainer or model and training, imports apart), ours over SB3's per pair, and
+the learning curves: per collection, each side's mean return over seeds with a
+95 % t interval and the difference with Welch's interval and p. SB3 is used
+only if installed (`pip install -e '.[interop]'`); nothing is installed here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import os
+import pstats
+from pathlib import Path
+from typing import Any
+
+from worker.rl import bench_ppo
+
+
+def _load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} cores"
+
+
+def _interval(d: dict[str, Any] | None) -> str:
+    if d is None:
+        return "-"
+    if d.get("lower") is None:
+        return f"{d['mean']:.0f}"
+    return f"{d['mean']:.0f} [{d['lower']:.0f}, {d['upper']:.0f}]"
+
+
+def print_runs(runs: list[dict[str, Any]]) -> None:
+    print("run          seed  import_s  train_s  steps/s  (ours: collect_s, update_s)")
+    for r in runs:
+        parts = f"  {r['collect_s']:.2f}, {r['update_s']:.2f}" if r["who"] == "ours" else ""
+        print(
+            f"{r['who']:<12} {r['seed']:>4}  {r['import_s']:>8.2f}  {r['train_s']:>7.2f}"
+            f"  {r['steps_per_s']:>7.0f}{parts}"
+        )
+
+
+def print_curves(rows: list[dict[str, Any]]) -> None:
+    print("collection  steps   ours (95 % t)      SB3 (95 % t)       ours - SB3 (Welch 95 %)  p")
+    for row in rows:
+        diff = row.get("diff")
+        verdict = ""
+        if diff is not None:
+            verdict = "significant" if row["significant"] else "not significant"
+            diff_s = f"{diff['mean']:+.0f} [{diff['lower']:+.0f}, {diff['upper']:+.0f}]"
+            tail = f"{diff_s:<24} {row['p']:.2f} {verdict}"
+        else:
+            tail = "-"
+        print(
+            f"{row['collection']:>10}  {row['steps']:>5}   {_interval(row['ours']):<18} "
+            f"{_interval(row['sb3']):<18} {tail}"
+        )
+
+
+def profile_ours(steps: int) -> None:
+    """One of our runs under cProfile in this process: where its time goes."""
+    prof = cProfile.Profile()
+    prof.enable()
+    bench_ppo.run_ours(0, steps)
+    prof.disable()
+    pstats.Stats(prof).sort_stats("tottime").print_stats(20)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--reps", type=int, default=3, help="pairs of runs (seeds 0 .. reps-1)")
+    p.add_argument("--steps", type=int, default=bench_ppo.STEPS, help="env steps per run")
+    p.add_argument("--no-sb3", action="store_true", help="our runs only")
+    p.add_argument("--profile", action="store_true", help="then profile one of our runs")
+    p.add_argument("--json", type=Path, help="write runs, figures and curves here")
+    args = p.parse_args(argv)
+    with_sb3 = not args.no_sb3 and bench_ppo.sb3_installed()
+    if not args.no_sb3 and not with_sb3:
+        print("stable-baselines3 is not installed: our runs only (pip install -e '.[interop]')")
+    load_before = _load()
+    print("before:", load_before, flush=True)
+    runs = bench_ppo.interleaved(args.reps, args.steps, sb3=with_sb3)
+    load_after = _load()
+    print("after: ", load_after)
+    print_runs(runs)
+    figures = bench_ppo.throughput(runs)
+    print(json.dumps({k: round(v, 3) for k, v in figures.items()}))
+    curves = bench_ppo.compare_curves(runs) if with_sb3 else []
+    if curves:
+        print_curves(curves)
+    if args.json:
+        out: dict[str, Any] = {"load_before": load_before, "load_after": load_after}
+        out["figures"] = figures
+        out |= {"runs": runs, "curves": curves, "settings": bench_ppo.SB3_DEFAULTS}
+        args.json.write_text(json.dumps(out, indent=1))
+    if args.profile:
+        profile_ours(args.steps)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
