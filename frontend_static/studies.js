@@ -1,7 +1,7 @@
 // The studies: #/studies lists them (status, progress) beside a form that submits a study
 // spec as JSON; #/studies/ID is one study: its Table 1 and cross-validation table filling in
 // as jobs finish (a cell per env, row and method: mean, 95 % interval and n, marked pending
-// while some of its seeds' steps have not succeeded, linking to its runs), its steps and
+// while some of its seeds' steps are queued or running, linking to its runs), its steps and
 // their jobs, the report's files and heatmaps, and a Cancel button. Built on app.js's helpers
 // (api, apiJson, el, single, poll, addPage, downloadLink, blobUrl, banner, fmtTime).
 //
@@ -150,6 +150,17 @@ function runLinks(trains) {
   return box;
 }
 
+// "pending (1/2 seeds)" while some of the cell's steps are queued or running; once they all
+// ended, the seeds that never succeeded ("1/2 seeds: 1 failed or cancelled").
+function seedMark(mine, done, td) {
+  if (done === mine.length) return [];
+  const open = mine.some((s) => ACTIVE.has(s.status));
+  td.classList.add(open ? "pending" : "missing");
+  const text = open ? `pending (${done}/${mine.length} seeds)`
+    : `${done}/${mine.length} seeds: ${mine.length - done} failed or cancelled`;
+  return [el("div", { class: "pending-mark", text })];
+}
+
 function cellNode(row, column, steps, kind) {
   const source = kind === "cross" ? row.row.slice("cross_herd:".length) : null;
   const mine = cellSteps(steps, kind, row.env_id, column, source);
@@ -164,10 +175,7 @@ function cellNode(row, column, steps, kind) {
   } else if (!mine.length) {
     td.append(el("span", { class: "muted", text: "–" }));
   }
-  if (done < mine.length) {
-    td.classList.add("pending");
-    td.append(el("div", { class: "pending-mark", text: `pending (${done}/${mine.length} seeds)` }));
-  }
+  td.append(...seedMark(mine, done, td));
   if (mine.length) {  // no steps: a cell nothing tests (a method against its own herd)
     const trains = cellSteps(steps, "train", row.env_id, column, null).sort((a, b) => a.seed - b.seed);
     td.append(runLinks(trains));
@@ -217,19 +225,20 @@ function showReportState(s, report) {
 // heatmaps inline; both only redrawn when the report changed.
 async function showReportFiles(report, current) {
   if (!report || report.updated_at === study.reportAt) return;
-  study.reportAt = report.updated_at;
   $("#study-files").replaceChildren(...Object.entries(report.files).map(([name, url]) =>
     el("li", { "data-file": name }, downloadLink(name, url, `study-${study.id}-${name}`))));
   const url = report.files["heatmaps.png"];
-  if (!url) return;
-  const src = await blobUrl(url);
-  if (!current()) { URL.revokeObjectURL(src); return; }
-  const img = el("img", { id: "study-heatmaps", alt: "heatmaps of the mean return", src });
-  $("#study-figures").replaceChildren(el("p", { class: "muted", text: "heatmaps.png" }), img);
-  if (study.heatmap) URL.revokeObjectURL(study.heatmap);
-  state.media = state.media.filter((u) => u !== study.heatmap);
-  study.heatmap = src;
-  state.media.push(src);  // route() revokes it when the page is left
+  if (url) {
+    const src = await blobUrl(url);
+    if (!current()) { URL.revokeObjectURL(src); return; }
+    const img = el("img", { id: "study-heatmaps", alt: "heatmaps of the mean return", src });
+    $("#study-figures").replaceChildren(el("p", { class: "muted", text: "heatmaps.png" }), img);
+    if (study.heatmap) URL.revokeObjectURL(study.heatmap);
+    state.media = state.media.filter((u) => u !== study.heatmap);
+    study.heatmap = src;
+    state.media.push(src);  // route() revokes it when the page is left
+  }
+  study.reportAt = report.updated_at;  // only now: a failed fetch is tried again next time
 }
 
 async function studyReport(id) {

@@ -283,7 +283,8 @@ def test_a_late_answer_never_paints_the_next_study(
         route.continue_()
     page.wait_for_timeout(3000)  # the released answer arrives; the second study is refreshed
     assert "cancelled-at-once" in page.inner_text("#study-title")
-    shown = cells(page, "evaluate")
-    assert shown and all(cell["mean"] is None for cell in shown)
+    shown = cells(page, "evaluate")  # its steps all ended, no evaluation succeeded
+    assert shown and all(cell["mean"] is None and not cell["pending"] for cell in shown)
+    assert {cell["mark"] for cell in shown} == {"0/2 seeds: 2 failed or cancelled"}
     assert page.inner_text("#study-status") == "cancelled"
     assert page.locator("#study-heatmaps").count() == 0
