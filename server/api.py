@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import time
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Depends, Header, HTTPException, Path, Query, Response, status
@@ -394,7 +393,7 @@ def download_artifact(
 def list_workers(db: DbDep, settings: SettingsDep) -> list[WorkerPublic]:
     """Worker processes and their last heartbeat; `alive`: not stopped or lost, and seen within
     one lease (the reaper marks the others lost)."""
-    now = time.time()
+    now = jobqueue.db_now(db)  # the clock the heartbeats were written with
     with db.read() as s:
         rows = s.scalars(select(Worker).order_by(Worker.started_at)).all()
     return [_worker_public(w, now, settings.lease_s) for w in rows]

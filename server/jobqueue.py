@@ -28,6 +28,7 @@ from sqlalchemy import (
     func,
     insert,
     select,
+    text,
     update,
 )
 from sqlalchemy.exc import IntegrityError
@@ -84,8 +85,29 @@ class Lease:
     token: str
 
 
-def _now(now: float | None) -> float:
-    return time.time() if now is None else now
+def _now(s: Session, now: float | None) -> float:
+    """`now` (a test's clock), else the database's clock: every host's leases, heartbeats and
+    reaper read the one clock, so a worker whose own clock is off loses and duplicates
+    nothing (docs/deploy.md)."""
+    return database_time(s) if now is None else now
+
+
+def database_time(s: Session) -> float:
+    """Unix seconds by the database server's clock (SQLite: this host's, it is embedded)."""
+    dialect = s.get_bind().dialect.name
+    if dialect == "postgresql":
+        sql = "SELECT EXTRACT(EPOCH FROM clock_timestamp())"
+    elif dialect == "sqlite":
+        sql = "SELECT (julianday('now') - 2440587.5) * 86400.0"
+    else:
+        return time.time()
+    return float(s.execute(text(sql)).scalar_one())
+
+
+def db_now(db: Database) -> float:
+    """The database's clock, read in its own transaction (the API's view of liveness)."""
+    with db.read() as s:
+        return database_time(s)
 
 
 JOBS = cast(Table, Job.__table__)  # Core: the ORM costs most of a claim otherwise
@@ -143,9 +165,9 @@ def enqueue(
     now: float | None = None,
 ) -> tuple[Job, bool]:
     """Queue a job; returns (job, created). An Idempotency-Key replay returns the first job."""
-    t = _now(now)
     try:
         with db.write() as s:
+            t = _now(s, now)
             if max_queued is not None:
                 queued = s.scalar(select(func.count()).where(Job.status == JobStatus.queued))
                 if (queued or 0) >= max_queued:
@@ -186,8 +208,8 @@ def _replay(db: Database, key: str, request_hash: str | None) -> Job:
 
 def request_cancel(db: Database, job_id: int, now: float | None = None) -> Job:
     """Cancel a queued job at once; flag a running one (its worker stops within an iteration)."""
-    t = _now(now)
     with db.write() as s:
+        t = _now(s, now)
         # FOR UPDATE: on PostgreSQL a claim committing meanwhile is waited for and re-read,
         # not overwritten (SQLite's BEGIN IMMEDIATE already serializes the two)
         job = s.get(Job, job_id, with_for_update=True)
@@ -211,9 +233,20 @@ def request_cancel(db: Database, job_id: int, now: float | None = None) -> Job:
 def claim(
     db: Database, worker_id: str, lease_s: float, now: float | None = None
 ) -> tuple[Lease, Job] | None:
-    """Take the oldest queued job: one UPDATE ... RETURNING in a BEGIN IMMEDIATE transaction."""
-    t = _now(now)
+    """Take the oldest queued job whose dependencies succeeded: one UPDATE ... RETURNING in a
+    BEGIN IMMEDIATE transaction (PostgreSQL: FOR UPDATE SKIP LOCKED)."""
     token = secrets.token_hex(16)
+    with db.write() as s:
+        t = _now(s, now)
+        row = s.execute(_claim_statement(worker_id, token, t, lease_s)).first()
+        if row is None:
+            return None
+        job = Job(**row._asdict())
+        add_event(s, job.id, JobStatus.queued, JobStatus.running, job.attempt, t, worker_id)
+    return Lease(job.id, job.attempt, token), job
+
+
+def _claim_statement(worker_id: str, token: str, t: float, lease_s: float) -> Any:
     oldest = (
         select(JOBS.c.id)
         .where(JOBS.c.status == JobStatus.queued.value, ~_waiting())
@@ -222,7 +255,7 @@ def claim(
         .with_for_update(skip_locked=True)  # PostgreSQL; SQLite's write lock does this
         .scalar_subquery()
     )
-    stmt = (
+    return (
         update(JOBS)
         .where(JOBS.c.id == oldest, JOBS.c.status == JobStatus.queued.value)
         .values(
@@ -237,13 +270,6 @@ def claim(
         )
         .returning(*JOBS.c)
     )
-    with db.write() as s:
-        row = s.execute(stmt).first()
-        if row is None:
-            return None
-        job = Job(**row._asdict())
-        add_event(s, job.id, JobStatus.queued, JobStatus.running, job.attempt, t, worker_id)
-    return Lease(job.id, job.attempt, token), job
 
 
 def _waiting() -> ColumnElement[bool]:
@@ -281,8 +307,8 @@ def cancel_dependents(s: Session, job_id: int, cause: str, t: float) -> list[int
 
 def heartbeat(db: Database, lease: Lease, lease_s: float, now: float | None = None) -> bool:
     """Extend the lease; returns True when a cancel was requested. Raises LeaseLost."""
-    t = _now(now)
     with db.write() as s:
+        t = _now(s, now)
         return _touch(s, lease, t, lease_expires_at=t + lease_s)
 
 
@@ -298,8 +324,8 @@ def finish(
     """End the attempt as succeeded, failed or cancelled (fenced)."""
     if status not in TERMINAL:
         raise ValueError(f"finish needs a terminal status, got {status}")
-    t = _now(now)
     with db.write() as s:
+        t = _now(s, now)
         _touch(
             s,
             lease,
@@ -318,8 +344,8 @@ def finish(
 
 def release(db: Database, lease: Lease, reason: str, now: float | None = None) -> None:
     """Give the job back to the queue without counting a crash (worker shutting down)."""
-    t = _now(now)
     with db.write() as s:
+        t = _now(s, now)
         _touch(s, lease, t, status=JobStatus.queued, lease_token=None, lease_expires_at=None)
         add_event(s, lease.job_id, JobStatus.running, JobStatus.queued, lease.attempt, t, reason)
 
@@ -327,15 +353,15 @@ def release(db: Database, lease: Lease, reason: str, now: float | None = None) -
 def set_live_port(db: Database, lease: Lease, port: int | None, now: float | None = None) -> None:
     """Put the running attempt's live-view port on its job row (None: there is none now)."""
     with db.write() as s:
-        _touch(s, lease, _now(now), live_port=port)
+        _touch(s, lease, _now(s, now), live_port=port)
 
 
 def record_metric(
     db: Database, lease: Lease, iteration: int, data: dict[str, Any], now: float | None = None
 ) -> bool:
     """Store one iteration's metrics; insert-or-ignore on (job, iteration). True if new."""
-    t = _now(now)
     with db.write() as s:
+        t = _now(s, now)
         _touch(s, lease, t, iteration=iteration)
         values = {
             "job_id": lease.job_id,
@@ -378,8 +404,8 @@ def record_checkpoint(
     A row for the same iteration from an earlier attempt is replaced: the file
     it named is the caller's to delete.
     """
-    t = _now(now)
     with db.write() as s:
+        t = _now(s, now)
         _touch(s, lease, t)
         old = s.scalars(
             select(Checkpoint).where(
@@ -408,7 +434,7 @@ def prune_checkpoints(db: Database, lease: Lease, keep: int) -> list[str]:
     if keep <= 0:
         return []
     with db.write() as s:
-        _touch(s, lease, _now(None))
+        _touch(s, lease, _now(s, None))
         old = s.scalars(
             select(Checkpoint)
             .where(Checkpoint.job_id == lease.job_id)
@@ -432,8 +458,8 @@ def record_artifact(
     now: float | None = None,
 ) -> Artifact:
     """Register an output file of the job (fenced; a re-run's file replaces the row)."""
-    t = _now(now)
     with db.write() as s:
+        t = _now(s, now)
         _touch(s, lease, t)
         s.execute(delete(Artifact).where(Artifact.job_id == lease.job_id, Artifact.name == name))
         row = Artifact(
@@ -492,9 +518,9 @@ def reap(
     A job with a cancel request is cancelled, never retried. Workers not alive
     (`worker_alive`, with the service's `lease_s`) are marked lost.
     """
-    t = _now(now)
     out: list[Reaped] = []
     with db.write() as s:
+        t = _now(s, now)
         expired = s.scalars(
             select(Job)
             .where(Job.status == JobStatus.running, Job.lease_expires_at < t)
@@ -560,8 +586,9 @@ def worker_seen(
     now: float | None = None,
 ) -> None:
     """Upsert the worker's heartbeat row; `state` must be a WorkerState (or its value)."""
-    t, state = _now(now), WorkerState(state)
+    state = WorkerState(state)
     with db.write() as s:
+        t = _now(s, now)
         row = s.get(Worker, worker_id)
         if row is None:
             row = Worker(id=worker_id, hostname=hostname, pid=pid, started_at=t)

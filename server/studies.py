@@ -16,7 +16,6 @@ Imports no FastAPI and no MuJoCo.
 from __future__ import annotations
 
 import contextlib
-import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -73,7 +72,7 @@ def create_study(
 ) -> tuple[Study, bool]:
     """Store the study and queue its jobs; returns (study, created). An Idempotency-Key
     replay with the same body returns the first study; another body: IdempotencyConflict."""
-    t = time.time() if now is None else now
+    t = jobqueue.db_now(db) if now is None else now
     steps = topological_order(expand(spec))
     try:
         with db.write() as s:
@@ -177,7 +176,7 @@ def study_status(study: Study, statuses: list[str]) -> str:
 def cancel_study(db: Database, study_id: int, now: float | None = None) -> Study:
     """Flag the study and cancel each of its unfinished jobs (queued: at once; running:
     within an iteration). JobFinished when every job had already ended."""
-    t = time.time() if now is None else now
+    t = jobqueue.db_now(db) if now is None else now
     with db.write() as s:
         study = s.get(Study, study_id)
         if study is None:
