@@ -6,7 +6,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # postgresql: the server the tests start for their PostgreSQL pass (tests/helpers/postgres.py)
-APT_PACKAGES=(curl libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 chromium postgresql)
+# faketime: a worker whose clock is off, in tests/acceptance/test_clock_skew.py
+APT_PACKAGES=(curl libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 chromium postgresql
+  faketime)
 
 missing=()
 for pkg in "${APT_PACKAGES[@]}"; do
