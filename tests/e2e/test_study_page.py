@@ -6,8 +6,9 @@ Studies list, shows Table 1 while the study runs with its unfinished cells marke
 every cell with n = 2 and the mean and interval of the API's report.json, each linking to
 the train jobs of its env and method; the cross-validation table the same way; a row per
 step with its job; the report's files (a download equal to the API's file) and its
-heatmaps inline; no token in any address the page asks for. A late answer for a study the
-user left must not paint the next one (frontend_static/studies.js). The spec form shows a
+heatmaps inline; no token in any address the page asks for. The Cancel button cancels a
+study, and a late answer for a study the user left must not paint the next one
+(frontend_static/studies.js). The spec form shows a
 422's field path. The finished page's screenshot is docs/img/study-page.png (tests/helpers/
 browser.py: ROLAH_SCREENSHOTS=docs/img).
 """
@@ -258,18 +259,24 @@ def check_download(page: Any, service: Service, study_id: int, name: str) -> Non
     assert info.value.suggested_filename == f"study-{study_id}-{name}"
 
 
-def test_a_late_answer_never_paints_the_next_study(
+def test_cancel_and_a_late_answer_never_paints_the_next_study(
     page: Any, service: Service, smoke_study: int
 ) -> None:
     wait_finished(service, smoke_study)
     with service.client() as c:
         other = submit(c, smoke(name="cancelled-at-once"))["id"]
-        assert c.post(f"/api/v1/studies/{other}/cancel").status_code == 200
-        wait_for(lambda: fully_reported(c, other), 60, "the second study to end")
+    open_dashboard(page, service)
+    page.goto(f"{service.base}/#/studies/{other}")
+    page.click("#study-cancel", timeout=10_000)  # shown while the study is queued or running
+    with service.client() as c:
+        s = wait_for(lambda: fully_reported(c, other), 60, "the second study to end")
+        assert s["status"] == "cancelled" and s["cancel_requested"]
         assert c.get(f"/api/v1/studies/{other}/report").status_code == 404
+    page.wait_for_selector("#study-status:text-is('cancelled')", timeout=10_000)
+    assert page.locator("#study-cancel").is_hidden()
+
     held: list[Any] = []
     page.route(f"**/api/v1/studies/{smoke_study}/report", lambda route: held.append(route))
-    open_dashboard(page, service)
     page.goto(f"{service.base}/#/studies/{smoke_study}")
     for _ in range(50):  # Playwright's sync API runs the route handler while the page waits
         if held:
