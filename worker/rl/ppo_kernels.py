@@ -171,34 +171,35 @@ class FusedAdam:
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
     ) -> None:
-        self.params = [p.detach() for p in params]
+        self.params = list(params)
         self.lr, self.betas, self.eps = lr, betas, eps
         self.steps: list[Tensor] = []
         self.exp_avgs: list[Tensor] = []
         self.exp_avg_sqs: list[Tensor] = []
 
     def step(self, grads: list[Tensor]) -> None:
-        """One Adam step on the parameters (detached views: no autograd involved)."""
+        """One Adam step of the parameters (in place, as torch.optim does: under no_grad)."""
         if not self.steps:
             self._init_state()
-        torch._foreach_add_(self.steps, 1)
-        torch._fused_adam_(
-            self.params,
-            grads,
-            self.exp_avgs,
-            self.exp_avg_sqs,
-            [],
-            self.steps,
-            amsgrad=False,
-            lr=self.lr,
-            beta1=self.betas[0],
-            beta2=self.betas[1],
-            weight_decay=0.0,
-            eps=self.eps,
-            maximize=False,
-            grad_scale=None,
-            found_inf=None,
-        )
+        with torch.no_grad():
+            torch._foreach_add_(self.steps, 1)
+            torch._fused_adam_(
+                self.params,
+                grads,
+                self.exp_avgs,
+                self.exp_avg_sqs,
+                [],
+                self.steps,
+                amsgrad=False,
+                lr=self.lr,
+                beta1=self.betas[0],
+                beta2=self.betas[1],
+                weight_decay=0.0,
+                eps=self.eps,
+                maximize=False,
+                grad_scale=None,
+                found_inf=None,
+            )
 
     def _init_state(self) -> None:
         self.steps = [torch.zeros((), dtype=torch.float32) for _ in self.params]
