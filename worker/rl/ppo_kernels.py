@@ -171,7 +171,7 @@ class FusedAdam:
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
     ) -> None:
-        self.params = list(params)
+        self.params: list[Tensor] = list(params)
         self.lr, self.betas, self.eps = lr, betas, eps
         self.steps: list[Tensor] = []
         self.exp_avgs: list[Tensor] = []
