@@ -15,18 +15,16 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 bash scripts/check.sh
 
-paths=()
+paths=() pg_paths=() args=()  # test paths given; those the PostgreSQL pass takes; options
 for arg in "$@"; do
-  [ -e "${arg%%::*}" ] && paths+=("${arg%%::*}")
+  if [ -e "${arg%%::*}" ]; then
+    paths+=("$arg")
+    case "$arg" in tests/integration* | tests/acceptance*) pg_paths+=("$arg") ;; esac
+  else
+    args+=("$arg")
+  fi
 done
-pg_paths=()
-if [ ${#paths[@]} -eq 0 ]; then
-  pg_paths=(tests/integration tests/acceptance)
-else
-  for p in "${paths[@]}"; do
-    case "$p" in tests/integration* | tests/acceptance*) pg_paths+=("$p") ;; esac
-  done
-fi
+[ ${#paths[@]} -eq 0 ] && pg_paths=(tests/integration tests/acceptance)
 
 status=0
 .venv/bin/python -m pytest --promise-report=runs/promise-report.json "$@" || status=$?
@@ -37,10 +35,6 @@ if [[ " ${ROLAH_TEST_BACKENDS:-sqlite postgresql} " == *" postgresql "* ]] \
   trap '.venv/bin/python -m tests.helpers.postgres stop "$pgdir"; rm -rf "$pgdir"' EXIT
   admin=$(.venv/bin/python -m tests.helpers.postgres start "$pgdir")
   echo "test.sh: PostgreSQL pass on $admin: ${pg_paths[*]}"
-  args=()  # the options, not the paths: the PostgreSQL pass takes its own
-  for arg in "$@"; do
-    [ -e "${arg%%::*}" ] || args+=("$arg")
-  done
   ROLAH_TEST_PG_URL=$admin .venv/bin/python -m pytest --backend=postgresql \
     --promise-report=runs/promise-report-postgresql.json "${args[@]}" "${pg_paths[@]}" \
     || status=$?
