@@ -3,8 +3,9 @@
 `JobContext` carries the attempt's lease, settings and stop signals; the job
 runners (`worker.jobs`) and the live view (`worker.live.job`) both take one.
 Their writes go through the fenced queue functions, each wrapped in
-`retry_while_busy` (a busy SQLite, a PostgreSQL restart); files become the job's artifacts through
-`register_artifacts`, which refuses them (`DiskFull`) past the data-dir quota.
+`retry_while_busy` (a busy SQLite, a PostgreSQL restart); files become the
+job's artifacts through `register_artifacts`, which refuses them (`DiskFull`)
+past the data-dir quota.
 """
 
 from __future__ import annotations
