@@ -23,6 +23,8 @@ import pstats
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from worker.rl import bench_ppo
 
 
@@ -50,20 +52,33 @@ def print_runs(runs: list[dict[str, Any]]) -> None:
 
 
 def print_curves(rows: list[dict[str, Any]]) -> None:
-    print("collection  steps   ours (95 % t)      SB3 (95 % t)       ours - SB3 (Welch 95 %)  p")
+    print(
+        "collection  steps   ours (95 % t)      SB3 (95 % t)       "
+        "ours - SB3 (Welch 95 %)  p     p (Holm)"
+    )
     for row in rows:
         diff = row.get("diff")
-        verdict = ""
+        tail = "-"
         if diff is not None:
             verdict = "significant" if row["significant"] else "not significant"
             diff_s = f"{diff['mean']:+.0f} [{diff['lower']:+.0f}, {diff['upper']:+.0f}]"
-            tail = f"{diff_s:<24} {row['p']:.2f} {verdict}"
-        else:
-            tail = "-"
+            tail = f"{diff_s:<24} {diff['p']:.3f} {diff['p_holm']:.3f} {verdict}"
         print(
             f"{row['collection']:>10}  {row['steps']:>5}   {_interval(row['ours']):<18} "
             f"{_interval(row['sb3']):<18} {tail}"
         )
+
+
+def print_mean_return(summary: dict[str, Any] | None) -> None:
+    if summary is None:
+        return
+    d = summary["diff"]
+    verdict = "significant" if d["p"] < 0.05 else "not significant"
+    print(
+        f"mean return over the curve, per seed: ours {np.round(summary['ours'], 1).tolist()}, "
+        f"SB3 {np.round(summary['sb3'], 1).tolist()}; ours - SB3 {d['mean']:+.1f} "
+        f"[{d['lower']:+.1f}, {d['upper']:+.1f}], p {d['p']:.3f} ({verdict})"
+    )
 
 
 def profile_ours(steps: int) -> None:
@@ -95,12 +110,15 @@ def main(argv: list[str] | None = None) -> int:
     figures = bench_ppo.throughput(runs)
     print(json.dumps({k: round(v, 3) for k, v in figures.items()}))
     curves = bench_ppo.compare_curves(runs) if with_sb3 else []
+    summary = bench_ppo.compare_mean_return(runs) if with_sb3 else None
     if curves:
         print_curves(curves)
+    print_mean_return(summary)
     if args.json:
         out: dict[str, Any] = {"load_before": load_before, "load_after": load_after}
         out["figures"] = figures
-        out |= {"runs": runs, "curves": curves, "settings": bench_ppo.SB3_DEFAULTS}
+        out |= {"runs": runs, "curves": curves, "mean_return": summary}
+        out["settings"] = bench_ppo.SB3_DEFAULTS
         args.json.write_text(json.dumps(out, indent=1))
     if args.profile:
         profile_ours(args.steps)

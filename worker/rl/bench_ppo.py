@@ -176,10 +176,21 @@ def throughput(runs: list[dict[str, Any]]) -> dict[str, float]:
     return out
 
 
+def _difference(a: list[float], b: list[float]) -> dict[str, Any]:
+    """mean(a) - mean(b) with Welch's 95 % interval and two-sided p."""
+    from worker.rl.stats import t_quantile, welch_test
+
+    w = welch_test(a, b)
+    se = math.sqrt(np.var(a, ddof=1) / len(a) + np.var(b, ddof=1) / len(b))
+    half = t_quantile(0.975, w.df) * se if se > 0 else 0.0
+    return {"mean": w.diff, "lower": w.diff - half, "upper": w.diff + half, "p": w.p}
+
+
 def compare_curves(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per collection: each side's mean return over seeds with its 95 % t interval, and
-    ours - SB3 with Welch's 95 % interval and p (significant: p < 0.05)."""
-    from worker.rl.stats import mean_interval, t_quantile, welch_test
+    ours - SB3 with Welch's 95 % interval, p, and p Holm-adjusted over the collections
+    (significant: adjusted p < 0.05)."""
+    from worker.rl.stats import holm, mean_interval
 
     ours = [r["curve"] for r in runs if r["who"] == "ours"]
     sb3 = [r["curve"] for r in runs if r["who"] == "sb3"]
@@ -191,11 +202,26 @@ def compare_curves(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
         row["ours"] = mean_interval(a).to_dict() if a else None
         row["sb3"] = mean_interval(b).to_dict() if b else None
         if len(a) >= 2 and len(b) >= 2:
-            w = welch_test(a, b)
-            se = math.sqrt(np.var(a, ddof=1) / len(a) + np.var(b, ddof=1) / len(b))
-            half = t_quantile(0.975, w.df) * se if se > 0 else 0.0
-            row["diff"] = {"mean": w.diff, "lower": w.diff - half, "upper": w.diff + half}
-            row["p"] = w.p
-            row["significant"] = w.p < 0.05
+            row["diff"] = _difference(a, b)
         rows.append(row)
+    tested = [row for row in rows if "diff" in row]
+    for row, p in zip(tested, holm([row["diff"]["p"] for row in tested]), strict=True):
+        row["diff"]["p_holm"] = p
+        row["significant"] = p < 0.05
     return rows
+
+
+def compare_mean_return(runs: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Each seed's mean return over all its collections (the area under its curve, per
+    collection): ours - SB3 with Welch's 95 % interval, one test for the whole curve."""
+    per_seed = {
+        who: [
+            float(np.mean([x for x in r["curve"] if x is not None]))
+            for r in runs
+            if r["who"] == who
+        ]
+        for who in ("ours", "sb3")
+    }
+    if min(len(v) for v in per_seed.values()) < 2:
+        return None
+    return {**per_seed, "diff": _difference(per_seed["ours"], per_seed["sb3"])}
