@@ -10,6 +10,10 @@ in a URL. A `?token=` from an old link is still accepted once: the answer sets
 the cookie and redirects to the same address without it, and server/logs.py
 redacts it from the access log. The check is server/deps.py's `token_problem`
 (constant time); websockets from another origin are refused (docs/promises.md 12).
+
+A job whose worker runs on another host has no port here: its worker attaches a tunnel
+(server/live_tunnel.py) and the job's pages and websockets go over it instead, after the
+same checks.
 """
 
 from __future__ import annotations
@@ -33,11 +37,11 @@ from starlette.websockets import WebSocketDisconnect
 from server.db import Database
 from server.deps import COOKIE, require_token, token_problem, unauthorized
 from server.files import FileMismatch, UnsafePath, verified_file
+from server.live_frames import MAX_MESSAGE, TunnelClosed
+from server.live_tunnel import Tunnel, attach, current
 from server.models import Artifact, Job, JobStatus
 
 RECORDING = "rollout.viser"
-MAX_MESSAGE = 50 * 2**20
-"""viser's own websocket message limit."""
 POLICY_VIOLATION = 1008
 JobId = Annotated[int, PathParam(ge=1, le=2**63 - 1)]
 
@@ -81,15 +85,15 @@ def same_origin(conn: HTTPConnection) -> bool:
     return origin is None or urlsplit(origin).netloc == conn.headers.get("host")
 
 
-def live_port(db: Database, job_id: int) -> int:
-    """The port of the job's live view; 404 when the job has none running."""
+def live_job(db: Database, job_id: int) -> Job:
+    """The job, running with a live view; 404 when it has none running."""
     with db.read() as s:
         job = s.get(Job, job_id)
     if job is None:
         raise HTTPException(404, detail=f"no job {job_id}")
     if job.status != JobStatus.running or job.live_port is None:
         raise HTTPException(404, detail=f"job {job_id} has no live view (status {job.status})")
-    return int(job.live_port)
+    return job
 
 
 def check(request: Request) -> None:
@@ -120,16 +124,26 @@ async def live_page(job_id: JobId, path: str, request: Request) -> Response:
     check(request)
     if "token" in request.query_params:
         return _strip_token(request)
-    port = await run_in_threadpool(live_port, request.app.state.db, job_id)
-    upstream = f"http://127.0.0.1:{port}/{path}"
+    job = await run_in_threadpool(live_job, request.app.state.db, job_id)
+    tunnel = current(request.app, job)
     try:
-        async with httpx.AsyncClient(timeout=10) as client:
-            r = await client.get(upstream, headers={"Accept-Encoding": "identity"})
-    except httpx.HTTPError as e:
+        if tunnel is not None:
+            status, kind, body = await tunnel.fetch(path)
+        else:
+            status, kind, body = await _fetch_local(int(job.live_port or 0), path)
+    except (httpx.HTTPError, TunnelClosed) as e:
         raise HTTPException(502, detail=f"job {job_id}: live view unreachable ({e})") from e
     headers = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff"}
-    kind = r.headers.get("content-type", "application/octet-stream")
-    return Response(r.content, status_code=r.status_code, media_type=kind, headers=headers)
+    kind = kind or "application/octet-stream"
+    return Response(body, status_code=status, media_type=kind, headers=headers)
+
+
+async def _fetch_local(port: int, path: str) -> tuple[int, str, bytes]:
+    async with httpx.AsyncClient(timeout=10) as client:
+        r = await client.get(
+            f"http://127.0.0.1:{port}/{path}", headers={"Accept-Encoding": "identity"}
+        )
+    return r.status_code, r.headers.get("content-type", ""), r.content
 
 
 @router.websocket("/jobs/{job_id}/live")
@@ -140,14 +154,18 @@ async def live_socket(websocket: WebSocket, job_id: JobId, path: str = "") -> No
         await websocket.close(code=POLICY_VIOLATION)
         return
     try:
-        port = await run_in_threadpool(live_port, websocket.app.state.db, job_id)
+        job = await run_in_threadpool(live_job, websocket.app.state.db, job_id)
     except HTTPException:
         await websocket.close(code=POLICY_VIOLATION, reason="no live view")
         return
     protocols = websocket.scope.get("subprotocols") or []
+    tunnel = current(websocket.app, job)
+    if tunnel is not None:
+        await _tunnel_socket(websocket, tunnel, path, protocols)
+        return
     try:
         upstream = await websockets.connect(
-            f"ws://127.0.0.1:{port}/",
+            f"ws://127.0.0.1:{job.live_port}/",
             subprotocols=protocols,
             max_size=MAX_MESSAGE,
             compression=None,
@@ -159,6 +177,24 @@ async def live_socket(websocket: WebSocket, job_id: JobId, path: str = "") -> No
     async with upstream:
         await websocket.accept(subprotocol=upstream.subprotocol)
         await _relay(websocket, upstream)
+
+
+async def _tunnel_socket(
+    websocket: WebSocket, tunnel: Tunnel, path: str, protocols: list[str]
+) -> None:
+    try:
+        channel, subprotocol = await tunnel.open(path, protocols)
+    except TunnelClosed:
+        await websocket.close(code=1011, reason="live view unreachable")
+        return
+    await websocket.accept(subprotocol=subprotocol)
+    await tunnel.relay(websocket, channel)
+
+
+@router.websocket("/api/v1/jobs/{job_id}/live/tunnel")
+async def live_tunnel(websocket: WebSocket, job_id: JobId) -> None:
+    """A worker on another host attaches its job's live view (server/live_tunnel.py)."""
+    await attach(websocket, job_id)
 
 
 async def _to_upstream(websocket: WebSocket, upstream: websockets.ClientConnection) -> None:

@@ -75,6 +75,10 @@ class Settings(BaseSettings):
     """Iterations between the live view's rendered rollouts."""
     live_steps: int = Field(default=150, ge=1, le=10_000)
     """Env steps per rendered rollout at most."""
+    api_url: str | None = Field(default=None, pattern=r"^https?://[^/?#\s]+(/[^?#\s]*)?$")
+    """The API's address as a worker reaches it (http://api.internal:8000). Set, the worker
+    connects out to it with each job's live view (docs/live-view.md, "A worker on another
+    host"): for a worker on another host than the API, whose 127.0.0.1 the API cannot reach."""
 
     @property
     def resolved_database_url(self) -> str:
@@ -131,6 +135,12 @@ SETTING_FLAGS: dict[str, tuple[str, type, str]] = {
     "cancel_grace_s": ("--cancel-grace", float, "seconds before a cancel is forced"),
     "keep_checkpoints": ("--keep-checkpoints", int, "checkpoints kept per job (0: all)"),
     "data_quota_mb": ("--data-quota-mb", int, "MB of checkpoints + artifacts in all (0: none)"),
+    "api_url": (
+        "--api-url",
+        str,
+        "the API's URL from this host, for the live view of a worker on another host "
+        "(ROLAH_API_URL)",
+    ),
     "worker_cores": (
         "--worker-cores",
         int,

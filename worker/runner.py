@@ -263,7 +263,7 @@ def parser() -> argparse.ArgumentParser:
         prog="rolah worker", description="Claim and run queued jobs, one at a time."
     )
     fields = ["data_dir", "database_url", "lease_s", "poll_interval_s", "cancel_grace_s"]
-    more = ["keep_checkpoints", "data_quota_mb", "worker_cores"]
+    more = ["keep_checkpoints", "data_quota_mb", "worker_cores", "api_url"]
     FLAGS.update(add_setting_flags(p, [*fields, *more]))
     p.add_argument("--worker-id", help="name of this worker (default HOST-PID)")
     p.add_argument("--once", action="store_true", help="exit when the queue is empty")

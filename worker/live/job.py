@@ -3,7 +3,9 @@
 `live_view(ctx, trainer)` starts the live view's child process; once it has
 reported its viser port, the port goes on the job row through
 `jobqueue.set_live_port`, fenced like every other write of the job (job id,
-attempt, lease token, running); it is cleared at the end. `save_artifacts`
+attempt, lease token, running); it is cleared at the end. With `api_url` set (a worker
+on another host than the API) the view also goes to the API through a tunnel the worker
+opens (worker/live/tunnel.py), closed at the end too. `save_artifacts`
 registers the last rollout's MP4 and .viser recording as the job's artifacts.
 Neither may fail the job: a live view that cannot start (no OpenGL, say) is
 logged and replaced by `NoLiveView`.
@@ -42,6 +44,7 @@ class JobLiveView:
 
     def __init__(self, ctx: JobContext, view: Any) -> None:
         self.ctx, self.view, self.stored = ctx, view, False
+        self.tunnel: Any | None = None
 
     def on_iteration(self, metrics: dict[str, Any], trainer: Any) -> None:
         self.view.on_iteration(metrics, trainer)
@@ -49,10 +52,24 @@ class JobLiveView:
             jobqueue.set_live_port(self.ctx.db, self.ctx.lease, self.view.port)
             self.stored = True
             log.info("job %s: live view on 127.0.0.1:%s", self.ctx.job.id, self.view.port)
+            self.tunnel = _open_tunnel(self.ctx, self.view.port)
 
     def finish(self, out_dir: Path, trainer: Any | None = None) -> list[Path]:
         files: list[Path] = self.view.finish(out_dir, trainer)
         return files
+
+
+def _open_tunnel(ctx: JobContext, port: int) -> Any | None:
+    """The view's tunnel to the API when the worker has an api_url, else None."""
+    if not ctx.settings.api_url:
+        return None
+    from worker.live.tunnel import LiveTunnel, read_token
+
+    token = read_token(ctx.settings)
+    if token is None:
+        log.warning("job %s: no API token (ROLAH_TOKEN or the data dir's): no tunnel", ctx.job.id)
+        return None
+    return LiveTunnel(ctx.settings.api_url, token, ctx.lease, port).start()
 
 
 def _start(ctx: JobContext, trainer: Any) -> Any:
@@ -81,6 +98,8 @@ def live_view(ctx: JobContext, trainer: Any) -> Iterator[Any]:
     try:
         yield live
     finally:
+        if live.tunnel is not None:
+            live.tunnel.close()
         if live.stored:
             with contextlib.suppress(jobqueue.LeaseLost, OperationalError):
                 jobqueue.set_live_port(ctx.db, ctx.lease, None)
