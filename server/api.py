@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+from collections.abc import Iterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Depends, Header, HTTPException, Path, Query, Response, status
@@ -158,8 +160,7 @@ def submit_job(
         spec, total = train_spec(payload.config), payload.config.iterations
     else:
         spec, total = evaluate_spec(db, payload, settings.ensure_data_dir()), None
-    body = json.dumps(payload.model_dump(mode="json"), sort_keys=True)
-    try:
+    with queue_refusals():
         job, created = jobqueue.enqueue(
             db,
             payload.kind,
@@ -168,17 +169,35 @@ def submit_job(
             total_iterations=total,
             max_retries=settings.max_retries,
             idempotency_key=idempotency_key,
-            request_hash=hashlib.sha256(body.encode()).hexdigest(),
+            request_hash=body_hash(payload.model_dump(mode="json")),
             max_queued=settings.max_queued_jobs,
         )
+    mark_replayed(response, created)
+    return job_public(job)
+
+
+def body_hash(body: Any) -> str:
+    """What an Idempotency-Key replay must match: the body's canonical JSON, hashed."""
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+@contextlib.contextmanager
+def queue_refusals() -> Iterator[None]:
+    """A full queue as a 429 with Retry-After; an Idempotency-Key reused with another body as
+    a 422."""
+    try:
+        yield
     except jobqueue.QueueFull as e:
         raise HTTPException(429, detail=str(e), headers={"Retry-After": "30"}) from e
     except jobqueue.IdempotencyConflict as e:
         raise HTTPException(422, detail=str(e)) from e
+
+
+def mark_replayed(response: Response, created: bool) -> None:
+    """An Idempotency-Key replay answers 200 (not 201) with Idempotent-Replayed: true."""
     if not created:
         response.status_code = status.HTTP_200_OK
         response.headers["Idempotent-Replayed"] = "true"
-    return job_public(job)
 
 
 @router.get("/jobs", response_model=JobsPublic, tags=["jobs"], responses=errors(422))

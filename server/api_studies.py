@@ -8,7 +8,6 @@ finished evaluation.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from collections import Counter
@@ -20,7 +19,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
 from server import jobqueue, studies
-from server.api import API, BINARY, MAX_ID, errors
+from server.api import API, BINARY, MAX_ID, body_hash, errors, mark_replayed, queue_refusals
 from server.db import Database
 from server.deps import DataRootDep, DbDep, SettingsDep, require_token
 from server.models import Study
@@ -161,23 +160,16 @@ def submit_study(
         spec = StudySpec.from_dict(payload)
     except StudyError as e:
         raise _invalid(e) from e
-    body = json.dumps(payload, sort_keys=True)
-    try:
+    with queue_refusals():
         study, created = studies.create_study(
             db,
             spec,
             max_retries=settings.max_retries,
             idempotency_key=idempotency_key,
-            request_hash=hashlib.sha256(body.encode()).hexdigest(),
+            request_hash=body_hash(payload),
             max_queued=settings.max_queued_jobs,
         )
-    except jobqueue.QueueFull as e:
-        raise HTTPException(429, detail=str(e), headers={"Retry-After": "30"}) from e
-    except jobqueue.IdempotencyConflict as e:
-        raise HTTPException(422, detail=str(e)) from e
-    if not created:
-        response.status_code = status.HTTP_200_OK
-        response.headers["Idempotent-Replayed"] = "true"
+    mark_replayed(response, created)
     return study_public(db, study, with_steps=True)
 
 

@@ -168,26 +168,10 @@ def enqueue(
     try:
         with db.write() as s:
             t = _now(s, now)
-            if max_queued is not None:
-                queued = s.scalar(select(func.count()).where(Job.status == JobStatus.queued))
-                if (queued or 0) >= max_queued:
-                    raise QueueFull(f"{queued} jobs queued; the limit is {max_queued}")
-            job = Job(
-                kind=kind,
-                spec=spec,
-                name=name,
-                status=JobStatus.queued,
-                attempt=0,
-                crash_count=0,
-                max_retries=max_retries,
-                cancel_requested=False,
-                iteration=0,
-                total_iterations=total_iterations,
-                idempotency_key=idempotency_key,
-                request_hash=request_hash,
-                created_at=t,
-                updated_at=t,
-            )
+            check_room(s, 1, max_queued)
+            job = new_job(kind, spec, t, name=name, total_iterations=total_iterations)
+            job.max_retries = max_retries
+            job.idempotency_key, job.request_hash = idempotency_key, request_hash
             s.add(job)
             s.flush()
             add_event(s, job.id, None, JobStatus.queued, 0, t, "submitted")
@@ -196,6 +180,35 @@ def enqueue(
         if idempotency_key is None:
             raise
     return _replay(db, idempotency_key, request_hash), False
+
+
+def check_room(s: Session, adding: int, max_queued: int | None) -> None:
+    """QueueFull when `adding` more queued jobs would pass `max_queued` (None: no limit)."""
+    if max_queued is None:
+        return
+    queued = s.scalar(select(func.count()).where(Job.status == JobStatus.queued)) or 0
+    if queued + adding > max_queued:
+        what = "" if adding == 1 else f" and {adding} more to add"
+        raise QueueFull(f"{queued} jobs queued{what}; the limit is {max_queued}")
+
+
+def new_job(kind: str, spec: dict[str, Any], t: float, **fields: Any) -> Job:
+    """A queued job row, not yet added: attempt 0, no crash, no cancel; `fields` set others."""
+    job = Job(
+        kind=kind,
+        spec=spec,
+        status=JobStatus.queued,
+        attempt=0,
+        crash_count=0,
+        max_retries=3,
+        cancel_requested=False,
+        iteration=0,
+        created_at=t,
+        updated_at=t,
+    )
+    for name, value in fields.items():
+        setattr(job, name, value)
+    return job
 
 
 def _replay(db: Database, key: str, request_hash: str | None) -> Job:

@@ -76,13 +76,7 @@ def create_study(
     steps = topological_order(expand(spec))
     try:
         with db.write() as s:
-            if max_queued is not None:
-                queued = s.scalar(select(func.count()).where(Job.status == JobStatus.queued)) or 0
-                if queued + len(steps) > max_queued:
-                    raise jobqueue.QueueFull(
-                        f"{queued} jobs queued and the study has {len(steps)} steps; "
-                        f"the limit is {max_queued}"
-                    )
+            jobqueue.check_room(s, len(steps), max_queued)
             study = Study(
                 name=spec.name,
                 spec=spec.to_dict(),
@@ -115,21 +109,16 @@ def create_study(
 
 def _step_job(study_id: int, step: Step, job_ids: dict[str, int], retries: int, t: float) -> Job:
     kind = JobKind.train if step.kind == "train" else JobKind.evaluate
-    return Job(
-        kind=kind,
-        spec=job_spec(step, job_ids),
+    total = int(step.config["iterations"]) if step.kind == "train" else None
+    return jobqueue.new_job(
+        kind,
+        job_spec(step, job_ids),
+        t,
         name=step.id,
-        status=JobStatus.queued,
-        attempt=0,
-        crash_count=0,
         max_retries=retries,
-        cancel_requested=False,
-        iteration=0,
-        total_iterations=int(step.config["iterations"]) if step.kind == "train" else None,
+        total_iterations=total,
         study_id=study_id,
         study_step=step.id,
-        created_at=t,
-        updated_at=t,
     )
 
 

@@ -146,7 +146,7 @@ def test_a_bad_spec_is_a_422_naming_the_field_and_stores_nothing(client, db, cha
 def test_a_study_past_the_queue_limit_is_a_429_and_stores_nothing(client, db):
     before = counts(db)
     r = client.post("/api/v1/studies", json=smoke(seeds=[0, 1, 2, 3]))  # 24 steps > 20
-    assert r.status_code == 429 and "24 steps" in r.json()["detail"]
+    assert r.status_code == 429 and "24 more to add" in r.json()["detail"]
     assert counts(db) == before
 
 

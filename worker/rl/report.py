@@ -439,35 +439,25 @@ def build_herd_diagnostics(
     diagnostics: the per-iteration curves (each run's, for the figure) and a summary cell
     per diagnostic, the mean over iterations of each run, then seed_cell over runs."""
     out = []
-    for env in sorted({r["env_id"] for r in results}):
-        for column in _column_order({column_of(r) for r in results if r["env_id"] == env}):
-            dirs = dict.fromkeys(
-                r["_run_dir"]
-                for r in results
-                if r["env_id"] == env and column_of(r) == column and r.get("_run_dir")
-            )
-            runs = []
-            for d in dirs:
-                diag = run_diagnostics(read_metrics(d))
-                if diag is not None:
-                    runs.append({"run_dir": d, **diag})
-            if not runs:
-                continue
-            summary: dict[str, Any] = {}
-            for name in DIAGNOSTICS:
-                means = [m for m in (_mean_of(run[name]) for run in runs) if m is not None]
-                summary[name] = seed_cell(means, interval=interval) if means else None
-            out.append(
-                {
-                    "env_id": env,
-                    "column": column,
-                    "label": column_label(column),
-                    "m": sorted({run["m"] for run in runs}),
-                    "runs": runs,
-                    "summary": summary,
-                }
-            )
+    for g in run_groups(results):
+        runs = []
+        for d, records in zip(g["dirs"], g["records"], strict=True):
+            diag = run_diagnostics(records)
+            if diag is not None:
+                runs.append({"run_dir": d, **diag})
+        if not runs:
+            continue
+        summary: dict[str, Any] = {}
+        for name in DIAGNOSTICS:
+            means = [m for m in (_mean_of(run[name]) for run in runs) if m is not None]
+            summary[name] = seed_cell(means, interval=interval) if means else None
+        m = sorted({run["m"] for run in runs})
+        out.append({**_group_id(g), "m": m, "runs": runs, "summary": summary})
     return out
+
+
+def _group_id(g: dict[str, Any]) -> dict[str, Any]:
+    return {"env_id": g["env_id"], "column": g["column"], "label": g["label"]}
 
 
 def herd_diagnostics_markdown(diagnostics: list[dict[str, Any]]) -> list[str]:
@@ -694,8 +684,8 @@ def _run_summary(r: dict[str, Any], out_dir: str) -> dict[str, Any]:
 
 
 def run_groups(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per env and method, the metrics.jsonl records of each of its runs that has a run
-    directory (a result counted once per run directory)."""
+    """Per env and method, each of its runs that has a run directory (a result counted once
+    per directory): {"env_id", "column", "label", "dirs", "records": each metrics.jsonl}."""
     out = []
     for env in sorted({r["env_id"] for r in results}):
         for column in _column_order({column_of(r) for r in results if r["env_id"] == env}):
@@ -707,7 +697,8 @@ def run_groups(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
             if dirs:
                 records = [read_metrics(d) for d in dirs]
                 label = column_label(column)
-                out.append({"env_id": env, "column": column, "label": label, "records": records})
+                group = {"env_id": env, "column": column, "label": label}
+                out.append({**group, "dirs": list(dirs), "records": records})
     return out
 
 
