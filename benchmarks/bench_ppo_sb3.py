@@ -95,6 +95,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reps", type=int, default=3, help="pairs of runs (seeds 0 .. reps-1)")
     p.add_argument("--steps", type=int, default=bench_ppo.STEPS, help="env steps per run")
     p.add_argument("--no-sb3", action="store_true", help="our runs only")
+    p.add_argument(
+        "--raw-obs",
+        action="store_true",
+        help="also our runs on raw observations (SB3's default: no normalizer)",
+    )
     p.add_argument("--profile", action="store_true", help="then profile one of our runs")
     p.add_argument("--json", type=Path, help="write runs, figures and curves here")
     args = p.parse_args(argv)
@@ -103,21 +108,23 @@ def main(argv: list[str] | None = None) -> int:
         print("stable-baselines3 is not installed: our runs only (pip install -e '.[interop]')")
     load_before = _load()
     print("before:", load_before, flush=True)
-    runs = bench_ppo.interleaved(args.reps, args.steps, sb3=with_sb3)
+    runs = bench_ppo.interleaved(args.reps, args.steps, sb3=with_sb3, raw_obs=args.raw_obs)
     load_after = _load()
     print("after: ", load_after)
     print_runs(runs)
     figures = bench_ppo.throughput(runs)
     print(json.dumps({k: round(v, 3) for k, v in figures.items()}))
-    curves = bench_ppo.compare_curves(runs) if with_sb3 else []
-    summary = bench_ppo.compare_mean_return(runs) if with_sb3 else None
-    if curves:
+    out: dict[str, Any] = {"load_before": load_before, "load_after": load_after}
+    out |= {"figures": figures, "runs": runs}
+    for name in ["ours", *(["ours-raw-obs"] if args.raw_obs else [])]:
+        if not with_sb3:
+            break
+        print(f"learning curves, {name} against SB3 (mean return of the episodes ended):")
+        out[f"curves_{name}"] = curves = bench_ppo.compare_curves(runs, name)
+        out[f"mean_return_{name}"] = summary = bench_ppo.compare_mean_return(runs, name)
         print_curves(curves)
-    print_mean_return(summary)
+        print_mean_return(summary)
     if args.json:
-        out: dict[str, Any] = {"load_before": load_before, "load_after": load_after}
-        out["figures"] = figures
-        out |= {"runs": runs, "curves": curves, "mean_return": summary}
         out["settings"] = bench_ppo.SB3_DEFAULTS
         args.json.write_text(json.dumps(out, indent=1))
     if args.profile:

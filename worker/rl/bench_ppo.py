@@ -67,12 +67,20 @@ def ours_config(seed: int, steps: int = STEPS) -> Any:
     )
 
 
-def run_ours(seed: int, steps: int = STEPS) -> dict[str, Any]:
-    """One training run of ours in this process: times and the per-collection curve."""
+def run_ours(seed: int, steps: int = STEPS, raw_obs: bool = False) -> dict[str, Any]:
+    """One training run of ours in this process: times and the per-collection curve.
+
+    raw_obs: the policies see raw observations, as SB3's do by default (the trainer's
+    running normalizer replaced by a frozen identity; "ours-raw-obs" in the records)."""
     start = time.perf_counter()
     import torch
 
+    from worker.rl.networks import RunningNormalizer
     from worker.rl.trainer import HerdTrainer
+
+    class FrozenIdentity(RunningNormalizer):
+        def update(self, batch: np.ndarray) -> None:
+            pass
 
     torch.set_num_threads(1)
     config = ours_config(seed, steps)
@@ -80,6 +88,8 @@ def run_ours(seed: int, steps: int = STEPS) -> dict[str, Any]:
     curve: list[float | None] = []
     parts = {"collect_s": 0.0, "update_s": 0.0}
     with HerdTrainer(config) as trainer:
+        if raw_obs:
+            trainer.normalizer = FrozenIdentity(trainer.task.obs_dim, clip=math.inf)
         while trainer.agent_steps < steps:
             m = trainer.run_iteration()
             curve.append(m.episode_return)
@@ -87,7 +97,8 @@ def run_ours(seed: int, steps: int = STEPS) -> dict[str, Any]:
             parts["update_s"] += m.update_s
         n = trainer.agent_steps
     end = time.perf_counter()
-    return _record("ours", seed, n, built - start, end - built, curve, **parts)
+    who = "ours-raw-obs" if raw_obs else "ours"
+    return _record(who, seed, n, built - start, end - built, curve, **parts)
 
 
 def run_sb3(seed: int, steps: int = STEPS) -> dict[str, Any]:
@@ -141,7 +152,9 @@ def _record(
 
 def _run(job: tuple[str, int, int]) -> dict[str, Any]:
     who, seed, steps = job
-    return run_sb3(seed, steps) if who == "sb3" else run_ours(seed, steps)
+    if who == "sb3":
+        return run_sb3(seed, steps)
+    return run_ours(seed, steps, raw_obs=who == "ours-raw-obs")
 
 
 def spawn_run(who: str, seed: int, steps: int = STEPS) -> dict[str, Any]:
@@ -150,15 +163,14 @@ def spawn_run(who: str, seed: int, steps: int = STEPS) -> dict[str, Any]:
         return pool.apply(_run, ((who, seed, steps),))
 
 
-def interleaved(reps: int, steps: int = STEPS, sb3: bool | None = None) -> list[dict[str, Any]]:
-    """reps pairs (ours seed i, then SB3 seed i), each in its own process, alternating."""
+def interleaved(
+    reps: int, steps: int = STEPS, sb3: bool | None = None, raw_obs: bool = False
+) -> list[dict[str, Any]]:
+    """reps rounds (ours seed i, then SB3 seed i, then with raw_obs ours on raw observations
+    seed i), each run in its own process."""
     with_sb3 = sb3_installed() if sb3 is None else sb3
-    runs = []
-    for seed in range(reps):
-        runs.append(spawn_run("ours", seed, steps))
-        if with_sb3:
-            runs.append(spawn_run("sb3", seed, steps))
-    return runs
+    who = ["ours", *(["sb3"] if with_sb3 else []), *(["ours-raw-obs"] if raw_obs else [])]
+    return [spawn_run(w, seed, steps) for seed in range(reps) for w in who]
 
 
 def throughput(runs: list[dict[str, Any]]) -> dict[str, float]:
@@ -186,13 +198,13 @@ def _difference(a: list[float], b: list[float]) -> dict[str, Any]:
     return {"mean": w.diff, "lower": w.diff - half, "upper": w.diff + half, "p": w.p}
 
 
-def compare_curves(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def compare_curves(runs: list[dict[str, Any]], ours_name: str = "ours") -> list[dict[str, Any]]:
     """Per collection: each side's mean return over seeds with its 95 % t interval, and
     ours - SB3 with Welch's 95 % interval, p, and p Holm-adjusted over the collections
-    (significant: adjusted p < 0.05)."""
+    (significant: adjusted p < 0.05). ours_name: which of our runs ("ours-raw-obs")."""
     from worker.rl.stats import holm, mean_interval
 
-    ours = [r["curve"] for r in runs if r["who"] == "ours"]
+    ours = [r["curve"] for r in runs if r["who"] == ours_name]
     sb3 = [r["curve"] for r in runs if r["who"] == "sb3"]
     rows = []
     for k in range(min(len(c) for c in ours + sb3)):
@@ -211,17 +223,17 @@ def compare_curves(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def compare_mean_return(runs: list[dict[str, Any]]) -> dict[str, Any] | None:
+def compare_mean_return(
+    runs: list[dict[str, Any]], ours_name: str = "ours"
+) -> dict[str, Any] | None:
     """Each seed's mean return over all its collections (the area under its curve, per
     collection): ours - SB3 with Welch's 95 % interval, one test for the whole curve."""
-    per_seed = {
-        who: [
-            float(np.mean([x for x in r["curve"] if x is not None]))
-            for r in runs
-            if r["who"] == who
-        ]
-        for who in ("ours", "sb3")
-    }
-    if min(len(v) for v in per_seed.values()) < 2:
+
+    def means(who: str) -> list[float]:
+        curves = [r["curve"] for r in runs if r["who"] == who]
+        return [float(np.mean([x for x in c if x is not None])) for c in curves]
+
+    ours, sb3 = means(ours_name), means("sb3")
+    if min(len(ours), len(sb3)) < 2:
         return None
-    return {**per_seed, "diff": _difference(per_seed["ours"], per_seed["sb3"])}
+    return {"ours": ours, "sb3": sb3, "diff": _difference(ours, sb3)}
