@@ -87,7 +87,9 @@ def profile_ours(steps: int) -> None:
     prof.enable()
     bench_ppo.run_ours(0, steps)
     prof.disable()
-    pstats.Stats(prof).sort_stats("tottime").print_stats(20)
+    stats = pstats.Stats(prof)
+    stats.sort_stats("cumulative").print_stats("worker/rl", 25)
+    stats.sort_stats("tottime").print_stats(12)
 
 
 def main(argv: list[str] | None = None) -> int:
