@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import uvicorn
 import websockets
+from websockets.typing import Subprotocol
 
 from server import jobqueue
 from server.app import create_app
@@ -121,10 +122,10 @@ def page(api: Api, job_id: int, **headers: str) -> httpx.Response:
 BEARER = {"Authorization": f"Bearer {TOKEN}"}
 
 
-def viser_protocol() -> str:
+def viser_protocol() -> Subprotocol:
     import viser
 
-    return f"viser-v{viser.__version__}"
+    return Subprotocol(f"viser-v{viser.__version__}")
 
 
 async def browse(api: Api, job_id: int, until: Callable[[bytes], bool]) -> list[bytes]:
