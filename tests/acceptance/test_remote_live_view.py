@@ -136,14 +136,14 @@ async def watch(service: Service, job_id: int, c: httpx.Client) -> tuple[int, in
         assert ws.subprotocol == viser_protocol()
         async with asyncio.timeout(60):
             while count < 20 or size < 200_000:
-                message = await ws.recv(decode=False)
-                count, size = count + 1, size + len(message)
+                first = await ws.recv(decode=False)
+                count, size = count + 1, size + len(first)
         cancel = await asyncio.to_thread(c.post, f"/api/v1/jobs/{job_id}/cancel")
         assert cancel.status_code == 200, cancel.text
         try:
             async with asyncio.timeout(60):
-                async for message in ws:
-                    count, size = count + 1, size + len(message)
+                async for rest in ws:
+                    count, size = count + 1, size + len(rest)
         except TimeoutError:
             raise AssertionError(f"the websocket outlived the job: {get_job(c, job_id)}") from None
         return count, size, ws.close_code
