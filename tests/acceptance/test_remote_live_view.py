@@ -19,6 +19,7 @@ import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -27,6 +28,7 @@ from websockets.typing import Subprotocol
 
 from server.db import Database
 from server.models import Job
+from tests.helpers.browser import CHROMIUM, launch
 from tests.helpers.configs import TINY_TRAIN
 from tests.helpers.netns import unshare_works
 from tests.helpers.service import (
@@ -149,6 +151,29 @@ async def watch(service: Service, job_id: int, c: httpx.Client) -> tuple[int, in
         return count, size, ws.close_code
 
 
+def herd_panel_in_chromium(service: Service, live: str, profile: Path) -> str:
+    """The live view in headless Chromium through the API, its token in the cookie: the herd
+    panel's title once viser's client has drawn it over the relayed websocket; or why not."""
+    if not CHROMIUM.exists():
+        return f"skipped: no {CHROMIUM}"
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return "skipped: no playwright"
+    cookie: dict[str, Any] = {"name": "rolah_token", "value": service.token}
+    cookie |= {"domain": "127.0.0.1", "path": "/jobs", "httpOnly": True, "sameSite": "Strict"}
+    with sync_playwright() as p:
+        context = launch(p, profile)
+        try:
+            context.add_cookies([cookie])
+            page = context.new_page()
+            page.goto(service.base + live)
+            page.get_by_text("Herd ranking").wait_for(timeout=60_000)
+            return "Herd ranking"
+        finally:
+            context.close()
+
+
 def live_port(service: Service, job_id: int) -> int:
     """The port the worker stored on the job row: its viser's, on its own loopback."""
     db = Database(service.url)
@@ -162,7 +187,7 @@ def live_port(service: Service, job_id: int) -> int:
 
 
 def test_a_worker_in_its_own_network_namespace_shows_its_live_view_through_the_api(
-    remote: Remote,
+    remote: Remote, tmp_path: Path
 ) -> None:
     service = remote.service
     with service.client() as c:
@@ -178,6 +203,8 @@ def test_a_worker_in_its_own_network_namespace_shows_its_live_view_through_the_a
         r = c.get(live)
         assert "<title>Viser</title>" in r.text and service.token not in r.text
         assert httpx.get(service.base + live).status_code == 401  # no token: no page
+        seen = herd_panel_in_chromium(service, live, tmp_path / "profile")
+        assert seen in ("Herd ranking", f"skipped: no {CHROMIUM}", "skipped: no playwright")
         count, size, code = asyncio.run(watch(service, job["id"], c))
         assert count >= 20 and size >= 200_000, (count, size)  # the scene, frames, panels
         assert code in (1000, 1001), code
