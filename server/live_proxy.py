@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
 from pathlib import Path
 from typing import Annotated
 from urllib.parse import urlencode, urlsplit
@@ -39,7 +40,7 @@ from server.deps import COOKIE, require_token, token_problem, unauthorized
 from server.files import FileMismatch, UnsafePath, verified_file
 from server.live_frames import MAX_MESSAGE, TunnelClosed
 from server.live_tunnel import Tunnel, attach, current
-from server.models import Artifact, Job, JobStatus
+from server.models import Artifact, Job, JobStatus, Worker
 
 RECORDING = "rollout.viser"
 POLICY_VIOLATION = 1008
@@ -96,6 +97,17 @@ def live_job(db: Database, job_id: int) -> Job:
     return job
 
 
+def local_port(db: Database, job: Job) -> int | None:
+    """The job's viser port on this host's loopback; None when its worker runs on another
+    host (that port number is the other machine's: it names nothing here, or something
+    else), so only the worker's tunnel may serve it."""
+    with db.read() as s:
+        worker = s.get(Worker, job.worker_id) if job.worker_id else None
+    if worker is not None and worker.hostname != socket.gethostname():
+        return None
+    return job.live_port
+
+
 def check(request: Request) -> None:
     """401, saying why, unless the request carries the token (header or cookie)."""
     problem = token_problem(request, browser=True)
@@ -130,7 +142,10 @@ async def live_page(job_id: JobId, path: str, request: Request) -> Response:
         if tunnel is not None:
             status, kind, body = await tunnel.fetch(path)
         else:
-            status, kind, body = await _fetch_local(int(job.live_port or 0), path)
+            port = await run_in_threadpool(local_port, request.app.state.db, job)
+            if port is None:
+                raise TunnelClosed("its worker is on another host and has no tunnel attached")
+            status, kind, body = await _fetch_local(port, path)
     except (httpx.HTTPError, TunnelClosed) as e:
         raise HTTPException(502, detail=f"job {job_id}: live view unreachable ({e})") from e
     headers = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff"}
@@ -163,9 +178,13 @@ async def live_socket(websocket: WebSocket, job_id: JobId, path: str = "") -> No
     if tunnel is not None:
         await _tunnel_socket(websocket, tunnel, path, protocols)
         return
+    port = await run_in_threadpool(local_port, websocket.app.state.db, job)
+    if port is None:
+        await websocket.close(code=1011, reason="live view not attached (worker on another host)")
+        return
     try:
         upstream = await websockets.connect(
-            f"ws://127.0.0.1:{job.live_port}/",
+            f"ws://127.0.0.1:{port}/",
             subprotocols=protocols,
             max_size=MAX_MESSAGE,
             compression=None,

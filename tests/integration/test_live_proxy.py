@@ -6,6 +6,7 @@ header (server/live_proxy.py); no URL carries the token.
 
 from __future__ import annotations
 
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -182,3 +183,32 @@ def test_the_api_says_whether_a_live_view_is_up(app_client: Any, viser_port: int
     assert r == {"available": True, "url": f"/jobs/{up}/live/"}
     r = client.get(f"/api/v1/jobs/{down}/live", headers=bearer()).json()
     assert r == {"available": False, "url": None}
+
+
+def test_a_remote_workers_port_is_never_tried_on_this_host(
+    app_client: Any, viser_port: int
+) -> None:
+    """A job whose worker row names another host: its live_port is that host's, so without
+    its tunnel the proxy refuses rather than reach whatever listens on that port here (a
+    real viser here, in this test)."""
+    client, db = app_client
+    host = socket.gethostname()
+    jobqueue.worker_seen(db, "here", hostname=host, pid=1, state="idle", job_id=None)
+    jobqueue.worker_seen(db, "there", hostname="another-host", pid=1, state="idle", job_id=None)
+    jobs = {}
+    for worker in ("here", "there"):
+        job, _ = jobqueue.enqueue(db, "train", {"iterations": 1})
+        assert jobqueue.claim(db, worker, 60.0) is not None
+        with db.write() as s:
+            s.execute(update(Job).where(Job.id == job.id).values(live_port=viser_port))
+        jobs[worker] = job.id
+    assert client.get(f"/jobs/{jobs['here']}/live/", headers=bearer()).status_code == 200
+    page = client.get(f"/jobs/{jobs['there']}/live/", headers=bearer())
+    assert page.status_code == 502 and "another host" in page.json()["detail"]
+    assert "hello from the live view" not in page.text
+    url = f"/jobs/{jobs['there']}/live/"
+    headers = {**bearer(), "Origin": "http://testserver"}
+    socket_ = client.websocket_connect(url, headers=headers, subprotocols=ws_protocols())
+    with pytest.raises(WebSocketDisconnect) as refused, socket_:
+        pass
+    assert refused.value.code == 1011
