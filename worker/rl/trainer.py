@@ -44,9 +44,11 @@ the fixed slots and the two phases above.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -74,6 +76,7 @@ from worker.rl.estimators import (
 from worker.rl.herd import adversaries_for_agent, adversaries_to_update, herd_diagnostics
 from worker.rl.networks import Critic, LinearFeatureBaseline, RunningNormalizer, ValueMLP
 from worker.rl.optim import UpdateStats, make_optimizer
+from worker.rl.parallel_updates import run_updates
 from worker.rl.rollout import RolloutEngine, plan_slices
 from worker.rl.trajectories import (
     DRAW_MEMBER,
@@ -276,8 +279,11 @@ class HerdTrainer:
         before, _ = self._estimates(rollout, cols)
         updated = adversaries_to_update(c.method, before, c.k)
         t = time.perf_counter()
-        with torch_threads(self.update_threads):
-            stats = [self._update_adversary(j, rollout.select(cols[j])) for j in updated]
+        parts = {j: rollout.select(cols[j]) for j in updated}
+        stats = run_updates(
+            [functools.partial(self._update_adversary, j, parts[j]) for j in updated],
+            self.update_threads,
+        )
         timings["update"] += time.perf_counter() - t
         return before, updated, stats
 
@@ -445,13 +451,18 @@ class HerdTrainer:
         counts = np.bincount(rollout.members.reshape(-1), minlength=self.m)
         acted = [int(j) for j in np.flatnonzero(counts)]
         t = time.perf_counter()
-        with torch_threads(self.update_threads):
-            adv_stats = [self._update_member(rollout, j) for j in acted]
-            batch, ages = aged_batch(
-                rollout, rollout.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda
-            )
+        batch, ages = aged_batch(
+            rollout, rollout.agent_actions, self.agent_value, 1.0, c.gamma, c.gae_lambda
+        )
+
+        def update_agent() -> UpdateStats:
             fit_baseline(self.agent_value, batch, ages)
-            stats = self.agent_opt.update(batch)
+            return self.agent_opt.update(batch)
+
+        updates: list[Callable[[], UpdateStats]] = [
+            functools.partial(self._update_member, rollout, j) for j in acted
+        ]
+        *adv_stats, stats = run_updates([*updates, update_agent], self.update_threads)
         timings["update"] += time.perf_counter() - t
         self.agent_steps += len(batch.obs)
         ended = rollout.completed_returns()
