@@ -154,7 +154,8 @@ def run_load(
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=30)
         api_log = log.read_text(errors="replace")
-    return figures(duration, clients, workers, tally, results, api_log)
+    f = figures(duration, clients, workers, tally, results, api_log)
+    return f | {"database": "PostgreSQL" if database_url else "SQLite WAL"}
 
 
 def figures(
@@ -200,7 +201,8 @@ def figures(
 def print_figures(f: dict[str, Any]) -> None:
     print(
         f"load test: {f['duration_s']:.0f} s, {f['clients']} API clients, "
-        f"{f['workers']} queue worker processes, one uvicorn process, SQLite WAL"
+        f"{f['workers']} queue worker processes, one uvicorn process, "
+        f"{f.get('database', 'SQLite WAL')}"
     )
     for op, h in f["http"].items():
         print(
@@ -220,10 +222,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clients", type=int, default=8, choices=range(1, 65), metavar="1..64")
     p.add_argument("--workers", type=int, default=4, choices=range(1, 33), metavar="1..32")
     p.add_argument("--json", default=None, help="also write the figures here")
+    p.add_argument(
+        "--database-url", default=None, help="an empty database (default: SQLite in a temp dir)"
+    )
     args = p.parse_args(argv)
     if not 5 <= args.duration <= 3600:
         p.error("--duration: between 5 and 3600 seconds")
-    f = run_load(args.duration, args.clients, args.workers)
+    f = run_load(args.duration, args.clients, args.workers, args.database_url)
     print_figures(f)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
