@@ -19,6 +19,7 @@ from server.deps import DataRootDep, DbDep, SettingsDep, require_token
 from server.files import FileMismatch, UnsafePath, verified_file
 from server.models import Artifact, Checkpoint, Job, JobEvent, JobKind, JobStatus, Metric, Worker
 from server.schemas import (
+    NO_NUL,
     ArtifactPublic,
     CheckpointPublic,
     EvaluateJobCreate,
@@ -153,7 +154,7 @@ def submit_job(
     db: DbDep,
     settings: SettingsDep,
     response: Response,
-    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    idempotency_key: Annotated[str | None, Header(max_length=200, pattern=NO_NUL)] = None,
 ) -> JobPublic:
     """Queue a `train` or an `evaluate` job. Same Idempotency-Key and body: the same job."""
     if isinstance(payload, TrainJobCreate):

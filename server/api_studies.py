@@ -23,6 +23,7 @@ from server.api import API, BINARY, MAX_ID, body_hash, errors, mark_replayed, qu
 from server.db import Database
 from server.deps import DataRootDep, DbDep, SettingsDep, require_token
 from server.models import Study
+from server.schemas import NO_NUL
 from worker.rl.study.spec import StudyError, StudySpec
 
 router = APIRouter(
@@ -152,7 +153,7 @@ def submit_study(
     db: DbDep,
     settings: SettingsDep,
     response: Response,
-    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    idempotency_key: Annotated[str | None, Header(max_length=200, pattern=NO_NUL)] = None,
 ) -> StudyPublic:
     """Queue a study: a job per step (train, evaluate, cross), each after the jobs it needs.
     A bad field is a 422 whose `loc` is its path in the spec (`train.batch_size`)."""

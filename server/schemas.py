@@ -22,6 +22,8 @@ from worker.rl.eval_spec import EvalSpec
 from worker.rl.options import Option, options
 
 STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+NO_NUL = r"^[^\x00]*$"
+"""Text stored in a column: no NUL character (PostgreSQL's text types refuse it)."""
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -105,7 +107,7 @@ class TrainJobCreate(BaseModel):
     model_config = STRICT
 
     kind: Literal["train"]
-    name: str | None = Field(default=None, max_length=200)
+    name: str | None = Field(default=None, max_length=200, pattern=NO_NUL)
     config: TrainSpec = TrainSpec()
 
 
@@ -113,7 +115,7 @@ class EvaluateJobCreate(BaseModel):
     model_config = STRICT
 
     kind: Literal["evaluate"]
-    name: str | None = Field(default=None, max_length=200)
+    name: str | None = Field(default=None, max_length=200, pattern=NO_NUL)
     checkpoint_id: int | None = Field(default=None, ge=1, le=2**62)
     """Id of a checkpoint row (GET /jobs/{id}/checkpoints), the agent to evaluate."""
     policy_id: str | None = Field(default=None, pattern=r"^[0-9a-f]{64}$")

@@ -26,7 +26,7 @@ from typing import Any
 from sqlalchemy.exc import OperationalError
 
 from server import jobqueue
-from server.db import Database
+from server.db import Database, is_transient
 from server.models import JobStatus, WorkerState
 from server.settings import Settings, add_setting_flags, parse_command
 from worker.context import Cancelled, JobContext, Stopping, retry_while_busy
@@ -126,7 +126,12 @@ class Runner:
                 self._give_back(ctx)
         except jobqueue.LeaseLost as e:
             log.warning("job %s: %s; stopping it without further writes", job.id, e)
-        except Exception as e:  # the job failed: record why, never retry a deterministic error
+        except Exception as e:
+            if is_transient(e):  # the database away past the retries: not the job's fault
+                log.error("job %s: database unreachable (%s); giving the job back", job.id, e)
+                self._give_back_if_possible(ctx)
+                return
+            # the job failed: record why, never retry a deterministic error
             log.error("job %s failed:\n%s", job.id, traceback.format_exc())
             self._finish(ctx, JobStatus.failed, error=f"{type(e).__name__}: {e}")
         finally:
@@ -166,6 +171,14 @@ class Runner:
             log.info("job %s: %s", ctx.lease.job_id, status)
         except jobqueue.LeaseLost as e:
             log.warning("job %s: cannot finish as %s: %s", ctx.lease.job_id, status, e)
+
+    def _give_back_if_possible(self, ctx: JobContext) -> None:
+        """Release the job; when even that fails, its lease runs out and the reaper re-queues
+        it (a crash counted), never a failure of a job that did nothing wrong."""
+        try:
+            self._give_back(ctx)
+        except OperationalError as e:
+            log.warning("job %s: not given back (%s); its lease will expire", ctx.job.id, e)
 
     def _give_back(self, ctx: JobContext) -> None:
         with contextlib.suppress(jobqueue.LeaseLost):

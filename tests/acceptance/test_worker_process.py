@@ -62,7 +62,8 @@ def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(
         proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
         wait_for(lambda: _job(db, job_id).status == "running", 60, "the claim")
-        time.sleep(3)  # well inside the first (long) iteration
+        time.sleep(6)  # past the setup (imports, the trainer) even under load: inside the
+        # first iteration, which takes far longer (300,000 env steps)
         jobqueue.request_cancel(db, job_id)
         asked = time.monotonic()
         wait_for(lambda: _job(db, job_id).status == "cancelled", 20, "the forced cancel")

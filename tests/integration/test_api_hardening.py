@@ -190,3 +190,13 @@ def test_a_configured_origin_is_allowed_and_no_other(tmp_path):
         assert "access-control-allow-origin" not in r.headers
         r = preflight(c, EVIL)
         assert r.status_code == 400 and "access-control-allow-origin" not in r.headers
+
+
+def test_a_nul_character_in_a_stored_name_is_a_422_naming_it(client) -> None:
+    """PostgreSQL's text columns refuse NUL (a 500 there before); both backends refuse it."""
+    from tests.helpers.configs import TINY_TRAIN
+
+    body = {"kind": "train", "name": "a\x00b", "config": TINY_TRAIN}
+    r = client.post("/api/v1/jobs", json=body)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "train", "name"]
+    assert client.get("/api/v1/jobs").json()["count"] == 0

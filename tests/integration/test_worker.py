@@ -342,3 +342,28 @@ def test_a_job_uses_its_workers_share_of_the_cores(db, settings):
     Runner(settings, "w1").run(once=True)  # the fixture's worker_cores=1
     result = _job(db, one).result
     assert result is not None and result["num_procs"] == 1
+
+
+def test_a_database_away_past_the_retries_gives_the_job_back_not_failed(db, settings, monkeypatch):
+    """A transient database error reaching the runner (an outage longer than the retries)
+    is not the job's fault: the job goes back to the queue uncounted, never `failed`."""
+    import sqlite3
+
+    from sqlalchemy.exc import OperationalError
+
+    import worker.runner as runner_module
+
+    job_id = _enqueue_train(db)
+
+    def database_away(ctx):
+        raise OperationalError(
+            "UPDATE jobs ...", {}, sqlite3.OperationalError("database is locked")
+        )
+
+    monkeypatch.setattr(runner_module, "run_job", database_away)
+    Runner(settings, "w1").run(max_jobs=1)
+    job = _job(db, job_id)
+    assert (job.status, job.crash_count, job.error) == ("queued", 0, None)
+    monkeypatch.undo()
+    Runner(settings, "w2").run(once=True)  # the database back: the job runs
+    assert _job(db, job_id).status == "succeeded"
