@@ -117,6 +117,7 @@ def numbers(results: dict[str, Any]) -> dict[str, Any]:
     return {"disturbances": d, "grid": results["grid"], "herd_gap": results["herd_gap"]}
 
 
+@pytest.mark.slow  # about a minute; CI runs it (-m "slow or not slow")
 def test_sb3_through_the_cli_and_an_evaluate_job_gives_the_same_numbers(
     one_core_service: Service, files: dict[str, Path], tmp_path: Path
 ) -> None:

@@ -15,6 +15,7 @@ from functools import partial
 from typing import Any
 
 import httpx
+import pytest
 
 from tests.helpers.browser import SCREENSHOTS
 from tests.helpers.configs import TINY_TRAIN
@@ -88,6 +89,7 @@ def test_the_env_field_is_a_select_of_the_supported_envs(page: Any, service: Ser
     page.wait_for_selector("[data-error-for='config.iterations']:not(:empty)", timeout=10_000)
 
 
+@pytest.mark.slow  # about a minute; CI runs it (-m "slow or not slow")
 def test_the_comparison_overlays_the_picked_runs_curves(page: Any, service: Service) -> None:
     records = submit_runs(service)
     ids = list(records)

@@ -147,6 +147,7 @@ def test_a_bad_spec_shows_the_field_path_of_the_422(page: Any, service: Service)
     assert "rejected (HTTP 422)" in page.inner_text("#study-submit-state")
 
 
+@pytest.mark.slow  # about a minute; CI runs it (-m "slow or not slow")
 def test_the_study_page_fills_in_as_jobs_finish(
     page: Any, service: Service, smoke_study: int
 ) -> None:
