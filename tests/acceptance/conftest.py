@@ -1,4 +1,6 @@
-"""The `service` fixture: a real `rolah serve` on a temp data dir (tests/helpers/service.py)."""
+"""Fixtures: `service`, a real `rolah serve` on a temp data dir (tests/helpers/service.py);
+`server`, a PostgreSQL server of the test's own (tests/helpers/postgres.py), for tests that
+restart it or must not share it."""
 
 from __future__ import annotations
 
@@ -6,6 +8,7 @@ from collections.abc import Iterator
 
 import pytest
 
+from tests.helpers import postgres
 from tests.helpers.service import (
     Service,
     start_service,
@@ -21,3 +24,12 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
         yield svc
     finally:
         stop_service(svc)
+
+
+@pytest.fixture
+def server() -> Iterator[postgres.PgServer]:
+    pg = postgres.start_server()
+    try:
+        yield pg
+    finally:
+        postgres.stop_server(pg)

@@ -12,7 +12,6 @@ import os
 import shutil
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -27,15 +26,6 @@ pytestmark = pytest.mark.postgresql_only
 LEASE = ["--lease-seconds", "10"]  # > a first import under load; << the 120 s skew
 SKEWS = ("+120s", "-120s")
 JOBS = 6
-
-
-@pytest.fixture
-def server() -> Iterator[postgres.PgServer]:
-    pg = postgres.start_server()
-    try:
-        yield pg
-    finally:
-        postgres.stop_server(pg)
 
 
 def _skewed_worker(skew: str, url: str, data: Path, log: Path) -> subprocess.Popen[bytes]:

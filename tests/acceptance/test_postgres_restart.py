@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -31,15 +30,6 @@ FLAGS = ["--lease-seconds", str(LEASE_S), "--reaper-interval", "1", "--grace", "
 FLAGS += ["--keep-checkpoints", "0"]  # every committed checkpoint stays listed
 TRAIN = {**TINY_TRAIN, "iterations": 16, "checkpoint_interval": 1}
 DOWN_S = 3.0
-
-
-@pytest.fixture
-def server() -> Iterator[postgres.PgServer]:
-    pg = postgres.start_server()
-    try:
-        yield pg
-    finally:
-        postgres.stop_server(pg)
 
 
 def _get(c: httpx.Client, path: str) -> Any:
