@@ -65,7 +65,15 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--iterations", type=int, default=3, help="timed iterations per figure")
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--service-only",
+        action="store_true",
+        help="only service_iteration_s (what `rolah bench` asks for, beside its own iteration)",
+    )
     args = p.parse_args()
+    if args.service_only:
+        print(json.dumps({"service_iteration_s": through_service(args.iterations, [])}))
+        return
     cli = in_process(args.iterations)
     service = through_service(args.iterations, [])
     one_core = through_service(args.iterations, ["--worker-cores", "1"])

@@ -10,6 +10,9 @@ Figures (env steps/s; one env step = frame_skip physics steps):
   torch forward of the agent per step and each env's adversary (of a
   10-member herd) evaluated on its own: how a gym-style RARL/RAP loop collects.
 - rolah_iteration_s: one full ROLAH iteration at paper settings.
+- service_iteration_s: the same iteration through a real `rolah serve --workers 1` worker
+  (benchmarks/bench_service.py, a subprocess), and service_over_rolah; `--no-service`
+  leaves them out.
 - trpo_update_s: one TRPO update on 4,000 samples (3 x 256).
 - ppo_steps_per_s: `--method none --optimizer ppo` at Stable-Baselines3's PPO
   defaults (Hopper-v5, 20,480 steps, 1 env, 64 x 64, minibatch 64, 10 epochs),
@@ -24,7 +27,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import mujoco
 import mujoco.rollout
@@ -185,6 +191,24 @@ def bench_ppo_figures(reps: int) -> dict[str, float]:
     return bench_ppo.throughput(bench_ppo.interleaved(reps))
 
 
+SERVICE_BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_service.py"
+
+
+def bench_service_figures(iterations: int) -> dict[str, float]:
+    """service_iteration_s: the same paper-settings iteration through a real `rolah serve
+    --workers 1` (benchmarks/bench_service.py, run as a subprocess: the RL core imports
+    nothing of the service); {} where that script is not at hand (an installed package)."""
+    if not SERVICE_BENCH.is_file():
+        print(f"rolah bench: no {SERVICE_BENCH}: service_iteration_s left out", file=sys.stderr)
+        return {}
+    cmd = [sys.executable, str(SERVICE_BENCH), "--service-only", "--json"]
+    out = subprocess.run(
+        [*cmd, "--iterations", str(iterations)], capture_output=True, text=True, check=True
+    )
+    figures: dict[str, float] = json.loads(out.stdout.strip().splitlines()[-1])
+    return figures
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="rolah bench", description=__doc__)
     p.add_argument("--env", default="Hopper-v5", choices=sorted(ENV_SPECS))
@@ -193,6 +217,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iterations", type=int, default=2, help="timed ROLAH iterations")
     p.add_argument(
         "--ppo-reps", type=int, default=1, help="PPO runs (ours, and SB3's if installed); 0: none"
+    )
+    p.add_argument(
+        "--no-service",
+        action="store_true",
+        help="leave out service_iteration_s (the iteration through a real rolah serve worker)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
@@ -207,6 +236,11 @@ def main(argv: list[str] | None = None) -> int:
     trpo = bench_trpo(args.env, rollout, repeats=3)
     iteration = bench_iteration(args.env, procs, args.iterations)
     ppo = bench_ppo_figures(args.ppo_reps)
+    service = {} if args.no_service else bench_service_figures(args.iterations)
+    if "service_iteration_s" in service:
+        service["service_over_rolah"] = (
+            service["service_iteration_s"] / iteration["rolah_iteration_s"]
+        )
     result = {
         "env": args.env,
         "procs": procs,
@@ -218,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         "engine_over_gym_loop": engine / gym_loop,
         "trpo_update_s": trpo,
         **iteration,
+        **service,
         **ppo,
     }
     if args.json:
