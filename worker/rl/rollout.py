@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+from multiprocessing.connection import wait as mp_wait
 from typing import Any
 
 import numpy as np
@@ -193,17 +194,41 @@ class ProcessEngine(RolloutEngine):
             self._procs.append(proc)
 
     def _call(self, messages: list[tuple[int, tuple[str, Any]]]) -> list[Any]:
+        """Send each process its message; their answers in order. A process that dies
+        meanwhile (the OOM killer, a signal) fails the call at once: its sentinel is waited
+        on with the answers, so the call never waits for the others' slices first."""
         self._in_flight = True  # stays set if an exception (a cancel) cuts the call short
         for proc, msg in messages:
             self._conns[proc].send(msg)
-        results = []
-        for proc, _ in messages:
-            status, payload = self._conns[proc].recv()
-            if status != "ok":
-                raise RuntimeError(f"rollout process {proc} failed: {payload}")
-            results.append(payload)
+        pending = {proc for proc, _ in messages}
+        results: dict[int, Any] = {}
+        while pending:
+            answers: dict[Any, int] = {self._conns[p]: p for p in pending}
+            deaths: dict[Any, int] = {self._procs[p].sentinel: p for p in pending}
+            for ready in mp_wait([*answers, *deaths]):
+                if ready in deaths:
+                    who = deaths[ready]
+                    if who in pending and not self._conns[who].poll():
+                        raise self._died(who)
+                    continue
+                who = answers[ready]
+                if who not in pending:
+                    continue
+                try:
+                    status, payload = self._conns[who].recv()
+                except (EOFError, OSError) as e:
+                    raise self._died(who) from e
+                if status != "ok":
+                    raise RuntimeError(f"rollout process {who} failed: {payload}")
+                results[who] = payload
+                pending.discard(who)
         self._in_flight = False
-        return results
+        return [results[proc] for proc, _ in messages]
+
+    def _died(self, proc: int) -> RuntimeError:
+        process = self._procs[proc]
+        process.join(timeout=1)
+        return RuntimeError(f"rollout process {proc} died (exit code {process.exitcode})")
 
     def _slices(self, req: CollectRequest) -> list[np.ndarray]:
         """Env indices per process; a persistent env goes to the process that holds it."""
