@@ -44,6 +44,9 @@ def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(
     job_id = jobqueue.enqueue(db, "train", spec)[0].id
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
     env |= {"ROLAH_DATABASE_URL": database_url} if database_url else {}
+    # no live view: its start (a viser child, seconds under load) is not an interruptible
+    # stretch, so a cancel landing there would wait the whole grace; the iteration is
+    env |= {"ROLAH_LIVE_VIEW": "false"}
     cmd = [
         sys.executable,
         "-m",
