@@ -237,8 +237,15 @@ def get_job(job_id: JobId, db: DbDep) -> JobPublic:
 )
 def cancel_job(job_id: JobId, db: DbDep) -> JobPublic:
     """Cancel: a queued job at once, a running one within an iteration. 409 if finished."""
-    try:
+    with cancel_refusals():
         return job_public(jobqueue.request_cancel(db, job_id))
+
+
+@contextlib.contextmanager
+def cancel_refusals() -> Iterator[None]:
+    """No such job or study: 404; all of it already ended: 409."""
+    try:
+        yield
     except jobqueue.JobNotFound as e:
         raise HTTPException(404, detail=str(e)) from e
     except jobqueue.JobFinished as e:

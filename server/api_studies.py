@@ -19,7 +19,16 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
 from server import jobqueue, studies
-from server.api import API, BINARY, MAX_ID, body_hash, errors, mark_replayed, queue_refusals
+from server.api import (
+    API,
+    BINARY,
+    MAX_ID,
+    body_hash,
+    cancel_refusals,
+    errors,
+    mark_replayed,
+    queue_refusals,
+)
 from server.db import Database
 from server.deps import DataRootDep, DbDep, SettingsDep, require_token
 from server.models import Study
@@ -200,12 +209,8 @@ def get_study(study_id: StudyId, db: DbDep) -> StudyPublic:
 )
 def cancel_study(study_id: StudyId, db: DbDep) -> StudyPublic:
     """Cancel every unfinished job of the study. 409 when all have ended."""
-    try:
+    with cancel_refusals():
         study = studies.cancel_study(db, study_id)
-    except jobqueue.JobNotFound as e:
-        raise HTTPException(404, detail=str(e)) from e
-    except jobqueue.JobFinished as e:
-        raise HTTPException(409, detail=str(e)) from e
     return study_public(db, study, with_steps=True)
 
 

@@ -140,11 +140,12 @@ def get_study(db: Database, study_id: int) -> Study:
     return study
 
 
-def study_jobs(db: Database, study: Study) -> list[StudyJob]:
-    """The study's steps with their jobs, in the plan's order."""
+def study_jobs(db: Database, study: Study, steps: list[Step] | None = None) -> list[StudyJob]:
+    """The study's steps (`steps`: already expanded) with their jobs, in the plan's order."""
     with db.read() as s:
         jobs = {j.study_step: j for j in s.scalars(select(Job).where(Job.study_id == study.id))}
-    return [StudyJob(step, jobs[step.id]) for step in study_steps(study) if step.id in jobs]
+    steps = study_steps(study) if steps is None else steps
+    return [StudyJob(step, jobs[step.id]) for step in steps if step.id in jobs]
 
 
 def study_status(study: Study, statuses: list[str]) -> str:

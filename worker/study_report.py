@@ -58,9 +58,8 @@ def refresh_report(db: Database, root: Path, study_id: int) -> dict[str, Any] | 
     folder = study_dir(root, study_id)
     with _locked(folder):
         study = studies.get_study(db, study_id)  # read under the lock: a later writer sees more
-        rows = studies.study_jobs(db, study)
         sd = StudyDir(folder)
-        sd.write_plan(StudySpec.from_dict(study.spec))
+        rows = studies.study_jobs(db, study, sd.write_plan(StudySpec.from_dict(study.spec)))
         succeeded = 0
         for r in rows:
             if r.job.status == JobStatus.succeeded:
@@ -75,6 +74,10 @@ def refresh_report(db: Database, root: Path, study_id: int) -> dict[str, Any] | 
 
 
 def _write_record(db: Database, root: Path, sd: StudyDir, step: Step, job: Job) -> None:
+    """The succeeded step's record, unless it is there for this attempt already."""
+    held = sd.record(step)
+    if held is not None and (held.get("job_id"), held.get("attempt")) == (job.id, job.attempt):
+        return
     wall = (job.finished_at or 0.0) - (job.started_at or 0.0)
     body: dict[str, Any] = {"job_id": job.id, "attempt": job.attempt}
     if step.kind == "train":

@@ -71,7 +71,7 @@ def test_skewed_worker_clocks_lose_and_duplicate_nothing(server, tmp_path):
                 assert not [m for m in _events(c, g["id"]) if "lease expired" in m]
                 items = c.get(f"/api/v1/jobs/{g['id']}/metrics").json()["items"]
                 assert [m["iteration"] for m in items] == [1, 2, 3, 4]
-            assert {w["hostname"] for w in rows} and len({w["pid"] for w in rows}) == 2
+            assert len({w["pid"] for w in rows}) == 2  # two processes, each its row
     finally:
         for w in workers:
             if w.poll() is None:
