@@ -1,7 +1,7 @@
 """The paper's comparison as a study (issue 16's protocol), a thin wrapper of `rolah study`.
 
     python benchmarks/reproduce.py run [--spec studies/paper-table1.json] [--jobs N]
-                                       [--max-steps N]
+                                       [--max-steps N] [--envs E,...] [--seeds S,...]
     python benchmarks/reproduce.py report [--spec ...]
     python benchmarks/reproduce.py report --earlier
 
@@ -38,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="steps run at once")
     run.add_argument("--max-steps", type=int, default=None, metavar="N")
     run.add_argument("--runs", default=str(ROOT / "runs"), help="where checkpoints go")
+    run.add_argument("--envs", metavar="E,...", help="only these envs' steps now")
+    run.add_argument("--seeds", metavar="S,...", help="only these seeds' steps now")
     rep = sub.add_parser("report", help="regenerate the report from the committed results")
     rep.add_argument("--earlier", action="store_true", help="docs/reproduction.md (earlier)")
     for sp in (run, rep):
@@ -58,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         return study(["report", results])
     out = str(Path(args.runs) / name)
     extra = [] if args.max_steps is None else ["--max-steps", str(args.max_steps)]
+    for flag in ("envs", "seeds"):
+        if getattr(args, flag) is not None:
+            extra += [f"--{flag}", getattr(args, flag)]
     return study(
         ["run", args.spec, "--out", out, "--jobs", str(args.jobs), "--export", results, *extra]
     )

@@ -1,6 +1,7 @@
 """`rolah study`: a whole comparison (methods x seeds x envs) from one spec (issue 14).
 
     rolah study run SPEC.json --out DIR [--jobs N]   train, evaluate, cross-validate; resumable
+                    [--envs ENV,...] [--seeds S,...]   (only those steps now; others pending)
     rolah study report DIR                           regenerate DIR/report/ from finished steps
     rolah study export DIR --to RESULTS              the finished steps' results, path-free
     rolah study check SPEC.json                      validate a spec, list its steps
@@ -16,10 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from worker.rl.study.spec import StudyError, StudySpec
+from worker.rl.study.steps import Step
 
 
 def load_spec(parser: argparse.ArgumentParser, path: str) -> StudySpec:
@@ -57,6 +60,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="start at most N pending steps, then stop (a later run goes on)",
+    )
+    run.add_argument(
+        "--envs",
+        metavar="ENV,...",
+        help="run only these envs' steps now (the others stay pending; the plan is whole)",
+    )
+    run.add_argument(
+        "--seeds",
+        metavar="S,...",
+        help="run only these seeds' steps now (e.g. 0,1,2; the others stay pending)",
     )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument(
@@ -103,6 +116,30 @@ def run_submit(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
     return 0 if study["status"] in ("queued", "running", "succeeded") else 1
 
 
+def selection(
+    parser: argparse.ArgumentParser, spec: StudySpec, envs: str | None, seeds: str | None
+) -> Callable[[Step], bool] | None:
+    """The steps --envs and --seeds let run now; each named value must be the spec's."""
+    if envs is None and seeds is None:
+        return None
+    env_ids = set(spec.envs)
+    if envs is not None:
+        env_ids = {e.strip() for e in envs.split(",") if e.strip()}
+        unknown = sorted(env_ids - set(spec.envs))
+        if unknown or not env_ids:
+            parser.error(f"--envs: {', '.join(unknown) or envs!r} not among {spec.envs}")
+    seed_set = set(spec.seeds)
+    if seeds is not None:
+        try:
+            seed_set = {int(x) for x in seeds.split(",") if x.strip()}
+        except ValueError:
+            parser.error(f"--seeds: {seeds!r} is not a comma-separated list of integers")
+        unknown_seeds = sorted(seed_set - set(spec.seeds))
+        if unknown_seeds or not seed_set:
+            parser.error(f"--seeds: {unknown_seeds or seeds!r} not among {spec.seeds}")
+    return lambda s: s.env_id in env_ids and s.seed in seed_set
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -146,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--jobs: must be at least 1")
     if args.max_steps is not None and args.max_steps < 0:
         parser.error("--max-steps: must be at least 0")
+    select = selection(parser, spec, args.envs, args.seeds)
     on_finished = None
     if args.export:
         from worker.rl.study.export import export_study
@@ -161,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
             max_steps=args.max_steps,
             progress=not args.no_progress,
             on_finished=on_finished,
+            select=select,
         )
     except StepError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -302,10 +302,13 @@ def run_study(
     progress: bool = True,
     report: bool = True,
     on_finished: Callable[[Step], None] | None = None,
+    select: Callable[[Step], bool] | None = None,
 ) -> Outcome:
     """Run every pending step of the study in DIR, dependencies first, `jobs` at once;
     `max_steps` stops after starting that many (a test's interruption, or a sitting's
-    share). The report is regenerated after each finished evaluation."""
+    share); `select` runs only the steps it accepts (a sitting's envs and seeds: the
+    others stay pending, and the plan is the whole study's). The report is regenerated
+    after each finished evaluation."""
     from tqdm import tqdm
 
     sd = StudyDir(out)
@@ -314,6 +317,8 @@ def run_study(
     sd.write_plan(spec)  # after that check: a refused spec leaves the directory's plan
     outcome = Outcome(total=len(steps), already=len(done))
     pending = [s for s in steps if s.id not in done]
+    skipped = [s for s in pending if select is not None and not select(s)]
+    pending = [s for s in pending if s not in skipped]
     bar = tqdm(total=len(steps), initial=len(done), disable=not progress, unit="step")
     bar.set_description_str(f"study {spec.name}")
     run_one = _run_here if jobs == 1 else _run_in_subprocess
@@ -350,7 +355,7 @@ def run_study(
                 if report and step.kind != "train":
                     write_study_report(sd.root)
     bar.close()
-    outcome.pending = [s.id for s in pending]
+    outcome.pending = [s.id for s in pending + skipped]
     return outcome
 
 
