@@ -4,6 +4,7 @@
                     [--envs ENV,...] [--seeds S,...]   (only those steps now; others pending)
     rolah study report DIR                           regenerate DIR/report/ from finished steps
     rolah study export DIR --to RESULTS              the finished steps' results, path-free
+    rolah study carry DIR --to RESULTS               + the checkpoints a later sitting needs
     rolah study check SPEC.json                      validate a spec, list its steps
     rolah study submit SPEC.json --server URL [--wait]   queue it on a server's workers
 
@@ -71,6 +72,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S,...",
         help="run only these seeds' steps now (e.g. 0,1,2; the others stay pending)",
     )
+    run.add_argument(
+        "--from",
+        dest="seed_from",
+        metavar="RESULTS",
+        help="first copy in what RESULTS (an export, with carried checkpoints) holds and "
+        "DIR lacks: a sitting on a new machine goes on where the last one stopped",
+    )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument(
         "--export",
@@ -80,6 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
     export = sub.add_parser("export", help="copy the finished steps' results, path-free")
     export.add_argument("dir", metavar="DIR")
     export.add_argument("--to", required=True, metavar="RESULTS", help="where to (committable)")
+    carry = sub.add_parser(
+        "carry",
+        help="export, plus the checkpoints a later sitting needs (worker/rl/study/carry.py)",
+    )
+    carry.add_argument("dir", metavar="DIR")
+    carry.add_argument("--to", required=True, metavar="RESULTS", help="where to (committable)")
     report = sub.add_parser("report", help="regenerate DIR/report/ from the finished steps")
     report.add_argument("dir", metavar="DIR")
     check = sub.add_parser("check", help="validate a spec and list its steps")
@@ -168,6 +182,17 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"DIR: {exc}")
         print(f"exported {len(done)} steps to {args.to}")
         return 0
+    if args.command == "carry":
+        from worker.rl.study.carry import carry_checkpoints
+        from worker.rl.study.export import export_study
+
+        try:
+            done = export_study(args.dir, args.to)
+            carried = carry_checkpoints(args.dir, args.to)
+        except StepError as exc:
+            parser.error(f"DIR: {exc}")
+        print(f"exported {len(done)} steps, carried {len(carried)} checkpoints to {args.to}")
+        return 0
     if args.command == "report":
         try:
             rep = write_study_report(args.dir)
@@ -184,6 +209,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_steps is not None and args.max_steps < 0:
         parser.error("--max-steps: must be at least 0")
     select = selection(parser, spec, args.envs, args.seeds)
+    if args.seed_from:
+        from worker.rl.study.carry import seed_study
+
+        if not Path(args.seed_from, "steps.json").is_file():
+            parser.error(f"--from: {args.seed_from} is not a study export (no steps.json)")
+        print(f"copied {seed_study(args.seed_from, args.out)} files from {args.seed_from}")
     on_finished = None
     if args.export:
         from worker.rl.study.export import export_study

@@ -62,7 +62,7 @@ from worker.rl.batches import (
     subsample,
     torch_threads,
 )
-from worker.rl.checkpoint import build_policy, load_checkpoint, save_checkpoint
+from worker.rl.checkpoint import CheckpointError, build_policy, load_checkpoint, save_checkpoint
 from worker.rl.config import TrainConfig
 from worker.rl.envs import ENV_SPECS, Task
 from worker.rl.estimators import (
@@ -567,6 +567,8 @@ class HerdTrainer:
     @classmethod
     def from_checkpoint(cls, path: str, *, num_procs: int | None = None) -> HerdTrainer:
         archive = load_checkpoint(path)
+        if archive.get("slim"):
+            raise CheckpointError(f"{path}: a slimmed checkpoint (evaluation only) cannot resume")
         if _before_member_draws(archive):  # rap ran on fixed slots then: go on so
             archive["config"] = dataclasses.replace(archive["config"], rap_batch="slots")
         trainer = cls(archive["config"], num_procs=num_procs)

@@ -1,0 +1,110 @@
+"""A study carried from one machine to the next through its committed results: slimmed
+final checkpoints for pending evaluations, whole ones for half-trained runs
+(worker/rl/study/carry.py), real runs throughout."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from worker.rl.checkpoint import CheckpointError, load_agent, load_herd
+from worker.rl.cli_study import main as study_main
+from worker.rl.study.export import relative_paths
+from worker.rl.study.local import StudyDir, run_study
+from worker.rl.study.spec import StudySpec
+from worker.rl.trainer import HerdTrainer
+
+ROOT = Path(__file__).resolve().parents[2]
+SMOKE = json.loads((ROOT / "studies" / "smoke.json").read_text())
+SPEC: dict[str, Any] = {
+    **SMOKE,
+    "name": "carry",
+    "seeds": [0],
+    "train": {**SMOKE["train"], "iterations": 2, "checkpoint_interval": 1},
+    "evaluate": {
+        "grid": "none",
+        "episodes": 2,
+        "noise": 0.1,
+        "random_adversary": True,
+        "worst_adversary_seeds": 0,
+        "horizon": 50,
+    },
+    "cross_validation": {"evaluate": {"episodes": 1}},
+}
+RARL, ROLAH = "train/Hopper-v5/rarl/seed0", "train/Hopper-v5/rolah/seed0"
+
+
+def _interrupted_first_machine(tmp_path: Path) -> StudyDir:
+    """rarl trained; rolah stopped after its first iteration (its checkpoint 1 kept)."""
+    spec = StudySpec.from_dict(SPEC)
+    first = StudyDir(tmp_path / "first")
+    run_study(spec, first.root, max_steps=2, progress=False)
+    steps = {s.id: s for s in first.load_steps()}
+    first.record_path(steps[ROLAH]).unlink()
+    (first.run_dir("Hopper-v5", "rolah", 0) / "checkpoints" / "iter-000002.pt").unlink()
+    return first
+
+
+def _carry(first: StudyDir, results: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    assert study_main(["carry", str(first.root), "--to", str(results)]) == 0
+    return capsys.readouterr().out
+
+
+def test_a_study_goes_on_on_a_new_machine_from_its_carried_results(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    first, results = _interrupted_first_machine(tmp_path), tmp_path / "results"
+    assert "exported 1 steps, carried 2 checkpoints" in _carry(first, results, capsys)
+    rarl_final = "runs/Hopper-v5/rarl-seed0/checkpoints/iter-000002.pt"
+    rolah_latest = "runs/Hopper-v5/rolah-seed0/checkpoints/iter-000001.pt"
+    carried = sorted(p.relative_to(results).as_posix() for p in results.rglob("*.pt"))
+    assert carried == [rarl_final, rolah_latest]
+    whole = (first.root / rarl_final).stat().st_size
+    assert (results / rarl_final).stat().st_size < 0.6 * whole  # no value nets, no Adam
+    # the slimmed checkpoint acts as the whole one, and cannot resume training
+    a, b = load_agent(first.root / rarl_final), load_agent(results / rarl_final)
+    obs = a.normalizer.mean + 0.5
+    assert (a.act(obs) == b.act(obs)).all()
+    herd_a, herd_b = load_herd(first.root / rarl_final), load_herd(results / rarl_final)
+    for p, q in zip(herd_a, herd_b, strict=True):
+        for x, y in zip(p.state_dict().values(), q.state_dict().values(), strict=True):
+            assert (x == y).all()
+    with pytest.raises(CheckpointError, match="slimmed"):
+        HerdTrainer.from_checkpoint(str(results / rarl_final))
+    # a new machine: nothing but the results
+    second = tmp_path / "second"
+    spec_path = tmp_path / "carry.json"
+    spec_path.write_text(json.dumps(SPEC))
+    args = ["run", str(spec_path), "--out", str(second), "--from", str(results)]
+    assert study_main([*args, "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "6/6 steps done (5 run now, 1 already done); all done" in out
+    sd = StudyDir(second)
+    steps = {s.id: s for s in sd.load_steps()}
+    rolah = sd.record(steps[ROLAH])
+    assert rolah is not None and rolah["resumed_from_iteration"] == 1
+    # the same evaluation of rarl from the whole checkpoint on the first machine (paths aside)
+    run_study(StudySpec.from_dict(SPEC), first.root, progress=False)
+    rarl_eval = "evaluations/Hopper-v5/rarl-seed0/results.json"
+    here = json.loads((sd.root / rarl_eval).read_text())["disturbances"]
+    there = json.loads((first.root / rarl_eval).read_text())["disturbances"]
+    assert relative_paths(here, sd.root.resolve()) == relative_paths(there, first.root.resolve())
+    # every evaluation done: carrying again removes the carried checkpoints
+    _carry(sd, results, capsys)
+    assert not list(results.rglob("*.pt"))
+    assert len(list((results / "steps").glob("*.json"))) == 6
+
+
+def test_from_needs_an_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec_path = tmp_path / "carry.json"
+    spec_path.write_text(json.dumps(SPEC))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit):
+        study_main(
+            ["run", str(spec_path), "--out", str(tmp_path / "o"), "--from", str(tmp_path / "empty")]
+        )
+    assert "--from" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

@@ -1,0 +1,116 @@
+"""Carry a study from one machine to the next through the committed results.
+
+    rolah study carry DIR --to RESULTS     after a sitting: what the next one needs
+    rolah study run SPEC --out DIR --from RESULTS   before one: start from it
+
+An export (worker/rl/study/export.py) holds finished steps' results but no checkpoints, so
+a sitting on a machine that keeps nothing but the repository could not evaluate a run
+trained by the sitting before, nor go on with a half-trained one. `carry_checkpoints`
+adds to RESULTS, at the run's own path (runs/ENV/RUN/checkpoints/iter-N.pt):
+
+- for a finished train step whose evaluations are not all finished, its final checkpoint
+  slimmed to what an evaluation reads (`slim_checkpoint`: the agent, its normalizer, the
+  herd; about a quarter of the whole);
+- for an unfinished train step, its newest checkpoint whole (resumable), with the run's
+  config.json and metrics.jsonl;
+
+and removes a carried checkpoint no step needs any more. `seed_study` copies into DIR what
+RESULTS holds and DIR lacks (records, run files, evaluations, carried checkpoints): the
+runner then skips the finished steps and resumes the rest from those checkpoints.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from worker.rl.checkpoint import atomic_save
+from worker.rl.run_dir import latest_checkpoint_file
+from worker.rl.study.export import RUN_FILES
+from worker.rl.study.local import StudyDir
+from worker.rl.study.steps import Step
+
+EVALUATION_KEYS = (
+    "format",
+    "version",
+    "system",
+    "config",
+    "iteration",
+    "env_steps",
+    "agent_steps",
+    "elapsed_s",
+    "agent",
+    "normalizer",
+    "herd",
+    "hazard_priors",
+)
+"""A checkpoint's entries an evaluation reads (worker/rl/checkpoint.py load_agent,
+load_herd); a slimmed checkpoint has these only and cannot resume training."""
+
+
+def slim_checkpoint(src: Path, dst: Path) -> None:
+    """Write `src` with only EVALUATION_KEYS (and `slim`: True) to `dst`, atomically."""
+    import torch
+
+    archive = torch.load(src, map_location="cpu", weights_only=True)
+    atomic_save(dst, {**{k: archive[k] for k in EVALUATION_KEYS if k in archive}, "slim": True})
+
+
+def needed_checkpoints(sd: StudyDir, steps: list[Step]) -> dict[Path, bool]:
+    """Relative path -> slim? of each checkpoint a later sitting needs from `sd`."""
+    finished = {s.id for s in steps if sd.finished(s)}
+    waiting = {n for s in steps if s.id not in finished for n in s.needs}
+    out: dict[Path, bool] = {}
+    for s in steps:
+        if s.kind != "train":
+            continue
+        run = sd.run_dir(s.env_id, s.method, s.seed)
+        if s.id in finished:
+            if s.id in waiting:
+                out[sd.final_checkpoint(s).relative_to(sd.root)] = True
+            continue
+        latest = latest_checkpoint_file(run)
+        if latest is not None:
+            out[latest.relative_to(sd.root)] = False
+    return out
+
+
+def carry_checkpoints(src: str | Path, dst: str | Path) -> list[str]:
+    """Bring RESULTS' carried checkpoints up to date with DIR; returns the paths written."""
+    source, target = StudyDir(src), StudyDir(dst)
+    steps = source.load_steps()
+    needed = needed_checkpoints(source, steps)
+    written = []
+    for rel, slim in sorted(needed.items()):
+        out = target.root / rel
+        if out.is_file():
+            continue
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if slim:
+            slim_checkpoint(source.root / rel, out)
+        else:
+            shutil.copyfile(source.root / rel, out)
+            for name in RUN_FILES:
+                shutil.copyfile(source.root / rel.parents[1] / name, out.parents[1] / name)
+        written.append(rel.as_posix())
+    for old in sorted(target.root.glob("runs/*/*/checkpoints/*.pt")):
+        if old.relative_to(target.root) not in needed:
+            old.unlink()
+    return written
+
+
+def seed_study(results: str | Path, out: str | Path) -> int:
+    """Copy into DIR each file of RESULTS that DIR lacks; returns how many. RESULTS' report
+    and DIR's own files are left alone."""
+    src, dst = Path(results), Path(out)
+    if not (src / "steps.json").is_file():
+        return 0
+    copied = 0
+    for path in sorted(src.rglob("*")):
+        rel = path.relative_to(src)
+        if not path.is_file() or rel.parts[0] == "report" or (dst / rel).exists():
+            continue
+        (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, dst / rel)
+        copied += 1
+    return copied
