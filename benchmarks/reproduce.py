@@ -2,22 +2,26 @@
 
     python benchmarks/reproduce.py run [--spec studies/paper-table1.json] [--jobs N]
                                        [--max-steps N] [--envs E,...] [--seeds S,...]
-    python benchmarks/reproduce.py report [--spec ...]
+    python benchmarks/reproduce.py report [--results DIR] [--page FILE]
+    python benchmarks/reproduce.py report --spec SPEC [--results DIR]
     python benchmarks/reproduce.py report --earlier
 
 `run` is `rolah study run SPEC --out runs/NAME --export docs/reproduction/NAME`: every step
 (train, evaluate, cross-validate) resumes after any interruption, and each finished step's
 results are exported, path-free and without checkpoints, to docs/reproduction/NAME/ (to
-commit as they land; worker/rl/study/export.py). `report` regenerates
-docs/reproduction/NAME/report/ (report.md, report.json, the figures) from those committed
-files alone: `rolah study report docs/reproduction/NAME`. `report --earlier` regenerates
-docs/reproduction.md from the earlier, smaller protocol's committed results
-(benchmarks/reproduction_report.py).
+commit as they land; worker/rl/study/export.py). `report` regenerates, from those committed
+files alone, the report of each exported paper study (docs/reproduction/paper-table1/ and
+docs/reproduction/paper-table1-torso/: report/report.md, report.json, the figures, as
+`rolah study report DIR`), then docs/reproduction.md, the paper-settings page
+(benchmarks/paper_page.py). `report --spec SPEC` regenerates that one study's report only.
+`report --earlier` regenerates docs/reproduction-earlier.md from the earlier, smaller
+protocol's committed results (benchmarks/reproduction_report.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -25,10 +29,27 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = ROOT / "studies" / "paper-table1.json"
+PAGE = ROOT / "docs" / "reproduction.md"
 
 
 def _name(spec: Path) -> str:
     return str(json.loads(spec.read_text())["name"])
+
+
+def paper_report(results: Path, page: Path) -> int:
+    """Each exported paper study's report (from ROOT, so report.md names the directory
+    relative to it), then the paper-settings page."""
+    from benchmarks.paper_page import STUDIES, write_page
+    from worker.rl.cli_study import main as study
+
+    results, page = results.resolve(), page.resolve()
+    with contextlib.chdir(ROOT):
+        for name in STUDIES:
+            if (results / name / "steps.json").is_file():
+                study(["report", os.path.relpath(results / name)])
+    write_page(results, page, {name: ROOT / "studies" / f"{name}.json" for name in STUDIES})
+    print(f"wrote {page}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,9 +62,13 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--envs", metavar="E,...", help="only these envs' steps now")
     run.add_argument("--seeds", metavar="S,...", help="only these seeds' steps now")
     rep = sub.add_parser("report", help="regenerate the report from the committed results")
-    rep.add_argument("--earlier", action="store_true", help="docs/reproduction.md (earlier)")
+    rep.add_argument(
+        "--earlier", action="store_true", help="docs/reproduction-earlier.md (earlier protocol)"
+    )
+    rep.add_argument("--page", default=str(PAGE), help="where the paper-settings page goes")
+    run.add_argument("--spec", default=str(SPEC), help="the study spec")
+    rep.add_argument("--spec", default=None, help="report this study only (no page)")
     for sp in (run, rep):
-        sp.add_argument("--spec", default=str(SPEC), help="the study spec")
         sp.add_argument("--results", default=str(ROOT / "docs" / "reproduction"))
     args = p.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -52,8 +77,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "report" and args.earlier:
         from benchmarks.reproduction_report import write_report
 
-        write_report(Path(args.results), ROOT / "docs" / "reproduction.md")
+        write_report(Path(args.results), ROOT / "docs" / "reproduction-earlier.md")
         return 0
+    if args.command == "report" and args.spec is None:
+        return paper_report(Path(args.results), Path(args.page))
     name = _name(Path(args.spec))
     results = os.path.relpath(Path(args.results) / name)
     if args.command == "report":
