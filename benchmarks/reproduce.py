@@ -2,6 +2,7 @@
 
     python benchmarks/reproduce.py run [--spec studies/paper-table1.json] [--jobs N]
                                        [--max-steps N] [--envs E,...] [--seeds S,...]
+    python benchmarks/reproduce.py carry [--spec ...]      (before a sitting ends)
     python benchmarks/reproduce.py report [--results DIR] [--page FILE]
     python benchmarks/reproduce.py report --spec SPEC [--results DIR]
     python benchmarks/reproduce.py report --earlier
@@ -9,7 +10,11 @@
 `run` is `rolah study run SPEC --out runs/NAME --export docs/reproduction/NAME`: every step
 (train, evaluate, cross-validate) resumes after any interruption, and each finished step's
 results are exported, path-free and without checkpoints, to docs/reproduction/NAME/ (to
-commit as they land; worker/rl/study/export.py). `report` regenerates, from those committed
+commit as they land; worker/rl/study/export.py). A machine keeps only the repository
+between sittings, so before one ends, `carry` (`rolah study carry`) adds the checkpoints
+the next sitting needs (slimmed final ones for pending evaluations, whole ones of
+half-trained runs; worker/rl/study/carry.py), and `run` starts from the committed export
+(`rolah study run --from`). `report` regenerates, from those committed
 files alone, the report of each exported paper study (docs/reproduction/paper-table1/ and
 docs/reproduction/paper-table1-torso/: report/report.md, report.json, the figures, as
 `rolah study report DIR`), then docs/reproduction.md, the paper-settings page
@@ -61,14 +66,17 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--runs", default=str(ROOT / "runs"), help="where checkpoints go")
     run.add_argument("--envs", metavar="E,...", help="only these envs' steps now")
     run.add_argument("--seeds", metavar="S,...", help="only these seeds' steps now")
+    carry = sub.add_parser("carry", help="export, plus the checkpoints the next sitting needs")
+    carry.add_argument("--runs", default=str(ROOT / "runs"), help="where checkpoints went")
     rep = sub.add_parser("report", help="regenerate the report from the committed results")
     rep.add_argument(
         "--earlier", action="store_true", help="docs/reproduction-earlier.md (earlier protocol)"
     )
     rep.add_argument("--page", default=str(PAGE), help="where the paper-settings page goes")
-    run.add_argument("--spec", default=str(SPEC), help="the study spec")
+    for sp in (run, carry):
+        sp.add_argument("--spec", default=str(SPEC), help="the study spec")
     rep.add_argument("--spec", default=None, help="report this study only (no page)")
-    for sp in (run, rep):
+    for sp in (run, carry, rep):
         sp.add_argument("--results", default=str(ROOT / "docs" / "reproduction"))
     args = p.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -86,10 +94,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "report":
         return study(["report", results])
     out = str(Path(args.runs) / name)
+    if args.command == "carry":
+        return study(["carry", out, "--to", results])
     extra = [] if args.max_steps is None else ["--max-steps", str(args.max_steps)]
     for flag in ("envs", "seeds"):
         if getattr(args, flag) is not None:
             extra += [f"--{flag}", getattr(args, flag)]
+    if Path(results, "steps.json").is_file():  # a new machine goes on from the committed
+        extra += ["--from", results]
     return study(
         ["run", args.spec, "--out", out, "--jobs", str(args.jobs), "--export", results, *extra]
     )

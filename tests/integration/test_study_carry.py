@@ -108,3 +108,33 @@ def test_from_needs_an_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]
         )
     assert "--from" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_reproduce_py_carries_and_a_new_machine_goes_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`reproduce.py carry` after a sitting, then `run` with another --runs (a machine that
+    kept only the committed results) starts from them: the finished train is not redone."""
+    from benchmarks.reproduce import main as reproduce
+
+    spec = tmp_path / "carry.json"
+    spec.write_text(json.dumps(SPEC))
+    monkeypatch.chdir(tmp_path)
+    common = ["--spec", str(spec), "--results", str(tmp_path / "committed")]
+    first = ["--runs", str(tmp_path / "first"), "--jobs", "1"]
+    assert reproduce(["run", *common, *first, "--max-steps", "1"]) == 0
+    assert reproduce(["carry", *common, "--runs", str(tmp_path / "first")]) == 0
+    assert "carried 1 checkpoints" in capsys.readouterr().out
+    assert reproduce(["run", *common, "--runs", str(tmp_path / "second"), "--jobs", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "copied" in out and "6/6 steps done (5 run now, 1 already done)" in out
+    assert not (
+        tmp_path
+        / "second"
+        / "carry"
+        / "runs"
+        / "Hopper-v5"
+        / "rarl-seed0"
+        / "checkpoints"
+        / "iter-000001.pt"
+    ).exists()
