@@ -217,3 +217,11 @@ def test_with_no_export_the_page_says_nothing_is_finished_or_measured(tmp_path: 
     assert _line(page, f"| {MAIN} | HalfCheetah-v5 |").endswith(
         "| 0/260 | >= 2 complete seeds | not yet |"
     )
+
+
+def test_the_committed_page_is_the_committed_results_page() -> None:
+    """docs/reproduction.md as committed is what `reproduce.py report` makes of the committed
+    exports: a results commit without its regenerated page fails here."""
+    results, page = ROOT / "docs" / "reproduction", ROOT / "docs" / "reproduction.md"
+    specs = {name: ROOT / "studies" / f"{name}.json" for name in (MAIN, TORSO)}
+    assert build_page(results, page, specs) == page.read_text()
