@@ -78,6 +78,18 @@ class Study:
     def done(self, steps: Iterable[Step]) -> list[Step]:
         return [s for s in steps if s.id in self.records]
 
+    def iteration_times(self, step: Step) -> list[float]:
+        """A train step's per-iteration wall times from its run's metrics.jsonl (every
+        sitting's; the record's wall_time_s counts the last sitting only)."""
+        path = self.root / "runs" / step.env_id / step.run_name / "metrics.jsonl"
+        lines = path.read_text().splitlines() if path.is_file() else []
+        return [float(json.loads(ln)["wall_time_s"]) for ln in lines if ln.strip()]
+
+    def wall_s(self, step: Step) -> float:
+        """A finished step's wall time: a train step's iterations summed, else its record's."""
+        times = self.iteration_times(step) if step.kind == "train" else []
+        return float(sum(times)) if times else float(self.records[step.id]["wall_time_s"])
+
 
 def load_study(root: Path, spec_file: Path) -> Study:
     """The export at `root`: its spec, plan, finished records, report and evaluations;
@@ -339,7 +351,12 @@ def coverage(studies: list[Study]) -> list[str]:
 
 def _walls(study: Study, env: str, method: str, kind: str) -> list[float]:
     steps = [s for s in study.env_steps(env) if s.method == method and s.kind == kind]
-    return [float(study.records[s.id]["wall_time_s"]) for s in study.done(steps)]
+    return [study.wall_s(s) for s in study.done(steps)]
+
+
+def _median_iteration(study: Study, env: str, method: str) -> list[float]:
+    steps = [s for s in study.env_steps(env) if s.method == method and s.kind == "train"]
+    return [float(np.median(t)) for s in study.done(steps) if (t := study.iteration_times(s))]
 
 
 def _train_field(study: Study, env: str, method: str, key: str) -> list[float]:
@@ -359,6 +376,7 @@ def cost_row(study: Study, env: str, method: str) -> list[str] | None:
         env,
         METHOD_LABELS.get(method, method),
         _mean_n(walls["train"], 60),
+        _mean_n(_median_iteration(study, env, method)),
         _mean_n(env_steps, 1e6),
         _mean_n(agent_steps, 1e6),
         _mean_n(walls["evaluate"], 60),
@@ -370,7 +388,7 @@ def seed_cost_s(study: Study, env: str) -> tuple[float, int] | None:
     """The mean over complete seeds of the sum of their steps' wall times (core-seconds:
     each step ran on one core), and how many seeds; None before a seed is complete."""
     sums = [
-        sum(float(study.records[s.id]["wall_time_s"]) for s in study.env_steps(env, seed))
+        sum(study.wall_s(s) for s in study.env_steps(env, seed))
         for seed in coverage_of(study, env).complete
     ]
     return (float(np.mean(sums)), len(sums)) if sums else None
@@ -422,16 +440,19 @@ def cost(studies: list[Study]) -> list[str]:
         for m in _method_order(study.spec.methods)
         if (row := cost_row(study, env, m)) is not None
     ]
-    head = ["study", "env", "method", "train wall (min)", "env steps per run (M)"]
+    head = ["study", "env", "method", "train wall (min)", "median iteration (s)"]
+    head += ["env steps per run (M)"]
     head += ["agent steps per run (M)", "evaluation wall per step (min)"]
     main = studies[0]
     hopper = seed_cost_s(main, "Hopper-v5") if "Hopper-v5" in main.spec.envs else None
     return lines + [
-        f"From the step records (steps/<id>.json `wall_time_s`; train steps' `env_steps` "
-        f"and `agent_steps`): means over the finished steps, (n = steps). Steps ran {JOBS} "
-        f"at a time on a {JOBS}-core machine, one core each (`--jobs {JOBS}`), so a step's "
-        "wall time is its cost in core time. A resumed train step's record counts its last "
-        "sitting only.",
+        "From the exports: a train step's wall time is the sum of its iterations' "
+        "(metrics.jsonl `wall_time_s`, every sitting's), its median iteration beside (what "
+        "a busy spell of the machine moves least); an evaluation's is its record's "
+        "(steps/<id>.json `wall_time_s`); env and agent steps are the train records'. "
+        f"Means over the finished steps (n = steps). Steps ran {JOBS} at a time on a "
+        f"{JOBS}-core machine, one core each (`--jobs {JOBS}`), so a step's wall time is "
+        "its cost in core time.",
         "",
         *_table([*head, "cross-validation wall per step (min)"], rows),
         "",

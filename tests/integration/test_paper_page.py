@@ -171,19 +171,32 @@ def test_coverage_counts_seeds_against_the_targets(
     assert _line(_page(tree), hopper.replace(">= 3", ">= 2")).endswith("| met |")
 
 
+def _iterations(tree: Path, record: dict[str, Any]) -> list[float]:
+    path = tree / "docs/reproduction" / MAIN / record["run_dir"] / "metrics.jsonl"
+    return [json.loads(ln)["wall_time_s"] for ln in path.read_text().splitlines() if ln]
+
+
+def _wall(tree: Path, record: dict[str, Any]) -> float:
+    """A train step's iterations summed (every sitting's), another step's record."""
+    if record["kind"] == "train":
+        return float(sum(_iterations(tree, record)))
+    return float(record["wall_time_s"])
+
+
 def test_the_cost_is_the_step_records_means(tree: Path) -> None:
     page = _page(tree)
     cost = _between(page, "## Cost (measured)", "## Results per env")
     trains = _records(tree, "train")
     for method, label in (("rarl", "RARL (1 adv)"), ("rolah", "ROLAH")):
-        walls = [r["wall_time_s"] for r in trains if f"/{method}/" in r["id"]]
-        minutes = f"{_num(float(np.mean(walls)) / 60)} (n={len(walls)})"
-        assert f"| {MAIN} | Hopper-v5 | {label} | {minutes} |" in cost
+        runs = [r for r in trains if f"/{method}/" in r["id"]]
+        minutes = f"{_num(float(np.mean([_wall(tree, r) for r in runs])) / 60)} (n={len(runs)})"
+        median = float(np.mean([np.median(_iterations(tree, r)) for r in runs]))
+        assert f"| {MAIN} | Hopper-v5 | {label} | {minutes} | {_num(median)} (n=" in cost
     assert "n=3" in _line(cost, f"| {MAIN} | Hopper-v5 | RARL")  # seed 2's train is done
     records = [
         json.loads(p.read_text()) for p in (tree / "docs/reproduction" / MAIN).glob("steps/*")
     ]
-    per_seed = [sum(r["wall_time_s"] for r in records if f"/seed{s}" in r["id"]) for s in (0, 1)]
+    per_seed = [sum(_wall(tree, r) for r in records if f"/seed{s}" in r["id"]) for s in (0, 1)]
     hours = _num(float(np.mean(per_seed)) / 3600)
     line = _line(cost, f"- {MAIN}, Hopper-v5:")
     assert f"one complete seed cost {hours} core-hours (mean over 2 complete seeds)" in line
