@@ -207,6 +207,22 @@ def numbers(results: dict[str, Any]) -> dict[str, Any]:
     return {"disturbances": d, "grid": results["grid"]}
 
 
+def assert_close(a: Any, b: Any, rtol: float = 1e-6) -> None:
+    """Equal structure and non-numbers; numbers within rtol (relative) of each other."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys()
+        for k in a:
+            assert_close(a[k], b[k], rtol)
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            assert_close(x, y, rtol)
+    elif isinstance(a, float) and not isinstance(a, bool):
+        assert a == pytest.approx(b, rel=rtol, abs=1e-9)
+    else:
+        assert a == b
+
+
 def test_a_rolah_agent_as_torchscript_gives_its_checkpoints_numbers(
     rolah_checkpoint: str, tmp_path: Path
 ) -> None:
@@ -217,10 +233,13 @@ def test_a_rolah_agent_as_torchscript_gives_its_checkpoints_numbers(
     ours = evaluate_policy(policy, str(tmp_path / "agent.pt"), spec, str(tmp_path / "outside"))
     theirs = evaluate_checkpoint(rolah_checkpoint, spec, str(tmp_path / "checkpoint"))
     # the tiny run's config is the env's default but for the horizon it trained with, and the
-    # worst adversary's network (the config's hidden sizes): compare what both share
+    # worst adversary's network (the config's hidden sizes): compare what both share. Not
+    # bit for bit: the traced module's addmm and tanh differ from eager's in the last bits
+    # on some CPUs (an AVX-512 EPYC), the same graph and inputs notwithstanding
     for name in ("none", "action_noise", "random_adversary", "cross_herd"):
-        assert numbers(ours)["disturbances"][name] == numbers(theirs)["disturbances"][name]
-    assert ours["grid"]["returns"] == theirs["grid"]["returns"]
+        a, b = numbers(ours)["disturbances"][name], numbers(theirs)["disturbances"][name]
+        assert_close(a, b)
+    assert_close(ours["grid"]["returns"], theirs["grid"]["returns"])
     assert ours["method"] == "torchscript" and ours["policy"]["format"] == "torchscript"
     assert ours["disturbances"]["cross_herd"]["herd_size"] == 2
     assert len(ours["disturbances"]["worst_adversary"]["seed_returns"]) == 1

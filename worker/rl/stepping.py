@@ -35,6 +35,7 @@ from worker.rl.trajectories import (
     RANDOM_ADVERSARY,
     CollectRequest,
     HerdWeights,
+    RawPolicy,
     Rollout,
 )
 
@@ -57,11 +58,56 @@ class _Torchified:
         self.agent_fn = w.agent_fn
 
 
+ROW_BLOCK = 4
+"""Every policy product here has a multiple of this many rows (padded with zero rows,
+then cut): MKL's sgemm computes a product's rows in blocks of 4 and its 1 to 3 leftover
+rows with other kernels (seen on an AVX-512 machine), so without the padding an env's
+action would depend, in its last bits, on where it falls in its product (a grid cell
+against the nominal run, one adversary scored alone against its herd). Padded, addmm and
+baddbmm give each row the same bits whatever rows share its product
+(tests/unit/test_stepping.py)."""
+
+
+def padded_rows(x: torch.Tensor, dim: int = 0) -> torch.Tensor:
+    """`x` with zero rows appended along `dim` up to a multiple of ROW_BLOCK."""
+    n = x.shape[dim]
+    extra = -n % ROW_BLOCK
+    if not extra:
+        return x
+    shape = list(x.shape)
+    shape[dim] = extra
+    return torch.cat([x, x.new_zeros(shape)], dim)
+
+
 def _agent_mean(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
+    n, x = len(x), padded_rows(x)
     for W, b in layers[:-1]:
         x = torch.tanh(torch.addmm(b, x, W))
     W, b = layers[-1]
-    return torch.addmm(b, x, W)
+    return torch.addmm(b, x, W)[:n]
+
+
+def _outside_mean(policy: RawPolicy, obs: np.ndarray) -> np.ndarray:
+    """An outside agent's mean actions, its batch padded as ours (ROW_BLOCK)."""
+    n = len(obs)
+    if not n % ROW_BLOCK:
+        return np.asarray(policy.act_raw(obs))
+    pad = np.zeros((-n % ROW_BLOCK, obs.shape[1]), obs.dtype)
+    return np.asarray(policy.act_raw(np.concatenate([obs, pad])))[:n]
+
+
+def _layers_mean(
+    layers: list[tuple[torch.Tensor, torch.Tensor]], h: torch.Tensor, batched: bool
+) -> torch.Tensor:
+    """A tanh MLP on (rows, in), or on (groups, rows, in) with stacked weights."""
+    rows = h.shape[1] if batched else h.shape[0]
+    h = padded_rows(h, 1 if batched else 0)
+    mm = torch.baddbmm if batched else torch.addmm
+    for W, b in layers[:-1]:
+        h = torch.tanh(mm(b, h, W))
+    W, b = layers[-1]
+    out = mm(b, h, W)
+    return out[:, :rows] if batched else out[:rows]
 
 
 class _HerdForward:
@@ -106,17 +152,12 @@ class _HerdForward:
         if self.stacked:
             lo, c, g = int(self.index[0][0]), len(self.index[0]), len(self.groups)
             h = x[lo : lo + c * g].reshape(g, c, -1)
-            for W, b in self.layers[:-1]:
-                h = torch.tanh(torch.baddbmm(b, h, W))
-            W, b = self.layers[-1]
-            full[lo : lo + c * g] = torch.baddbmm(b, h, W).reshape(c * g, -1).numpy()
+            out = _layers_mean(self.layers, h, batched=True)
+            full[lo : lo + c * g] = out.reshape(c * g, -1).numpy()
             return full
         for g, ix in enumerate(self.index):
-            h = x[torch.from_numpy(ix)]
-            for W, b in self.layers[:-1]:
-                h = torch.tanh(torch.addmm(b[g, 0], h, W[g]))
-            W, b = self.layers[-1]
-            full[ix] = torch.addmm(b[g, 0], h, W[g]).numpy()
+            group = [(W[g], b[g, 0]) for W, b in self.layers]
+            full[ix] = _layers_mean(group, x[torch.from_numpy(ix)], batched=False).numpy()
         return full
 
     def _drawn(self, x: torch.Tensor, members: np.ndarray) -> np.ndarray:
@@ -128,10 +169,7 @@ class _HerdForward:
         who, where = torch.from_numpy(members.astype(np.int64)), torch.from_numpy(place)
         h = x.new_zeros((self.m, int(counts.max()), x.shape[1]))
         h[who, where] = x
-        for W, b in self.all_layers[:-1]:
-            h = torch.tanh(torch.baddbmm(b, h, W))
-        W, b = self.all_layers[-1]
-        return torch.baddbmm(b, h, W)[who, where].numpy()
+        return _layers_mean(self.all_layers, h, batched=True)[who, where].numpy()
 
 
 @dataclass
@@ -322,7 +360,9 @@ class _SliceRun:
         x = torch.from_numpy(np.clip((obs - w.mean) * w.inv_std, -w.clip, w.clip))
         with torch.inference_mode():
             mean = (
-                _agent_mean(w.agent, x).numpy() if w.agent_fn is None else w.agent_fn.act_raw(obs)
+                _agent_mean(w.agent, x).numpy()
+                if w.agent_fn is None
+                else _outside_mean(w.agent_fn, obs)
             )
             herd_mean = self.herd(x, self.member)
         sample = mean + w.agent_std * self.agent_noise[k]
