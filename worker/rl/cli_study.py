@@ -1,7 +1,7 @@
 """`rolah study`: a whole comparison (methods x seeds x envs) from one spec (issue 14).
 
     rolah study run SPEC.json --out DIR [--jobs N]   train, evaluate, cross-validate; resumable
-                    [--envs ENV,...] [--seeds S,...]   (only those steps now; others pending)
+                    [--envs ENV,...] [--seeds S,...] [--kinds K,...]   (only those steps now)
     rolah study report DIR                           regenerate DIR/report/ from finished steps
     rolah study export DIR --to RESULTS              the finished steps' results, path-free
     rolah study carry DIR --to RESULTS               + the checkpoints a later sitting needs
@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from worker.rl.study.spec import StudyError, StudySpec
-from worker.rl.study.steps import Step
+from worker.rl.study.steps import KINDS, Step
 
 
 def load_spec(parser: argparse.ArgumentParser, path: str) -> StudySpec:
@@ -71,6 +71,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--seeds",
         metavar="S,...",
         help="run only these seeds' steps now (e.g. 0,1,2; the others stay pending)",
+    )
+    run.add_argument(
+        "--kinds",
+        metavar="KIND,...",
+        help="run only these kinds of step now (train, evaluate, cross; the others stay "
+        "pending): e.g. evaluate,cross to evaluate finished runs before training more",
     )
     run.add_argument(
         "--from",
@@ -131,11 +137,20 @@ def run_submit(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
 
 
 def selection(
-    parser: argparse.ArgumentParser, spec: StudySpec, envs: str | None, seeds: str | None
+    parser: argparse.ArgumentParser,
+    spec: StudySpec,
+    envs: str | None,
+    seeds: str | None,
+    kinds: str | None = None,
 ) -> Callable[[Step], bool] | None:
-    """The steps --envs and --seeds let run now; each named value must be the spec's."""
-    if envs is None and seeds is None:
+    """The steps --envs, --seeds and --kinds let run now; each value must be the spec's."""
+    if envs is None and seeds is None and kinds is None:
         return None
+    kind_set = set(KINDS)
+    if kinds is not None:
+        kind_set = {k.strip() for k in kinds.split(",") if k.strip()}
+        if not kind_set or kind_set - set(KINDS):
+            parser.error(f"--kinds: {kinds!r}: a comma-separated list of {', '.join(KINDS)}")
     env_ids = set(spec.envs)
     if envs is not None:
         env_ids = {e.strip() for e in envs.split(",") if e.strip()}
@@ -151,7 +166,7 @@ def selection(
         unknown_seeds = sorted(seed_set - set(spec.seeds))
         if unknown_seeds or not seed_set:
             parser.error(f"--seeds: {unknown_seeds or seeds!r} not among {spec.seeds}")
-    return lambda s: s.env_id in env_ids and s.seed in seed_set
+    return lambda s: s.env_id in env_ids and s.seed in seed_set and s.kind in kind_set
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -208,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--jobs: must be at least 1")
     if args.max_steps is not None and args.max_steps < 0:
         parser.error("--max-steps: must be at least 0")
-    select = selection(parser, spec, args.envs, args.seeds)
+    select = selection(parser, spec, args.envs, args.seeds, args.kinds)
     if args.seed_from:
         from worker.rl.study.carry import seed_study
 
