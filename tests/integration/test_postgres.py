@@ -149,6 +149,10 @@ def test_a_statement_cut_by_the_timeout_is_a_503_and_a_retry_outlasts_it(
     short.dispose()
 
 
+HOLD_S = 5.0
+"""How long the test below holds a row's lock."""
+
+
 @pytest.mark.promise(3)
 def test_the_reaper_skips_a_row_being_written_and_never_overwrites_it(db, holder):
     """A heartbeat in flight on an expired lease (its row locked): the reaper neither waits
@@ -158,13 +162,15 @@ def test_the_reaper_skips_a_row_being_written_and_never_overwrites_it(db, holder
     assert claimed is not None
     lease = claimed[0]
     holder.execute("UPDATE jobs SET lease_expires_at = 1e12 WHERE id = %s", (job.id,))
-    commit = threading.Timer(1.0, holder.commit)
-    commit.start()
+    # the lock is held 5 s: a reaper that waited for it takes 5 s, one that skips it far
+    # less even on a loaded machine (a 1 s hold once read 0.94 s under load: ambiguous)
     started = time.monotonic()
+    commit = threading.Timer(HOLD_S, holder.commit)
+    commit.start()
     reaped = jobqueue.reap(db, now=2000.0)
     waited = time.monotonic() - started
     commit.join()
-    assert reaped == [] and waited < 0.9, (reaped, waited)
+    assert reaped == [] and waited < HOLD_S - 1.5, (reaped, waited)
     assert jobqueue.reap(db, now=2000.0) == []  # committed: the lease is no longer expired
     row = _job(db, job.id)
     assert row.status == JobStatus.running and row.lease_token == lease.token
