@@ -136,6 +136,21 @@ def run_submit(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
     return 0 if study["status"] in ("queued", "running", "succeeded") else 1
 
 
+def _subset(
+    parser: argparse.ArgumentParser, flag: str, text: str | None, allowed: list[Any], cast: Any
+) -> set[Any]:
+    """The comma-separated values of `flag` (all of `allowed` when not given)."""
+    if text is None:
+        return set(allowed)
+    try:
+        values = {cast(x.strip()) for x in text.split(",") if x.strip()}
+    except ValueError:
+        values = set()
+    if not values or values - set(allowed):
+        parser.error(f"{flag}: {text!r}: a comma-separated list among {allowed}")
+    return values
+
+
 def selection(
     parser: argparse.ArgumentParser,
     spec: StudySpec,
@@ -146,26 +161,9 @@ def selection(
     """The steps --envs, --seeds and --kinds let run now; each value must be the spec's."""
     if envs is None and seeds is None and kinds is None:
         return None
-    kind_set = set(KINDS)
-    if kinds is not None:
-        kind_set = {k.strip() for k in kinds.split(",") if k.strip()}
-        if not kind_set or kind_set - set(KINDS):
-            parser.error(f"--kinds: {kinds!r}: a comma-separated list of {', '.join(KINDS)}")
-    env_ids = set(spec.envs)
-    if envs is not None:
-        env_ids = {e.strip() for e in envs.split(",") if e.strip()}
-        unknown = sorted(env_ids - set(spec.envs))
-        if unknown or not env_ids:
-            parser.error(f"--envs: {', '.join(unknown) or envs!r} not among {spec.envs}")
-    seed_set = set(spec.seeds)
-    if seeds is not None:
-        try:
-            seed_set = {int(x) for x in seeds.split(",") if x.strip()}
-        except ValueError:
-            parser.error(f"--seeds: {seeds!r} is not a comma-separated list of integers")
-        unknown_seeds = sorted(seed_set - set(spec.seeds))
-        if unknown_seeds or not seed_set:
-            parser.error(f"--seeds: {unknown_seeds or seeds!r} not among {spec.seeds}")
+    env_ids = _subset(parser, "--envs", envs, list(spec.envs), str)
+    seed_set = _subset(parser, "--seeds", seeds, list(spec.seeds), int)
+    kind_set = _subset(parser, "--kinds", kinds, list(KINDS), str)
     return lambda s: s.env_id in env_ids and s.seed in seed_set and s.kind in kind_set
 
 

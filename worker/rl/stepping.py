@@ -89,11 +89,8 @@ def _agent_mean(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor
 
 def _outside_mean(policy: RawPolicy, obs: np.ndarray) -> np.ndarray:
     """An outside agent's mean actions, its batch padded as ours (ROW_BLOCK)."""
-    n = len(obs)
-    if not n % ROW_BLOCK:
-        return np.asarray(policy.act_raw(obs))
-    pad = np.zeros((-n % ROW_BLOCK, obs.shape[1]), obs.dtype)
-    return np.asarray(policy.act_raw(np.concatenate([obs, pad])))[:n]
+    padded = padded_rows(torch.from_numpy(obs)).numpy()
+    return np.asarray(policy.act_raw(padded))[: len(obs)]
 
 
 def _layers_mean(
