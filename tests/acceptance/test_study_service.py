@@ -52,13 +52,29 @@ def _finished(study: dict[str, Any]) -> dict[str, tuple[int, float]]:
     }
 
 
-def _kill_a_busy_worker(c: httpx.Client, service: Service) -> int:
-    def busy() -> dict[str, Any] | None:
-        return next((w for w in service.workers(c) if w["job_id"] and w["alive"]), None)
+Finished = dict[str, tuple[int, float]]
 
-    worker = wait_for(busy, 120, "a worker running a study job")
-    os.kill(int(worker["pid"]), signal.SIGKILL)
-    return int(worker["job_id"])
+
+def _kill_a_busy_worker(c: httpx.Client, service: Service, study_id: int) -> tuple[int, Finished]:
+    """SIGKILL a worker in the middle of a study step; returns its job and the finished steps
+    read after the kill. A step that finished between reading the worker list and the kill
+    is no kill of an unfinished step, so another busy worker is tried."""
+
+    killed: set[int] = set()
+
+    def busy() -> dict[str, Any] | None:
+        rows = [w for w in service.workers(c) if w["pid"] not in killed]
+        return next((w for w in rows if w["job_id"] and w["alive"]), None)
+
+    for _ in range(5):
+        worker = wait_for(busy, 120, "a worker running a study job")
+        killed.add(worker["pid"])
+        os.kill(int(worker["pid"]), signal.SIGKILL)
+        study = _study(c, study_id)
+        job, finished = int(worker["job_id"]), _finished(study)
+        if not any(s["job_id"] == job and s["id"] in finished for s in study["steps"]):
+            return job, finished
+    raise AssertionError("every killed worker had finished its step first")
 
 
 def test_a_study_survives_a_killed_worker_and_a_restarted_server(tmp_path):
@@ -68,8 +84,7 @@ def test_a_study_survives_a_killed_worker_and_a_restarted_server(tmp_path):
         study_id = _submit(service)
         with service.client() as c:
             wait_for(lambda: len(_finished(_study(c, study_id))) >= 2, 240, "two finished steps")
-            killed_job = _kill_a_busy_worker(c, service)
-            before_kill = _finished(_study(c, study_id))
+            killed_job, before_kill = _kill_a_busy_worker(c, service, study_id)
             wait_for(lambda: len(_finished(_study(c, study_id))) >= 6, 240, "six finished steps")
             before_stop = _finished(_study(c, study_id))
         stop_service(service)  # SIGTERM: running jobs go back to the queue
