@@ -43,16 +43,16 @@ def _study(c: httpx.Client, study_id: int) -> dict[str, Any]:
     return study
 
 
-def _finished(study: dict[str, Any]) -> dict[str, tuple[int, float]]:
+Finished = dict[str, tuple[int, float]]
+
+
+def _finished(study: dict[str, Any]) -> Finished:
     """step -> (attempt, finished_at) of every succeeded step."""
     return {
         s["id"]: (s["attempt"], s["finished_at"])
         for s in study["steps"]
         if s["status"] == "succeeded"
     }
-
-
-Finished = dict[str, tuple[int, float]]
 
 
 def _kill_a_busy_worker(c: httpx.Client, service: Service, study_id: int) -> tuple[int, Finished]:
