@@ -306,8 +306,14 @@ def test_restarting_the_service_while_jobs_run_loses_no_job(tmp_path: Path, stop
                 for i in ids
             }
         db.dispose()
-        was_running = [i for i, j in at_stop.items() if j is not None and j.attempt > 0]
-        assert len(was_running) >= 2 and all(resume_points[i] >= 1 for i in was_running)
+        # A fast job can finish between the wait and the stop, and its worker claim the
+        # third job, which is then interrupted before its first checkpoint: both are legal.
+        finished = [i for i, j in at_stop.items() if j is not None and j.status == "succeeded"]
+        was_running = [
+            i for i, j in at_stop.items() if j is not None and j.attempt > 0 and i not in finished
+        ]
+        assert len([i for i in was_running if resume_points[i] >= 1]) + len(finished) >= 2
+        assert [i for i in was_running if resume_points[i] >= 1], (was_running, resume_points)
         for i in was_running:  # SIGTERM gives the job back; SIGKILL leaves a stale lease
             row = at_stop[i]
             assert row is not None
@@ -340,11 +346,14 @@ def test_restarting_the_service_while_jobs_run_loses_no_job(tmp_path: Path, stop
         assert [m["iteration"] for m in metrics[i]] == list(range(1, total + 1)), i
         assert [ck["iteration"] for ck in checkpoints[i]] == list(range(1, total + 1)), i
         assert sum(e["to_status"] == "succeeded" for e in events[i]) == 1
+        if i in finished:  # finished before the stop: kept, not run again
+            assert (job["attempt"], job["result"]) == (old.attempt, old.result), i
+            continue
         if i not in was_running:  # still queued at the stop: ran from scratch afterwards
             assert job["result"]["resumed_from"] == 0 and job["attempt"] == old.attempt + 1
             continue
         resumed = resume_points[i]
-        assert job["result"]["resumed_from"] == resumed >= 1, (i, job["result"])
+        assert job["result"]["resumed_from"] == resumed, (i, job["result"])
         assert job["attempt"] == old.attempt + 1
         assert job["crash_count"] == (0 if stop == "sigterm" else 1)
         reason = "stopping" if stop == "sigterm" else "lease expired"
