@@ -312,8 +312,8 @@ def test_restarting_the_service_while_jobs_run_loses_no_job(tmp_path: Path, stop
         was_running = [
             i for i, j in at_stop.items() if j is not None and j.attempt > 0 and i not in finished
         ]
-        assert len([i for i in was_running if resume_points[i] >= 1]) + len(finished) >= 2
-        assert [i for i in was_running if resume_points[i] >= 1], (was_running, resume_points)
+        resumable = [i for i in was_running if resume_points[i] >= 1]
+        assert resumable and len(resumable) + len(finished) >= 2, (finished, resume_points)
         for i in was_running:  # SIGTERM gives the job back; SIGKILL leaves a stale lease
             row = at_stop[i]
             assert row is not None
