@@ -25,12 +25,10 @@ from typing import Any
 import numpy as np
 
 from benchmarks.reproduction_report import (
-    GRID_ROWS,
     PAPER,
     TABLE1_METHODS,
     fmt,
     fmt_paper,
-    grid_cell,
 )
 from worker.rl.config import METHODS, TrainConfig
 from worker.rl.report import METHOD_LABELS, column_label, herd_gap_markdown, load_results
@@ -468,19 +466,6 @@ def _env_rows(table: dict[str, Any], env: str) -> list[dict[str, Any]]:
     return [r for r in table["rows"] if r["env_id"] == env]
 
 
-def grid_rows(study: Study, env: str) -> list[dict[str, Any]]:
-    """The grid summaries (mean, 10th percentile of each run's cells) as Table 1 rows,
-    from the exported evaluations (reproduction_report.grid_cell): report.json has none."""
-    evals = [r for r in study.evals if r["env_id"] == env and r.get("grid")]
-    methods = _method_order(r["method"] for r in evals)
-    out = []
-    for row, label in GRID_ROWS.items():
-        cells = {m: grid_cell(evals, m, row) for m in methods}
-        if any(cells.values()):
-            out.append({"env_id": env, "row": row, "label": label, "cells": cells})
-    return out
-
-
 def result_table(
     rows: list[dict[str, Any]], methods: tuple[str, ...], paper_env: str | None
 ) -> list[str]:
@@ -573,7 +558,7 @@ def figures(study: Study, report: dict[str, Any], doc: Path) -> list[str]:
 def env_section(study: Study, env: str, title: str, doc: Path, paper: bool) -> list[str]:
     report = study.report
     assert report is not None
-    rows = _env_rows(report["table"], env) + grid_rows(study, env)
+    rows = _env_rows(report["table"], env)
     methods = tuple(TABLE1_METHODS)
     paper_env = env if paper else None
     out = [f"### {title}", ""]
@@ -598,7 +583,8 @@ def _cells_note(paper: bool) -> str:
     note = (
         "Ours: the mean over seeds of each run's normalized mean return [its 95 % interval "
         "over seeds] (n = seeds), raw mean return beside; one seed: no interval; - where no "
-        "run has the test. The grid rows come from the exported evaluations' grids."
+        "run has the test. A grid row takes one value per run, the mean or the 10th "
+        "percentile of its grid's cells, then averages it over seeds like the other rows."
     )
     return note + (" The paper: mean ± std as its tables print them." if paper else "")
 

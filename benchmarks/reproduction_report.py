@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 
 from worker.rl.report import (
+    GRID_ROWS,
     METHOD_LABELS,
     ROW_LABELS,
     mean_grids,
     normalization_heading,
-    seed_cell,
     table_cell,
 )
 from worker.rl.stats import compare_methods, fmt_p
@@ -151,8 +151,9 @@ def cells(
         for m in methods:
             runs = [r for r in evals if r["method"] == m and row in r["disturbances"]]
             out[row][m] = table_cell(runs, row) if runs else None
-    for row in GRID_ROWS:
-        out[row] = {m: grid_cell(evals, m, row) for m in methods}
+    for row in GRID_ROWS:  # worker.rl.report.grid_entry: a run's grid as one value
+        runs_of = {m: [r for r in evals if r["method"] == m and r.get("grid")] for m in methods}
+        out[row] = {m: table_cell(runs, row) if runs else None for m, runs in runs_of.items()}
     if weak:
         out["weak"] = {}
         for m in methods:
@@ -167,28 +168,7 @@ CELLS_NOTE = (
     "return (`raw`); one seed: no interval. The paper's cells: mean ± std as its tables "
     "print them."
 )
-GRID_ROWS = {
-    "grid_mean": "Mass x friction grid, mean of the cells",
-    "grid_p10": "Mass x friction grid, 10th percentile of the cells",
-}
 EXTRA_LABELS = {**GRID_ROWS, "weak": "Worst adversary at 5 N"}
-
-
-def grid_cell(evals: list[dict[str, Any]], method: str, row: str) -> dict[str, Any] | None:
-    """A grid summary per run (mean or 10th percentile of its cells), normalized and raw,
-    then their mean and 95 % interval over seeds."""
-    from worker.rl.eval_plots import grid_values
-
-    grids = [r["grid"] for r in evals if r["method"] == method and r.get("grid")]
-    if not grids:
-        return None
-
-    def summary(v: np.ndarray) -> float:
-        return float(np.nanmean(v) if row == "grid_mean" else np.nanpercentile(v, 10))
-
-    values = [summary(grid_values(g)) for g in grids]
-    raw = [summary(np.array(g["returns"], dtype=np.float64)) for g in grids]
-    return seed_cell(values, raw)
 
 
 def fmt(cell: dict[str, Any] | None) -> str:

@@ -117,7 +117,7 @@ def test_table_is_mean_and_interval_over_a_methods_runs() -> None:
     assert table["columns"] == ["none", "rolah"]  # the paper's column order
     assert table["labels"] == ["Baseline (0 adv)", "ROLAH"]
     rows = {(r["env_id"], r["row"]): r["cells"] for r in table["rows"]}
-    assert len(rows) == 6
+    assert len(rows) == 10  # per env: 3 disturbances and the 2 grid rows
     cell = rows[("Hopper-v5", "none")]["rolah"]
     assert cell is not None
     # mean 0.8, s = 0.1414 (ddof 1), half-width t_{0.975,1} s / sqrt(2) = 12.7062 x 0.1
@@ -146,15 +146,15 @@ def test_comparisons_test_rolah_against_each_method_with_holm() -> None:
     comparisons = build_comparisons(build_table(results))
     assert comparisons["reference"] == "rolah" and "Holm" in comparisons["correction"]
     tests = {(t["row"], t["method"]): t for t in comparisons["tests"]}
-    assert len(tests) == 9  # 3 rows x 3 other methods, every one listed
-    assert all(t["family"] == 6 for t in tests.values())  # rap (one run) is not tested
+    assert len(tests) == 15  # 5 rows (3 disturbances, 2 grid rows) x 3 other methods
+    assert all(t["family"] == 10 for t in tests.values())  # rap (one run) is not tested
     far, near, alone = (tests[("none", m)] for m in ("none", "rarl", "rap"))
     assert far["significant"] is True and far["label"].startswith("significant (p_adj = ")
     assert near["significant"] is False and near["label"].startswith("not significant")
     assert alone["label"] == "n = 1: not tested" and alone["p"] is None
     assert far["diff"] == pytest.approx(0.61) and far["p_adj"] >= far["p"]
     lines = comparisons_markdown(comparisons)
-    assert len(lines) == 9
+    assert len(lines) == 15
     start = "- Hopper, No disturbance: ROLAH minus RARL (1 adv) +0.033 (t = "
     assert any(ln.startswith(start) and "not significant (p_adj = " in ln for ln in lines)
 
@@ -172,7 +172,7 @@ def test_report_writes_markdown_json_and_figures(tmp_path: Path) -> None:
     assert "ROLAH minus RARL (1 adv) +0.225 (n = 1: not tested)" in md
     saved = json.loads((tmp_path / "report.json").read_text())
     assert saved["table"] == report["table"] and saved["comparisons"] == report["comparisons"]
-    assert saved["version"] == 3 and saved["normalization"].startswith("normalized by")
+    assert saved["version"] == 4 and saved["normalization"].startswith("normalized by")
     for png in ("heatmaps.png", "histograms.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
 
@@ -250,8 +250,12 @@ def test_rolah_report_evaluates_a_run_dir_and_reuses_an_evaluation(tmp_path: Pat
     report = json.loads((second / "report.json").read_text())
     assert not (second / "evaluations").exists()  # reused, not evaluated again
     rows = {r["row"]: r["cells"]["rarl"] for r in report["table"]["rows"]}
-    assert set(rows) == {"none", "random_adversary", "worst_adversary", "own_herd"}
+    assert set(rows) == {"none", "random_adversary", "worst_adversary", "own_herd"} | {
+        "grid_mean",
+        "grid_p10",
+    }
     assert rows["none"]["n"] == 2 and rows["none"]["std"] == 0.0
+    assert rows["grid_mean"]["n"] == 2 and rows["grid_mean"]["std"] == 0.0
 
 
 def test_the_table_has_a_self_cross_validation_row() -> None:
@@ -260,7 +264,9 @@ def test_the_table_has_a_self_cross_validation_row() -> None:
     results.append(fake_results("none", 0, 0.4))  # no herd: no own_herd row
     table = build_table(results)
     rows = {r["row"]: r for r in table["rows"]}
-    assert list(rows) == ["none", "action_noise", "worst_adversary", "own_herd"]
+    assert list(rows) == [
+        *("none", "action_noise", "worst_adversary", "own_herd", "grid_mean", "grid_p10")
+    ]
     own = rows["own_herd"]
     assert own["label"] == "Self-cross-validation: worst of its own herd"
     assert own["cells"]["none"] is None and own["cells"]["rap"]["n"] == 1
@@ -272,6 +278,46 @@ def test_the_table_has_a_self_cross_validation_row() -> None:
     assert "0.550 [-0.085, 1.185] (n=2); raw 550.0" in line
     tests = build_comparisons(table)["tests"]
     assert any(t["row"] == "own_herd" and t["method"] == "rap" for t in tests)
+
+
+def with_raw_grid(r: dict[str, Any], raw: list[list[float | None]]) -> dict[str, Any]:
+    """`r` with raw grid returns and the normalized cells they give (reference 1000; None:
+    a cell with no return)."""
+    r["grid"]["returns"] = raw
+    r["grid"]["normalized"] = [[None if v is None else v / 1000 for v in row] for row in raw]
+    return r
+
+
+def test_the_grid_rows_are_each_runs_cell_mean_and_10th_percentile_over_seeds() -> None:
+    grids: dict[int, list[list[float | None]]] = {
+        0: [[900.0, 450.0], [900.0, None], [100.0, 900.0]],
+        1: [[700.0, 700.0]] * 3,
+    }
+    results = [fake_results("none", 0, 0.4)]  # first, and with no own_herd row
+    results += [
+        with_raw_grid(with_herd(fake_results("rolah", s, 0.8), 0.5, 1.0), g)
+        for s, g in grids.items()
+    ]
+    table = build_table(results)
+    rows = {r["row"]: r for r in table["rows"]}
+    assert list(rows)[-3:] == ["own_herd", "grid_mean", "grid_p10"]
+    assert rows["grid_mean"]["label"] == "Mass x friction grid, mean of the cells"
+    mean, p10 = rows["grid_mean"]["cells"]["rolah"], rows["grid_p10"]["cells"]["rolah"]
+    # seed 0's five defined cells: mean 650; 10th percentile of sorted (100, 450, 900, 900,
+    # 900) at rank 0.4: 100 + 0.4 x 350 = 240; seed 1: 700 for both
+    assert mean["raw_values"] == pytest.approx([650.0, 700.0])
+    assert mean["values"] == pytest.approx([0.65, 0.70]) and mean["n"] == 2
+    assert mean["lower"] == pytest.approx(0.675 - 12.706205 * 0.025, abs=1e-5)
+    assert p10["raw_values"] == pytest.approx([240.0, 700.0])
+    assert p10["values"] == pytest.approx([0.24, 0.70])
+    single = rows["grid_mean"]["cells"]["none"]  # (4.5 x 0.4 + 0.1) / 6, no raw returns
+    assert single["values"] == pytest.approx([0.19 / 0.6]) and "raw" not in single
+    assert "within_run_std" not in single  # one value per run: no spread to show
+    assert "| Hopper (Mass x friction grid, mean of the cells) | 0.317 (n=1) † | " in (
+        table_markdown(table)
+    )
+    tests = {(t["row"], t["method"]) for t in build_comparisons(table)["tests"]}
+    assert {("grid_mean", "none"), ("grid_p10", "none")} <= tests
 
 
 def test_the_herd_gap_is_mean_and_interval_over_seeds_per_method() -> None:
@@ -323,7 +369,7 @@ def test_report_plots_the_herd_gap_and_the_diagnostics_from_run_dirs(tmp_path: P
         f.write('{"iteration": 3, "herd"')  # a run still writing its last line
     out = tmp_path / "report"
     report = build_report(results, str(out))
-    assert report["version"] == 3
+    assert report["version"] == 4
     assert report["figures"] == [
         "heatmaps.png",
         "histograms.png",

@@ -9,7 +9,8 @@ single run there is no interval, and the cell shows that run's own spread
 (over episodes; over adversary seeds for the worst adversary), marked. ROLAH
 is compared with every other method per env and disturbance (Welch's test,
 Holm over the env's tests). Table 1 has a row for self-cross-validation
-(`own_herd`: each agent against its own run's herd); the herd gap (each
+(`own_herd`: each agent against its own run's herd) and two for the mass x friction grid
+(each run's mean and 10th percentile of its cells, tested like the others); the herd gap (each
 evaluation's `herd_gap`) gets a table of its own, mean and interval over seeds
 per method. Figures average the normalized grids over a method's runs, plot
 the herd gap per method, and, where a run's directory (metrics.jsonl) is at
@@ -32,11 +33,12 @@ from worker.rl.run_dir import latest_checkpoint_file
 from worker.rl.stats import LEVEL, compare_methods, fmt_p, mean_interval
 
 FORMAT = "rolah-report"
-VERSION = 3
+VERSION = 4
 """2: cells carry a 95 % interval over seeds (lower, upper, interval) and raw returns; the
 report carries the comparisons (Welch's test, Holm-adjusted p). 3: the own-herd row, the
 herd gap table (`herd_gap`), the herd diagnostics over training (`herd_diagnostics`) and
-each run's adversary setting."""
+each run's adversary setting. 4: the grid rows (`grid_mean`, `grid_p10`), in the table
+and its tests."""
 REFERENCE_METHOD = "rolah"
 """The method every other is compared with (ROLAH minus the other)."""
 METHOD_LABELS = {
@@ -53,6 +55,13 @@ ROW_LABELS = {
     "worst_adversary": "Worst adversary",
     "own_herd": "Self-cross-validation: worst of its own herd",
 }
+GRID_ROWS = {
+    "grid_mean": "Mass x friction grid, mean of the cells",
+    "grid_p10": "Mass x friction grid, 10th percentile of the cells",
+}
+"""A run's grid summarized as one value per run (of its normalized cells; of its raw cells
+beside where the grid has them), so a grid row is a Table 1 row like a disturbance's."""
+ROW_ORDER = (*ROW_LABELS, *GRID_ROWS)
 DIAGNOSTICS = ("spread", "near_min", "rank_correlation", "same_worst_k")
 """The herd diagnostics the report reads from metrics.jsonl (worker/rl/herd.py,
 herd_diagnostics); the figure plots the first three over training."""
@@ -157,17 +166,44 @@ def _column_order(columns: set[str]) -> list[str]:
 
 def row_keys(r: dict[str, Any]) -> list[str]:
     keys = [k for k in ROW_LABELS if k in r["disturbances"]]
+    keys += list(GRID_ROWS) if r.get("grid") else []
     cross = r["disturbances"].get("cross_herd")
     if cross is not None:
         keys.append(f"cross_herd:{cross['source_method']}")
     return keys
 
 
+def _row_rank(row: str) -> int:
+    return ROW_ORDER.index(row) if row in ROW_ORDER else len(ROW_ORDER)
+
+
+def grid_entry(grid: dict[str, Any], row: str) -> dict[str, Any]:
+    """A grid row's value for one run: the mean (`grid_mean`) or 10th percentile
+    (`grid_p10`) of its normalized cells (NaN cells left out), its raw cells' beside
+    (`mean`; None where the grid has no raw returns)."""
+    from worker.rl.eval_plots import grid_values
+
+    def summary(v: np.ndarray) -> float:
+        return float(np.nanmean(v) if row == "grid_mean" else np.nanpercentile(v, 10))
+
+    raw = grid.get("returns")
+    return {
+        "normalized_mean": summary(grid_values(grid)),
+        "mean": None if raw is None else summary(np.array(raw, dtype=np.float64)),
+        "normalized_std": None,
+        "std_over": "no spread: one value per run, a summary of its grid's cells",
+    }
+
+
 def _entry(r: dict[str, Any], row: str) -> dict[str, Any]:
+    if row in GRID_ROWS:
+        return grid_entry(r["grid"], row)
     return r["disturbances"]["cross_herd" if row.startswith("cross_herd:") else row]
 
 
 def row_label(row: str, runs: list[dict[str, Any]]) -> str:
+    if row in GRID_ROWS:
+        return GRID_ROWS[row]
     if row.startswith("cross_herd:"):
         return f"Cross-validation: worst of a {row.split(':', 1)[1]} herd"
     if row == "action_noise":
@@ -209,12 +245,17 @@ def table_cell(
     entries = [e for e in entries if e["normalized_mean"] is not None]
     if not entries:
         return None
+    raw = [e["mean"] for e in entries]
     cell = seed_cell(
-        [e["normalized_mean"] for e in entries], [e["mean"] for e in entries], interval
+        [e["normalized_mean"] for e in entries],
+        raw if all(v is not None for v in raw) else None,
+        interval,
     )
     cell["std_over"] = "runs (seeds)"
     if len(entries) == 1:
-        cell["within_run_std"] = float(entries[0].get("normalized_std") or 0.0)
+        spread = entries[0].get("normalized_std", 0.0)
+        if spread is not None:  # a grid row has no spread within its one run
+            cell["within_run_std"] = float(spread)
         cell["std_over"] = entries[0].get("std_over", "episodes")
     return cell
 
@@ -230,7 +271,7 @@ def build_table(results: list[dict[str, Any]], interval: str = "student-t") -> d
         keys: list[str] = []
         for r in env_runs:
             keys += [k for k in row_keys(r) if k not in keys]
-        for key in keys:
+        for key in sorted(keys, key=_row_rank):  # stable: cross rows last, as they came
             cells = {
                 c: table_cell([r for r in env_runs if column_of(r) == c], key, interval)
                 for c in columns
