@@ -146,14 +146,8 @@ def cells(
     return, raw beside: worker.rl.report.seed_cell);
     `weak`: the worst-adversary runs at the weaker test bound (reproduce.py's WEAK)."""
     out: dict[str, dict[str, Any]] = {}
-    for row in ROWS:
-        out[row] = {}
-        for m in methods:
-            runs = [r for r in evals if r["method"] == m and row in r["disturbances"]]
-            out[row][m] = table_cell(runs, row) if runs else None
-    for row in GRID_ROWS:  # worker.rl.report.grid_entry: a run's grid as one value
-        runs_of = {m: [r for r in evals if r["method"] == m and r.get("grid")] for m in methods}
-        out[row] = {m: table_cell(runs, row) if runs else None for m, runs in runs_of.items()}
+    for row in (*ROWS, *GRID_ROWS):  # table_cell keeps the runs that have the row
+        out[row] = {m: table_cell([r for r in evals if r["method"] == m], row) for m in methods}
     if weak:
         out["weak"] = {}
         for m in methods:
