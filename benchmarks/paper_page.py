@@ -494,12 +494,13 @@ def verdict(test: dict[str, Any]) -> str:
 def comparisons_table(tests: list[dict[str, Any]]) -> list[str]:
     if not tests:
         return ["No test: ROLAH or every other method is missing here."]
-    head = ["disturbance", "ROLAH minus", "difference", "n (ROLAH, other)", "p", "p_adj"]
+    head = ["disturbance", "ROLAH minus", "difference", "95 % interval", "n (ROLAH, other)"]
     rows = [
         [
             t["row_label"],
             column_label(t["method"]),
             f"{t['diff']:+.3f}",
+            "-" if t["p"] is None else f"[{t['diff_lower']:+.3f}, {t['diff_upper']:+.3f}]",
             f"{t['n_reference']}, {t['n_method']}",
             "-" if t["p"] is None else fmt_p(t["p"]),
             "-" if t["p_adj"] is None else fmt_p(t["p_adj"]),
@@ -510,9 +511,11 @@ def comparisons_table(tests: list[dict[str, Any]]) -> list[str]:
     family = max(t["family"] for t in tests)
     note = (
         "Welch's two-sided t test over seeds, p_adj Holm-corrected over the "
-        f"{family} tests of this env (family-wise error 0.05), from report.json:"
+        f"{family} tests of this env (family-wise error 0.05), from report.json; the "
+        "interval is the difference's 95 % Welch interval, per test (not adjusted), so a "
+        "difference outside it is one these seeds argue against:"
     )
-    return [note, "", *_table([*head, "verdict"], rows)]
+    return [note, "", *_table([*head, "p", "p_adj", "verdict"], rows)]
 
 
 def _tests(comparisons: dict[str, Any], env: str) -> list[dict[str, Any]]:

@@ -143,7 +143,9 @@ def test_table_1_cells_are_report_json_s_with_the_papers_beside(tree: Path) -> N
     )
     line = _line(_between(hopper, "#### ROLAH against", "#### Cross"), "| Worst adversary | Base")
     verdict = "significant" if test["p_adj"] < 0.05 else "not significant"
-    assert f"| {test['diff']:+.3f} | 2, 2 |" in line and line.endswith(f"| {verdict} |")
+    interval = f"[{test['diff_lower']:+.3f}, {test['diff_upper']:+.3f}]"
+    assert f"| {test['diff']:+.3f} | {interval} | 2, 2 |" in line
+    assert line.endswith(f"| {verdict} |")
 
 
 def test_the_torso_row_is_ours_only(tree: Path) -> None:

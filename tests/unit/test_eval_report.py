@@ -155,8 +155,13 @@ def test_comparisons_test_rolah_against_each_method_with_holm() -> None:
     assert far["diff"] == pytest.approx(0.61) and far["p_adj"] >= far["p"]
     lines = comparisons_markdown(comparisons)
     assert len(lines) == 15
-    start = "- Hopper, No disturbance: ROLAH minus RARL (1 adv) +0.033 (t = "
+    assert far["diff_lower"] <= far["diff"] <= far["diff_upper"]
+    assert near["diff_lower"] < 0 < near["diff_upper"] and alone["diff_lower"] is None
+    interval = f"[{near['diff_lower']:+.3f}, {near['diff_upper']:+.3f}]"
+    start = f"- Hopper, No disturbance: ROLAH minus RARL (1 adv) +0.033 {interval} (t = "
     assert any(ln.startswith(start) and "not significant (p_adj = " in ln for ln in lines)
+    untested = "- Hopper, No disturbance: ROLAH minus RAP (population adv) +0.410 (n = 1"
+    assert any(ln.startswith(untested) for ln in lines)
 
 
 def test_report_writes_markdown_json_and_figures(tmp_path: Path) -> None:
@@ -172,7 +177,7 @@ def test_report_writes_markdown_json_and_figures(tmp_path: Path) -> None:
     assert "ROLAH minus RARL (1 adv) +0.225 (n = 1: not tested)" in md
     saved = json.loads((tmp_path / "report.json").read_text())
     assert saved["table"] == report["table"] and saved["comparisons"] == report["comparisons"]
-    assert saved["version"] == 4 and saved["normalization"].startswith("normalized by")
+    assert saved["version"] == 5 and saved["normalization"].startswith("normalized by")
     for png in ("heatmaps.png", "histograms.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
 
@@ -369,7 +374,7 @@ def test_report_plots_the_herd_gap_and_the_diagnostics_from_run_dirs(tmp_path: P
         f.write('{"iteration": 3, "herd"')  # a run still writing its last line
     out = tmp_path / "report"
     report = build_report(results, str(out))
-    assert report["version"] == 4
+    assert report["version"] == 5
     assert report["figures"] == [
         "heatmaps.png",
         "histograms.png",

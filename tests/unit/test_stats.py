@@ -1,5 +1,5 @@
-"""worker/rl/stats.py: Student's t against tables, Welch and Holm by hand, interval coverage,
-and compare_methods' labels."""
+"""worker/rl/stats.py: Student's t against tables, Welch and Holm by hand, interval coverage
+(of a mean and of Welch's difference), and compare_methods' labels."""
 
 from __future__ import annotations
 
@@ -92,6 +92,45 @@ def test_welch_degenerate_and_too_small_samples() -> None:
         welch_test([1.0], [1.0, 2.0])
 
 
+def test_welchs_interval_is_the_set_of_differences_the_test_does_not_reject() -> None:
+    a, b = [1.0, 2.0, 3.0], [4.0, 5.0, 6.0, 7.0]
+    r = welch_test(a, b)
+    assert r.level == 0.95 and r.lower < r.diff < r.upper
+    assert r.diff - r.lower == pytest.approx(r.upper - r.diff)
+    # Testing mean(a) - mean(b) = d: Welch's test of (a - d) against b. At either end of
+    # the interval its p is 0.05, inside it more, outside it less.
+    for end in (r.lower, r.upper):
+        assert welch_test(np.subtract(a, end), b).p == pytest.approx(0.05, abs=1e-9)
+    assert welch_test(np.subtract(a, r.diff), b).p == pytest.approx(1.0)
+    assert welch_test(np.subtract(a, r.upper + 0.1), b).p < 0.05
+    wide = welch_test(a, b, level=0.99)
+    assert wide.lower < r.lower and wide.upper > r.upper
+    flat = welch_test([2, 2, 2], [1, 1])
+    assert flat.lower == flat.upper == flat.diff == 1.0
+
+
+@pytest.mark.parametrize(
+    ("n_a", "n_b", "std_a", "std_b", "low", "high"),
+    [
+        (3, 4, 1.0, 3.0, 0.93, 0.97),
+        (3, 3, 0.1, 0.1, 0.93, 0.98),
+        # Welch's known shortfall with 2 runs on the spread-out side: about 0.92 here,
+        # which docs/evaluation.md states.
+        (2, 3, 0.3, 0.1, 0.90, 0.945),
+    ],
+)
+def test_welchs_interval_covers_the_true_difference_at_about_its_level(
+    n_a: int, n_b: int, std_a: float, std_b: float, low: float, high: float
+) -> None:
+    rng = np.random.default_rng(3)
+    draws, true_diff = 4000, 0.3
+    covered = 0
+    for _ in range(draws):
+        r = welch_test(rng.normal(1.0, std_a, n_a), rng.normal(0.7, std_b, n_b))
+        covered += r.lower <= true_diff <= r.upper
+    assert low <= covered / draws <= high
+
+
 def test_holm_matches_a_hand_computation() -> None:
     # sorted: 0.005 x 4 = 0.02, 0.01 x 3 = 0.03, 0.03 x 2 = 0.06, 0.04 x 1 = 0.04 -> 0.06
     assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
@@ -148,8 +187,13 @@ def test_compare_methods_labels_same_and_separated_samples() -> None:
     assert alike.p is not None and apart.p is not None and apart.p_adj is not None
     assert [alike.p_adj, apart.p_adj] == pytest.approx(holm([alike.p, apart.p]))
     assert apart.label == f"significant (p_adj = {fmt_p(apart.p_adj)})"
+    welch = welch_test([0.80, 0.82, 0.81], [0.20, 0.21, 0.19])
+    assert (apart.diff_lower, apart.diff_upper) == (welch.lower, welch.upper)
+    assert alike.diff_lower is not None and alike.diff_upper is not None
+    assert alike.diff_lower < 0 < alike.diff_upper  # not significant: 0 is inside
     untested = out[("action_noise", "rarl")]
     assert untested.label == "n = 1: not tested" and untested.p is None and untested.t is None
+    assert untested.diff_lower is None and untested.diff_upper is None
 
 
 def test_compare_methods_rarely_calls_samples_of_one_distribution_significant() -> None:

@@ -190,12 +190,10 @@ def throughput(runs: list[dict[str, Any]]) -> dict[str, float]:
 
 def _difference(a: list[float], b: list[float]) -> dict[str, Any]:
     """mean(a) - mean(b) with Welch's 95 % interval and two-sided p."""
-    from worker.rl.stats import t_quantile, welch_test
+    from worker.rl.stats import welch_test
 
     w = welch_test(a, b)
-    se = math.sqrt(np.var(a, ddof=1) / len(a) + np.var(b, ddof=1) / len(b))
-    half = t_quantile(0.975, w.df) * se if se > 0 else 0.0
-    return {"mean": w.diff, "lower": w.diff - half, "upper": w.diff + half, "p": w.p}
+    return {"mean": w.diff, "lower": w.lower, "upper": w.upper, "p": w.p}
 
 
 def compare_curves(runs: list[dict[str, Any]], ours_name: str = "ours") -> list[dict[str, Any]]:

@@ -33,12 +33,12 @@ from worker.rl.run_dir import latest_checkpoint_file
 from worker.rl.stats import LEVEL, compare_methods, fmt_p, mean_interval
 
 FORMAT = "rolah-report"
-VERSION = 4
+VERSION = 5
 """2: cells carry a 95 % interval over seeds (lower, upper, interval) and raw returns; the
 report carries the comparisons (Welch's test, Holm-adjusted p). 3: the own-herd row, the
 herd gap table (`herd_gap`), the herd diagnostics over training (`herd_diagnostics`) and
 each run's adversary setting. 4: the grid rows (`grid_mean`, `grid_p10`), in the table
-and its tests."""
+and its tests. 5: each test's 95 % interval of the difference (`diff_lower`, `diff_upper`)."""
 REFERENCE_METHOD = "rolah"
 """The method every other is compared with (ROLAH minus the other)."""
 METHOD_LABELS = {
@@ -320,6 +320,7 @@ def build_comparisons(table: dict[str, Any], reference: str = REFERENCE_METHOD) 
     return {
         "reference": reference,
         "difference": f"{reference} minus the other method (normalized return)",
+        "interval": "Welch's 95 % interval of the difference, per test (not adjusted)",
         "test": "Welch's two-sided t test (unequal variances) over runs (seeds)",
         "correction": "Holm-Bonferroni over every test of one env (family-wise error 0.05)",
         "tests": tests,
@@ -339,9 +340,10 @@ def comparisons_markdown(comparisons: dict[str, Any]) -> list[str]:
             else ""
         )
         env = c["env_id"].removesuffix("-v5")
-        lines.append(
-            f"- {env}, {c['row_label']}: {ref} minus {other} {c['diff']:+.3f} ({test}{c['label']})"
-        )
+        diff = f"{c['diff']:+.3f}"
+        if c["diff_lower"] is not None:
+            diff += f" [{c['diff_lower']:+.3f}, {c['diff_upper']:+.3f}]"
+        lines.append(f"- {env}, {c['row_label']}: {ref} minus {other} {diff} ({test}{c['label']})")
     return lines
 
 
@@ -808,7 +810,8 @@ def _markdown(
         "",
         f"{ref} minus the other method's mean normalized return, per env and disturbance: "
         "Welch's two-sided t test (unequal variances) over runs (seeds), p-values adjusted "
-        "with Holm-Bonferroni over every test of one env (family-wise error 0.05). A pair "
+        "with Holm-Bonferroni over every test of one env (family-wise error 0.05), and the "
+        "difference's 95 % Welch interval [lower, upper], per test (not adjusted). A pair "
         "with one run on a side is not tested.",
         "",
         *comparisons_markdown(comparisons),

@@ -10,7 +10,8 @@ Lentz), so non-integer degrees of freedom (Welch-Satterthwaite) work too:
 - `mean_interval`: mean and a confidence interval over seeds, by Student's t
   (default) or, for n >= 5, a percentile bootstrap with a fixed seed; the
   result says which was used.
-- `welch_test`: Welch's two-sample t test (unequal variances), two-sided.
+- `welch_test`: Welch's two-sample t test (unequal variances), two-sided, with
+  the matching confidence interval of the difference of the means.
 - `holm`: Holm-Bonferroni adjusted p-values (family-wise error control under
   any dependence between the tests).
 - `compare_methods`: a reference method (ROLAH in the reports) against every
@@ -223,17 +224,26 @@ class WelchResult:
     """mean(a) - mean(b)."""
     n_a: int
     n_b: int
+    lower: float
+    upper: float
+    """The `level` interval of the difference: diff -+ t_{df, (1 + level)/2} se."""
+    level: float
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
-def welch_test(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> WelchResult:
-    """t = (mean a - mean b) / sqrt(s_a^2/n_a + s_b^2/n_b) (ddof 1), Welch-Satterthwaite df
-    = (v_a + v_b)^2 / (v_a^2/(n_a-1) + v_b^2/(n_b-1)) with v = s^2/n, p = P(|T_df| >= |t|).
+def welch_test(
+    a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray, level: float = LEVEL
+) -> WelchResult:
+    """t = (mean a - mean b) / se with se^2 = s_a^2/n_a + s_b^2/n_b (ddof 1),
+    Welch-Satterthwaite df = (v_a + v_b)^2 / (v_a^2/(n_a-1) + v_b^2/(n_b-1)) with v = s^2/n,
+    p = P(|T_df| >= |t|), and the interval diff -+ t_{df, (1 + level)/2} se, which excludes
+    0 exactly when p < 1 - level.
 
     Needs two values per side. Both samples without any spread: the test is degenerate;
-    t = 0, p = 1 for equal means, t = +-inf, p = 0 otherwise, df = n_a + n_b - 2.
+    t = 0, p = 1 for equal means, t = +-inf, p = 0 otherwise, df = n_a + n_b - 2, and the
+    interval is the difference alone.
     """
     x, y = _finite(a), _finite(b)
     if x.size < 2 or y.size < 2:
@@ -243,12 +253,14 @@ def welch_test(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray)
     va, vb = float(x.var(ddof=1)) / na, float(y.var(ddof=1)) / nb
     se2 = va + vb
     if se2 == 0.0:
-        if diff == 0.0:
-            return WelchResult(0.0, float(na + nb - 2), 1.0, diff, na, nb)
-        return WelchResult(math.copysign(math.inf, diff), float(na + nb - 2), 0.0, diff, na, nb)
+        t = 0.0 if diff == 0.0 else math.copysign(math.inf, diff)
+        return WelchResult(
+            t, float(na + nb - 2), float(diff == 0.0), diff, na, nb, diff, diff, level
+        )
     t = diff / math.sqrt(se2)
     df = se2 * se2 / (va * va / (na - 1) + vb * vb / (nb - 1))
-    return WelchResult(t, df, t_two_sided_p(t, df), diff, na, nb)
+    half = t_quantile((1.0 + level) / 2.0, df) * math.sqrt(se2)
+    return WelchResult(t, df, t_two_sided_p(t, df), diff, na, nb, diff - half, diff + half, level)
 
 
 def holm(pvalues: Sequence[float]) -> list[float]:
@@ -284,6 +296,10 @@ class Comparison:
     method: str
     diff: float
     """mean(reference) - mean(method), over seeds."""
+    diff_lower: float | None
+    diff_upper: float | None
+    """Welch's 95 % interval of `diff`, per test (not adjusted for the family); None where
+    not tested."""
     n_reference: int
     n_method: int
     t: float | None
@@ -344,6 +360,8 @@ def compare_methods(
                 reference=reference,
                 method=method,
                 diff=float(a.mean() - b.mean()),
+                diff_lower=None if test is None else test.lower,
+                diff_upper=None if test is None else test.upper,
                 n_reference=int(a.size),
                 n_method=int(b.size),
                 t=None if test is None else test.t,
