@@ -491,10 +491,26 @@ def verdict(test: dict[str, Any]) -> str:
     return "significant" if test["p_adj"] < test["alpha"] else "not significant"
 
 
-def comparisons_table(tests: list[dict[str, Any]]) -> list[str]:
+def paper_difference(env: str | None, test: dict[str, Any]) -> str:
+    """The paper's ROLAH minus the other method on this row, and whether it lies inside our
+    interval of the difference ("-" where the paper has no pair, or we did not test)."""
+    paper = PAPER.get(env or "", {}).get(test["row"], {})
+    ours, other = paper.get(test["reference"]), paper.get(test["method"])
+    if ours is None or other is None:
+        return "-"
+    diff = ours[0] - other[0]
+    if test["p"] is None:
+        return f"{diff:+.2f}"
+    inside = test["diff_lower"] <= diff <= test["diff_upper"]
+    return f"{diff:+.2f} ({'inside' if inside else 'outside'})"
+
+
+def comparisons_table(tests: list[dict[str, Any]], paper_env: str | None = None) -> list[str]:
+    """The tests of one env; with `paper_env`, the paper's difference beside each."""
     if not tests:
         return ["No test: ROLAH or every other method is missing here."]
     head = ["disturbance", "ROLAH minus", "difference", "95 % interval", "n (ROLAH, other)"]
+    head += [*(["paper's difference"] if paper_env else []), "p", "p_adj", "verdict"]
     rows = [
         [
             t["row_label"],
@@ -502,6 +518,7 @@ def comparisons_table(tests: list[dict[str, Any]]) -> list[str]:
             f"{t['diff']:+.3f}",
             "-" if t["p"] is None else f"[{t['diff_lower']:+.3f}, {t['diff_upper']:+.3f}]",
             f"{t['n_reference']}, {t['n_method']}",
+            *([paper_difference(paper_env, t)] if paper_env else []),
             "-" if t["p"] is None else fmt_p(t["p"]),
             "-" if t["p_adj"] is None else fmt_p(t["p_adj"]),
             verdict(t),
@@ -513,9 +530,15 @@ def comparisons_table(tests: list[dict[str, Any]]) -> list[str]:
         "Welch's two-sided t test over seeds, p_adj Holm-corrected over the "
         f"{family} tests of this env (family-wise error 0.05), from report.json; the "
         "interval is the difference's 95 % Welch interval, per test (not adjusted), so a "
-        "difference outside it is one these seeds argue against:"
+        "difference outside it is one these seeds argue against at the 5 % level."
     )
-    return [note, "", *_table([*head, "p", "p_adj", "verdict"], rows)]
+    if paper_env:
+        note += (
+            " The paper's difference is its Table 1's ROLAH minus the other method, in its "
+            "own normalization (see Normalization): a guide to the size of the effect it "
+            "reports, not a number on our scale."
+        )
+    return [note, "", *_table(head, rows)]
 
 
 def _tests(comparisons: dict[str, Any], env: str) -> list[dict[str, Any]]:
@@ -572,7 +595,7 @@ def env_section(study: Study, env: str, title: str, doc: Path, paper: bool) -> l
     out += ["#### The ablation: ROLAH against ROLAH-all", ""]
     out += [*result_table(rows, ABLATION, paper_env), ""]
     out += ["#### ROLAH against each other method", ""]
-    out += [*comparisons_table(_tests(report["comparisons"], env)), ""]
+    out += [*comparisons_table(_tests(report["comparisons"], env), paper_env), ""]
     out += cross_section(report, env)
     gap = report["herd_gap"]
     gap_rows = [r for r in gap["rows"] if r["env_id"] == env]

@@ -144,14 +144,19 @@ def test_table_1_cells_are_report_json_s_with_the_papers_beside(tree: Path) -> N
     line = _line(_between(hopper, "#### ROLAH against", "#### Cross"), "| Worst adversary | Base")
     verdict = "significant" if test["p_adj"] < 0.05 else "not significant"
     interval = f"[{test['diff_lower']:+.3f}, {test['diff_upper']:+.3f}]"
-    assert f"| {test['diff']:+.3f} | {interval} | 2, 2 |" in line
+    paper = 0.84 - 0.42  # the paper's Table 1, Hopper, worst adversary: ROLAH minus baseline
+    where = "inside" if test["diff_lower"] <= paper <= test["diff_upper"] else "outside"
+    assert f"| {test['diff']:+.3f} | {interval} | 2, 2 | +0.42 ({where}) |" in line
     assert line.endswith(f"| {verdict} |")
+    cross = _between(hopper, "#### Cross", "#### Herd gap")
+    assert "paper's difference" not in cross  # the paper has no cross-validation numbers
 
 
 def test_the_torso_row_is_ours_only(tree: Path) -> None:
     page = _page(tree)
     torso = _between(page, f"### Hopper-v5: the torso row ({TORSO})", "## The reading")
     assert "Ours only" in torso and "± " not in torso and "| paper |" not in torso
+    assert "paper's difference" not in torso
     cell = next(r for r in _report(tree, TORSO)["table"]["rows"] if r["row"] == "none")
     assert f"| No disturbance | - | {_cell(cell['cells']['rarl'])} | - |" in torso
     assert "No finished evaluation yet" not in page  # each env of the plans has results
