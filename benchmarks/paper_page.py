@@ -54,6 +54,8 @@ JOBS = 2
 READING = f"{MAIN}-reading.md"
 EARLIER = "reproduction-earlier.md"
 NO_READING = "No reading yet: the results above are too few to read."
+PROBE = Path(f"{MAIN}-probes") / "cost" / "results.json"
+"""The cost probe's results (benchmarks/cost_probe.py), relative to the results dir."""
 
 
 @dataclass
@@ -400,9 +402,40 @@ def _hours(seconds: float) -> str:
     return f"{_num(seconds / 3600)} core-hours"
 
 
-def _missing_line(study: Study, env: str, hopper: tuple[float, int] | None) -> str:
+def load_probe(results: Path) -> dict[str, Any] | None:
+    path = results / PROBE
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def probe_text(study: Study, env: str, probe: dict[str, Any] | None) -> str:
+    """The probe's train-iteration ratios of `env` to Hopper, method by method, times the
+    study's measured mean Hopper train of each method: `env`'s five trains per seed.
+    "" without a probe of `env`, or before every method has a finished Hopper train."""
+    ratios = (probe or {}).get("ratio_to_reference", {}).get(env)
+    methods = _method_order(study.spec.methods)
+    walls = {m: _walls(study, "Hopper-v5", m, "train") for m in methods}
+    if probe is None or not ratios or env == probe["reference_env"]:
+        return ""
+    if any(m not in ratios or not walls[m] for m in methods):
+        return ""
+    hopper = sum(float(np.mean(walls[m])) for m in methods)
+    scaled = sum(float(np.mean(walls[m])) * ratios[m] for m in methods)
+    each = ", ".join(f"{METHOD_LABELS.get(m, m)} {ratios[m]:.2f}" for m in methods)
+    return (
+        f" A probe ({PROBE.parent.as_posix()}/, benchmarks/cost_probe.py, "
+        f"{probe['iterations']} iterations per train, every env in one run) measured this "
+        f"env's train iterations at {each} times Hopper's. Scaled by them, the mean Hopper "
+        f"trains ({_hours(hopper)} per seed) become about {_hours(scaled)} per seed of "
+        "trains here; the evaluations are not probed."
+    )
+
+
+def _missing_line(
+    study: Study, env: str, hopper: tuple[float, int] | None, probe: dict[str, Any] | None
+) -> str:
     """One complete seed's measured cost and what the missing seeds of the target would
-    cost; without a complete seed, Hopper's per-seed cost as the only measured figure."""
+    cost; without a complete seed, Hopper's per-seed cost as the only measured figure, and
+    the cost probe's scaling of Hopper's trains where there is one."""
     target = TARGETS.get((study.name, env), 0)
     missing = max(0, target - len(coverage_of(study, env).complete))
     measured = seed_cost_s(study, env)
@@ -414,6 +447,7 @@ def _missing_line(study: Study, env: str, hopper: tuple[float, int] | None) -> s
         return head + (
             f"; the only measured figure is {MAIN} Hopper-v5's {_hours(hopper[0])} per seed "
             "(another env's: a guide, not a measurement of this one)."
+            + (probe_text(study, env, probe) if study.name == MAIN else "")
         )
     each, n = measured
     head += f"one complete seed cost {_hours(each)} (mean over {_count(n, 'complete seed')}); "
@@ -427,7 +461,7 @@ def _missing_line(study: Study, env: str, hopper: tuple[float, int] | None) -> s
     )
 
 
-def cost(studies: list[Study]) -> list[str]:
+def cost(studies: list[Study], probe: dict[str, Any] | None = None) -> list[str]:
     lines = ["## Cost (measured)", ""]
     if not any(s.records for s in studies):
         return lines + ["Nothing is measured yet: no step has finished.", ""]
@@ -454,7 +488,7 @@ def cost(studies: list[Study]) -> list[str]:
         "",
         *_table([*head, "cross-validation wall per step (min)"], rows),
         "",
-        *(_missing_line(s, env, hopper) for s, env in _pairs(studies)),
+        *(_missing_line(s, env, hopper, probe) for s, env in _pairs(studies)),
         "",
     ]
 
@@ -659,7 +693,7 @@ def build_page(results: Path, doc: Path, specs: Mapping[str, Path]) -> str:
         lambda: protocol(main, torso, base),
         lambda: normalization(studies),
         lambda: coverage(studies),
-        lambda: cost(studies),
+        lambda: cost(studies, load_probe(results)),
         lambda: sections(main, torso, doc),
         lambda: reading(results),
     ]

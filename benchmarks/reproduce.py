@@ -2,7 +2,7 @@
 
     python benchmarks/reproduce.py run [--spec studies/paper-table1.json] [--jobs N]
                                        [--max-steps N] [--envs E,...] [--seeds S,...]
-                                       [--kinds K,...]
+                                       [--kinds K,...] [--methods M,...]
     python benchmarks/reproduce.py carry [--spec ...]      (before a sitting ends)
     python benchmarks/reproduce.py report [--results DIR] [--page FILE]
     python benchmarks/reproduce.py report --spec SPEC [--results DIR]
@@ -68,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--envs", metavar="E,...", help="only these envs' steps now")
     run.add_argument("--seeds", metavar="S,...", help="only these seeds' steps now")
     run.add_argument("--kinds", metavar="K,...", help="only these kinds of step now")
+    run.add_argument("--methods", metavar="M,...", help="only these methods' steps now")
     carry = sub.add_parser("carry", help="export, plus the checkpoints the next sitting needs")
     carry.add_argument("--runs", default=str(ROOT / "runs"), help="where checkpoints went")
     rep = sub.add_parser("report", help="regenerate the report from the committed results")
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "carry":
         return study(["carry", out, "--to", results])
     extra = [] if args.max_steps is None else ["--max-steps", str(args.max_steps)]
-    for flag in ("envs", "seeds", "kinds"):
+    for flag in ("envs", "seeds", "kinds", "methods"):
         if getattr(args, flag) is not None:
             extra += [f"--{flag}", getattr(args, flag)]
     if Path(results, "steps.json").is_file():  # a new machine goes on from the committed

@@ -213,6 +213,38 @@ def test_the_cost_is_the_step_records_means(tree: Path) -> None:
     assert "`--jobs 2`" in cost
 
 
+def test_the_cost_probe_scales_hoppers_trains_for_an_env_not_run_yet(
+    tree: Path, tmp_path: Path
+) -> None:
+    copy = tmp_path / "docs" / "reproduction"
+    shutil.copytree(tree / "docs" / "reproduction", copy)
+    ratios = {"none": 2.0, "rarl": 3.0, "rolah": 1.0, "rolah-all": 0.5}  # QUICK's methods
+    probe = {
+        "reference_env": "Hopper-v5",
+        "iterations": 5,
+        "ratio_to_reference": {"Hopper-v5": dict.fromkeys(ratios, 1.0), "Walker2d-v5": ratios},
+    }
+    (copy / paper_page.PROBE).parent.mkdir(parents=True)
+    (copy / paper_page.PROBE).write_text(json.dumps(probe))
+    cost = _between(
+        build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS),
+        "## Cost (measured)",
+        "## Results per env",
+    )
+    trains = _records(tree, "train")
+    hopper = {
+        m: float(np.mean([_wall(tree, r) for r in trains if f"/{m}/" in r["id"]])) for m in ratios
+    }
+    scaled = sum(hopper[m] * ratios[m] for m in ratios)
+    walker = _line(cost, f"- {MAIN}, Walker2d-v5:")
+    assert "Baseline (0 adv) 2.00, RARL (1 adv) 3.00, ROLAH 1.00, ROLAH-all 0.50" in walker
+    base = _num(sum(hopper.values()) / 3600)
+    assert f"trains ({base} core-hours per seed) become about {_num(scaled / 3600)} " in walker
+    for other in (f"- {MAIN}, Hopper-v5:", f"- {MAIN}, HalfCheetah-v5:", f"- {TORSO}, Hopper"):
+        assert "probe" not in _line(cost, other)  # Hopper is measured; no ratio for the rest
+    assert "probe" not in _between(_page(tree), "## Cost (measured)", "## Results per env")
+
+
 def test_the_reading_is_included_verbatim_or_a_placeholder(tree: Path, tmp_path: Path) -> None:
     copy = tmp_path / "docs" / "reproduction"
     shutil.copytree(tree / "docs" / "reproduction", copy)

@@ -193,8 +193,8 @@ def test_envs_and_seeds_run_a_part_and_the_rest_stays_pending(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """--seeds 1 runs seed 1's steps only (the plan stays the whole study's), --kinds train
-    the train steps; a later run without them does the rest and nothing twice; a value
-    outside the spec names its flag."""
+    the train steps, --methods rolah ROLAH's (its cross too); a later run without them does
+    the rest and nothing twice; a value outside the spec names its flag."""
     out = tmp_path / "study"
     assert run_cli(FAST, tmp_path, out, "--seeds", "1") == 0
     assert "6/12 steps done (6 run now, 0 already done), 6 pending" in capsys.readouterr().out
@@ -205,9 +205,16 @@ def test_envs_and_seeds_run_a_part_and_the_rest_stays_pending(
     assert run_cli(FAST, tmp_path, out, "--kinds", "train") == 0  # seed 0's train steps only
     assert "8/12 steps done (2 run now, 6 already done), 4 pending" in capsys.readouterr().out
     assert {s.kind for s in steps if not sd.finished(s)} == {"evaluate", "cross"}
+    assert run_cli(FAST, tmp_path, out, "--methods", "rolah") == 0
+    assert "10/12 steps done (2 run now, 8 already done), 2 pending" in capsys.readouterr().out
+    assert {(s.method, s.kind) for s in steps if not sd.finished(s)} == {
+        ("rarl", "evaluate"),
+        ("rarl", "cross"),
+    }
     assert run_cli(FAST, tmp_path, out, "--envs", "Hopper-v5") == 0
-    assert "12/12 steps done (4 run now, 8 already done); all done" in capsys.readouterr().out
+    assert "12/12 steps done (2 run now, 10 already done); all done" in capsys.readouterr().out
     bad = (("--seeds", "7"), ("--seeds", "x"), ("--envs", "Ant-v5"), ("--kinds", "eval"))
+    bad += (("--methods", "ppo"),)
     for flag, value in bad:
         with pytest.raises(SystemExit):
             run_cli(FAST, tmp_path, out, flag, value)

@@ -2,6 +2,7 @@
 
     rolah study run SPEC.json --out DIR [--jobs N]   train, evaluate, cross-validate; resumable
                     [--envs ENV,...] [--seeds S,...] [--kinds K,...]   (only those steps now)
+                    [--methods M,...]
     rolah study report DIR                           regenerate DIR/report/ from finished steps
     rolah study export DIR --to RESULTS              the finished steps' results, path-free
     rolah study carry DIR --to RESULTS               + the checkpoints a later sitting needs
@@ -77,6 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KIND,...",
         help="run only these kinds of step now (train, evaluate, cross; the others stay "
         "pending): e.g. evaluate,cross to evaluate finished runs before training more",
+    )
+    run.add_argument(
+        "--methods",
+        metavar="METHOD,...",
+        help="run only these methods' steps now (a cross step is its agent's method's): "
+        "e.g. two runners on one DIR, each on its own method, never run a step twice",
     )
     run.add_argument(
         "--from",
@@ -157,14 +164,20 @@ def selection(
     envs: str | None,
     seeds: str | None,
     kinds: str | None = None,
+    methods: str | None = None,
 ) -> Callable[[Step], bool] | None:
-    """The steps --envs, --seeds and --kinds let run now; each value must be the spec's."""
-    if envs is None and seeds is None and kinds is None:
+    """The steps --envs, --seeds, --kinds and --methods let run now; each value must be
+    the spec's."""
+    if envs is None and seeds is None and kinds is None and methods is None:
         return None
     env_ids = _subset(parser, "--envs", envs, list(spec.envs), str)
     seed_set = _subset(parser, "--seeds", seeds, list(spec.seeds), int)
     kind_set = _subset(parser, "--kinds", kinds, list(KINDS), str)
-    return lambda s: s.env_id in env_ids and s.seed in seed_set and s.kind in kind_set
+    method_set = _subset(parser, "--methods", methods, list(spec.methods), str)
+    return lambda s: (
+        (s.env_id in env_ids and s.seed in seed_set and s.kind in kind_set)
+        and s.method in method_set
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -221,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--jobs: must be at least 1")
     if args.max_steps is not None and args.max_steps < 0:
         parser.error("--max-steps: must be at least 0")
-    select = selection(parser, spec, args.envs, args.seeds, args.kinds)
+    select = selection(parser, spec, args.envs, args.seeds, args.kinds, args.methods)
     if args.seed_from:
         from worker.rl.study.carry import seed_study
 
