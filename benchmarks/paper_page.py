@@ -426,7 +426,9 @@ def probe_text(study: Study, env: str, probe: dict[str, Any] | None) -> str:
         f"{probe['iterations']} iterations per train, every env in one run) measured this "
         f"env's train iterations at {each} times Hopper's. Scaled by them, the mean Hopper "
         f"trains ({_hours(hopper)} per seed) become about {_hours(scaled)} per seed of "
-        "trains here; the evaluations are not probed."
+        "trains here; the evaluations are not probed. A guide, not a measurement: the "
+        "probe times a train's first iterations, and an iteration's time moves as the "
+        "agent's episodes lengthen over a train."
     )
 
 
