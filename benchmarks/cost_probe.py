@@ -13,7 +13,7 @@ iterations after the first (the first pays for the processes' start), and writes
 docs/reproduction/paper-table1-probes/cost/). A ratio to Hopper's, method by method, is
 what carries over from this machine's load at the time to the study's: the paper page
 (benchmarks/paper_page.py) multiplies the study's measured Hopper train times by it.
-Evaluations are not probed.
+Only the train steps run (`--kinds train`); evaluations are not probed.
 """
 
 from __future__ import annotations
@@ -60,7 +60,9 @@ def probe(
             out.mkdir(parents=True, exist_ok=True)
             path = out / "spec.json"
             path.write_text(json.dumps(probe_spec(spec, iterations, env, method), indent=1))
-            if study(["run", str(path), "--out", str(out / "study"), "--no-progress"]):
+            if study(
+                ["run", str(path), "--out", str(out / "study"), "--kinds", "train", "--no-progress"]
+            ):
                 raise SystemExit(f"the probe of {method} on {env} failed (see {out})")
             times[env][method] = iteration_times(out / "study" / "runs" / env / f"{method}-seed0")
     return times

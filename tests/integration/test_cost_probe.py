@@ -53,6 +53,8 @@ def test_a_real_probe_of_a_tiny_study_times_every_env_and_method(tmp_path: Path)
     assert set(times) == {"Hopper-v5", "Walker2d-v5"}
     assert all(len(t) == 3 and min(t) > 0 for by in times.values() for t in by.values())
     assert set(times["Walker2d-v5"]) == {"rarl", "rolah"}
+    finished = sorted(p.name for p in (tmp_path / "runs").glob("*/study/steps/*.json"))
+    assert len(finished) == 4 and all(name.startswith("train__") for name in finished)
     walker = result["ratio_to_reference"]["Walker2d-v5"]
     medians = result["median_iteration_s"]
     assert walker["rolah"] == pytest.approx(
