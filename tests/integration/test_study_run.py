@@ -213,8 +213,8 @@ def test_envs_and_seeds_run_a_part_and_the_rest_stays_pending(
     }
     assert run_cli(FAST, tmp_path, out, "--envs", "Hopper-v5") == 0
     assert "12/12 steps done (2 run now, 10 already done); all done" in capsys.readouterr().out
-    bad = (("--seeds", "7"), ("--seeds", "x"), ("--envs", "Ant-v5"), ("--kinds", "eval"))
-    bad += (("--methods", "ppo"),)
+    bad = [("--seeds", "7"), ("--seeds", "x"), ("--envs", "Ant-v5"), ("--kinds", "eval")]
+    bad.append(("--methods", "ppo"))
     for flag, value in bad:
         with pytest.raises(SystemExit):
             run_cli(FAST, tmp_path, out, flag, value)
