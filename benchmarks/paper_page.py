@@ -31,7 +31,13 @@ from benchmarks.reproduction_report import (
     fmt_paper,
 )
 from worker.rl.config import METHODS, TrainConfig
-from worker.rl.report import METHOD_LABELS, column_label, herd_gap_markdown, load_results
+from worker.rl.report import (
+    METHOD_LABELS,
+    column_label,
+    herd_diagnostics_markdown,
+    herd_gap_markdown,
+    load_results,
+)
 from worker.rl.stats import fmt_p
 from worker.rl.study.local import StudyDir
 from worker.rl.study.spec import StudySpec
@@ -638,7 +644,34 @@ def env_section(study: Study, env: str, title: str, doc: Path, paper: bool) -> l
     if gap_rows:
         out += ["#### Herd gap", "", f"{gap['definition']}.", ""]
         out += [*herd_gap_markdown({**gap, "rows": gap_rows}), ""]
+    out += herd_ranking_section(report, env)
     return out + figures(study, report, doc)
+
+
+HERD_RANKING_NOTE = (
+    "Whether the herd's ranking, the worst-k choice, carries over from one phase of an "
+    "iteration to the next (docs/rl-core.md, the herd's own diagnostics), from each run's "
+    "metrics.jsonl: spread = std / |mean| of the agent-phase R-hat over the herd; near_min "
+    "= members within 5 % of the minimum, out of m; rank correlation = Spearman's rho "
+    "between the adversary-phase and agent-phase rankings; same worst-k = the fraction of "
+    "iterations whose two phases chose the same worst-k. Cells: each run's mean over "
+    "iterations, then the mean [95 % interval] over runs (seeds)."
+)
+
+
+def herd_ranking_section(report: dict[str, Any], env: str) -> list[str]:
+    """The herd diagnostics of report.json for this env (methods with a herd of 2 or more)."""
+    rows = [d for d in report.get("herd_diagnostics", []) if d["env_id"] == env]
+    if not rows:
+        return []
+    return [
+        "#### The herd's ranking over training",
+        "",
+        HERD_RANKING_NOTE,
+        "",
+        *herd_diagnostics_markdown(rows),
+        "",
+    ]
 
 
 def _cells_note(paper: bool) -> str:

@@ -152,6 +152,26 @@ def test_table_1_cells_are_report_json_s_with_the_papers_beside(tree: Path) -> N
     assert "paper's difference" not in cross  # the paper has no cross-validation numbers
 
 
+def test_the_herd_ranking_is_report_json_s_diagnostics(tree: Path) -> None:
+    page = _page(tree)
+    hopper = _between(page, f"### Hopper-v5: rarl-paper bodies ({MAIN})", "### Hopper-v5: the")
+    ranking = _between(hopper, "#### The herd's ranking", "Figures of")
+    diagnostics = [d for d in _report(tree)["herd_diagnostics"] if d["env_id"] == "Hopper-v5"]
+    assert {d["column"] for d in diagnostics} == {"rolah", "rolah-all"}  # RARL: one adversary
+    assert "| RARL" not in ranking and "| Baseline" not in ranking
+    for d in diagnostics:
+        line = _line(ranking, f"| Hopper | {d['label']} |")
+        for name in ("spread", "rank_correlation", "same_worst_k"):
+            c = d["summary"][name]
+            assert c["n"] == 2  # seeds 0 and 1 trained; seed 2's one step is not a train of these
+            cell = (
+                f"{c['mean']:.3f}"
+                if c["lower"] is None
+                else (f"{c['mean']:.3f} [{c['lower']:.3f}, {c['upper']:.3f}]")
+            )
+            assert f"| {cell} (n=2) |" in line
+
+
 def test_the_torso_row_is_ours_only(tree: Path) -> None:
     page = _page(tree)
     torso = _between(page, f"### Hopper-v5: the torso row ({TORSO})", "## The reading")
