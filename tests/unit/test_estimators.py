@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.bench_estimator import LAWS, H, RenewalEnvs, herd_ratios, summary
+from benchmarks.bench_estimator import LAWS, H, RenewalEnvs, herd_ratios, summary, true_return
 from worker.rl.estimators import (
     HazardPrior,
     bin_width,
@@ -44,6 +44,33 @@ def test_expected_length_of_known_hazards() -> None:
     h = 1 / 300
     geometric = (1 - (1 - h) ** H) / h  # E[min(L, H)] for a constant hazard
     assert expected_length(np.full(bins, h), H) == pytest.approx(geometric, rel=1e-9)
+    for tiny in (1e-20, 1e-16, 1e-13):  # a long train's decayed prior: still H, not 0 or > H
+        assert expected_length(np.full(bins, tiny), H) == pytest.approx(H, rel=1e-9)
+
+
+def test_r_hat_after_a_long_train_whose_falls_stopped() -> None:
+    """A long train, as the paper study's: for 100 collections the agent falls at any age
+    (constant hazard), then never again for 200 more. The prior's old falls decay to
+    hazards near 1e-20 in every age bin; R-hat must still be the return of whole episodes
+    (Monte Carlo), not lose the bins to rounding (it fell to a few percent of it before)."""
+    rng = np.random.default_rng(11)
+    envs = RenewalEnvs(LAWS["constant hazard, mean 300"], 8, rng)
+    prior, ratios = HazardPrior(H), list[float]()
+    truth = true_return(LAWS["never falls"], rng)
+    for w in range(300):
+        if w == 100:
+            envs.law = LAWS["never falls"]
+        rollout = envs.window(250)
+        ages = step_ages(rollout)
+        assert rollout.terminated is not None
+        prior.observe(ages, rollout.terminated)
+        if w >= 280:
+            ratios.extend(
+                estimate_return(rollout, cols, H, prior, ages[:, cols]) / truth
+                for cols in (np.arange(0, 4), np.arange(4, 8))
+            )
+    assert 0 < prior.hazard().max() < 1e-12  # the regime: tiny, not zero
+    assert 0.97 <= float(np.mean(ratios)) <= 1.03, ratios
 
 
 def test_an_empty_prior_has_no_hazard_and_a_prior_survives_its_state() -> None:

@@ -88,7 +88,13 @@ def hazard_counts(
 
 
 def expected_length(hazard: np.ndarray, horizon: int) -> float:
-    """E[min(L, H)] for a per-step hazard constant within each age bin."""
+    """E[min(L, H)] for a per-step hazard constant within each age bin.
+
+    A bin of s steps at hazard h adds alive * (1 - (1 - h)^s) / h, computed as
+    -expm1(s * log1p(-h)) / h: the plain form cancels to 0 (or worse) once h is below
+    about 1e-13, and a long train's decayed prior leaves hazards of 1e-20 and less in
+    the bins where falls stopped long ago, which then counted as no steps at all.
+    """
     width = bin_width(horizon)
     total, alive = 0.0, 1.0
     for b, h in enumerate(hazard):
@@ -97,9 +103,9 @@ def expected_length(hazard: np.ndarray, horizon: int) -> float:
             total += alive * steps
             continue
         h = min(float(h), 1.0)
-        stay = (1.0 - h) ** steps
-        total += alive * (1.0 - stay) / h
-        alive *= stay
+        log_stay = steps * np.log1p(-h) if h < 1.0 else -np.inf
+        total += alive * float(-np.expm1(log_stay)) / h
+        alive *= float(np.exp(log_stay))
         if alive == 0.0:
             break
     return total
