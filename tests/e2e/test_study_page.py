@@ -167,7 +167,7 @@ def test_the_study_page_fills_in_as_jobs_finish(
         wait_for(partial(shows, page, kind, want), 30, f"the {kind} table to show the report")
         check_finished(cells(page, kind), want, s["steps"], kind)
     check_steps(page, s["steps"])
-    # the report's figures are drawn after its tables; on a loaded machine that took > 30 s
+    # the heatmaps are fetched and drawn after the tables show; beside two trains: > 30 s
     heatmaps = "document.querySelector('#study-heatmaps')?.naturalWidth > 0"
     page.wait_for_function(heatmaps, timeout=120_000)
     assert page.inner_text("#study-status") == "succeeded"
