@@ -27,24 +27,10 @@ from worker.rl.trajectories import Rollout
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def expected_length_before_fix(hazard: np.ndarray, horizon: int) -> float:
-    """worker/rl/estimators.expected_length as it was (kept here to measure the fix)."""
-    from worker.rl.estimators import bin_width
-
-    width = bin_width(horizon)
-    total, alive = 0.0, 1.0
-    for b, h in enumerate(hazard):
-        steps = min(width, horizon - b * width)
-        if h <= 0.0:
-            total += alive * steps
-            continue
-        h = min(float(h), 1.0)
-        stay = (1.0 - h) ** steps
-        total += alive * (1.0 - stay) / h
-        alive *= stay
-        if alive == 0.0:
-            break
-    return total
+def bin_survival_before_fix(h: float, steps: int) -> tuple[float, float]:
+    """worker/rl/estimators.bin_survival as it was (kept here to measure the fix)."""
+    stay = (1.0 - h) ** steps
+    return (1.0 - stay) / h, stay
 
 
 def both_ways(
@@ -55,12 +41,12 @@ def both_ways(
     from worker.rl import estimators
 
     now = [estimators.estimate_return(rollout, ix, horizon, prior) for ix in cols]
-    fixed = estimators.expected_length
-    estimators.expected_length = expected_length_before_fix
+    fixed = estimators.bin_survival
+    estimators.bin_survival = bin_survival_before_fix
     try:
         before = [estimators.estimate_return(rollout, ix, horizon, prior) for ix in cols]
     finally:
-        estimators.expected_length = fixed
+        estimators.bin_survival = fixed
     return now, before
 
 

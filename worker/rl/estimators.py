@@ -102,13 +102,19 @@ def expected_length(hazard: np.ndarray, horizon: int) -> float:
         if h <= 0.0:
             total += alive * steps
             continue
-        h = min(float(h), 1.0)
-        log_stay = steps * np.log1p(-h) if h < 1.0 else -np.inf
-        total += alive * float(-np.expm1(log_stay)) / h
-        alive *= float(np.exp(log_stay))
+        expected, stay = bin_survival(min(float(h), 1.0), steps)
+        total += alive * expected
+        alive *= stay
         if alive == 0.0:
             break
     return total
+
+
+def bin_survival(h: float, steps: int) -> tuple[float, float]:
+    """One bin of `steps` steps at hazard 0 < h <= 1: the expected steps survived in it,
+    (1 - (1 - h)^steps) / h, and the chance to outlive it, (1 - h)^steps."""
+    log_stay = steps * np.log1p(-h) if h < 1.0 else -np.inf
+    return float(-np.expm1(log_stay)) / h, float(np.exp(log_stay))
 
 
 @dataclass
