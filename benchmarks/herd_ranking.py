@@ -1,0 +1,65 @@
+"""How far a herd's ranking rises above its own estimation noise, over a train so far.
+
+    python benchmarks/herd_ranking.py RUN_DIR [RUN_DIR ...]
+
+For each run directory (its metrics.jsonl, finished or not: a carried train in progress
+counts too), the means over its iterations of the herd diagnostics the trainer logs
+(docs/rl-core.md: rank correlation between the two phases' rankings, same worst-k, members
+near the minimum, spread), and of the noise ratio: the mean jackknife standard error of a
+member's R-hat (`adversary_return_errors`) over the standard deviation of R-hat across
+the herd (`adversary_returns`). A ratio near 1 means the members differ by about as much
+as one estimate's noise, so the worst-k is drawn by noise as much as by the adversaries.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def noise_ratio(record: dict[str, Any]) -> float | None:
+    """Mean standard error of the members' R-hat over their spread (None: no herd or
+    errors, or a herd whose estimates are all equal)."""
+    values, errors = record.get("adversary_returns") or [], record.get("adversary_return_errors")
+    if len(values) < 2 or not errors or any(e is None for e in errors):
+        return None
+    spread = float(np.std(values))
+    return float(np.mean(errors)) / spread if spread > 0 else None
+
+
+def summarize(run_dir: Path) -> dict[str, Any]:
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines if line.strip()]
+    out: dict[str, Any] = {"run": str(run_dir), "iterations": len(records)}
+    for name in ("rank_correlation", "same_worst_k", "near_min", "spread"):
+        values = [r["herd"].get(name) for r in records if r.get("herd")]
+        kept = [float(v) for v in values if v is not None]
+        out[name] = float(np.mean(kept)) if kept else None
+    ratios = [x for x in map(noise_ratio, records) if x is not None]
+    out["noise_ratio"] = float(np.mean(ratios)) if ratios else None
+    return out
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR")
+    args = p.parse_args(argv)
+    names = ("rank_correlation", "same_worst_k", "near_min", "spread", "noise_ratio")
+    print("| run | iterations | " + " | ".join(n.replace("_", " ") for n in names) + " |")
+    print("|---|---|" + "---|" * len(names))
+    for run in args.runs:
+        s = summarize(Path(run))
+        print(f"| {run} | {s['iterations']} | " + " | ".join(_fmt(s[n]) for n in names) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
