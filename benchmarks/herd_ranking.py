@@ -5,10 +5,11 @@
 For each run directory (its metrics.jsonl, finished or not: a carried train in progress
 counts too), the means over its iterations of the herd diagnostics the trainer logs
 (docs/rl-core.md: rank correlation between the two phases' rankings, same worst-k, members
-near the minimum, spread), and of the noise ratio: the mean jackknife standard error of a
-member's R-hat (`adversary_return_errors`) over the standard deviation of R-hat across
-the herd (`adversary_returns`). A ratio near 1 means the members differ by about as much
-as one estimate's noise, so the worst-k is drawn by noise as much as by the adversaries.
+near the minimum, spread), and of the noise ratio (worker/rl/report.py, herd_noise_ratio):
+the mean jackknife standard error of a member's R-hat over the standard deviation of
+R-hat across the herd. A ratio near 1 means the members differ by about as much as one
+estimate's noise, so the worst-k is drawn by noise as much as by the adversaries. The
+report has the same table for finished runs; this one reads trains in progress too.
 """
 
 from __future__ import annotations
@@ -20,15 +21,7 @@ from typing import Any
 
 import numpy as np
 
-
-def noise_ratio(record: dict[str, Any]) -> float | None:
-    """Mean standard error of the members' R-hat over their spread (None: no herd or
-    errors, or a herd whose estimates are all equal)."""
-    values, errors = record.get("adversary_returns") or [], record.get("adversary_return_errors")
-    if len(values) < 2 or not errors or any(e is None for e in errors):
-        return None
-    spread = float(np.std(values))
-    return float(np.mean(errors)) / spread if spread > 0 else None
+from worker.rl.report import herd_noise_ratio
 
 
 def summarize(run_dir: Path) -> dict[str, Any]:
@@ -39,7 +32,7 @@ def summarize(run_dir: Path) -> dict[str, Any]:
         values = [r["herd"].get(name) for r in records if r.get("herd")]
         kept = [float(v) for v in values if v is not None]
         out[name] = float(np.mean(kept)) if kept else None
-    ratios = [x for x in map(noise_ratio, records) if x is not None]
+    ratios = [x for x in map(herd_noise_ratio, records) if x is not None]
     out["noise_ratio"] = float(np.mean(ratios)) if ratios else None
     return out
 

@@ -32,6 +32,7 @@ from benchmarks.reproduction_report import (
 )
 from worker.rl.config import METHODS, TrainConfig
 from worker.rl.report import (
+    DIAGNOSTICS_DEFINITION,
     METHOD_LABELS,
     column_label,
     herd_diagnostics_markdown,
@@ -650,12 +651,10 @@ def env_section(study: Study, env: str, title: str, doc: Path, paper: bool) -> l
 
 HERD_RANKING_NOTE = (
     "Whether the herd's ranking, the worst-k choice, carries over from one phase of an "
-    "iteration to the next (docs/rl-core.md, the herd's own diagnostics), from each run's "
-    "metrics.jsonl: spread = std / |mean| of the agent-phase R-hat over the herd; near_min "
-    "= members within 5 % of the minimum, out of m; rank correlation = Spearman's rho "
-    "between the adversary-phase and agent-phase rankings; same worst-k = the fraction of "
-    "iterations whose two phases chose the same worst-k. Cells: each run's mean over "
-    "iterations, then the mean [95 % interval] over runs (seeds)."
+    "iteration to the next and stands above the estimates' noise (docs/rl-core.md, the "
+    f"herd's own diagnostics), from each run's metrics.jsonl: {DIAGNOSTICS_DEFINITION} "
+    "Cells: each run's mean over iterations, then the mean [95 % interval] over runs "
+    "(seeds)."
 )
 
 

@@ -161,7 +161,7 @@ def test_the_herd_ranking_is_report_json_s_diagnostics(tree: Path) -> None:
     assert "| RARL" not in ranking and "| Baseline" not in ranking
     for d in diagnostics:
         line = _line(ranking, f"| Hopper | {d['label']} |")
-        for name in ("spread", "rank_correlation", "same_worst_k"):
+        for name in ("spread", "rank_correlation", "same_worst_k", "noise_ratio"):
             c = d["summary"][name]
             assert c["n"] == 2  # seeds 0 and 1 trained; seed 2's one step is not a train of these
             cell = (

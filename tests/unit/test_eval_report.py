@@ -101,7 +101,12 @@ def write_run(run: Path, method: str, seed: int, spreads: list[float]) -> None:
             "same_worst_k": i % 2 == 0 if method == "rolah" else None,
             "worst_k_overlap": 1.0 if i % 2 == 0 else 0.5,
         }
-        record = {"iteration": i, "adversary_returns": [1.0, 2.0, 3.0, 4.0], "herd": herd}
+        record = {
+            "iteration": i,
+            "adversary_returns": [1.0, 2.0, 3.0, 4.0],
+            "adversary_return_errors": [0.5 * i] * 4,
+            "herd": herd,
+        }
         lines.append(json.dumps(record))
     (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
 
@@ -393,6 +398,9 @@ def test_report_plots_the_herd_gap_and_the_diagnostics_from_run_dirs(tmp_path: P
     assert rolah["summary"]["spread"]["n"] == 2 and rolah["summary"]["spread"]["lower"] < 0.2
     assert rolah["summary"]["same_worst_k"]["values"] == pytest.approx([1 / 3, 0.5])
     assert diag["rap"]["summary"]["rank_correlation"] is None
+    # noise ratio: error 0.5 i over the std of 1, 2, 3, 4 (sqrt(1.25)), mean over iterations
+    ratios = [sum(0.5 * i for i in range(1, n + 1)) / n / 1.25**0.5 for n in (3, 4)]
+    assert rolah["summary"]["noise_ratio"]["values"] == pytest.approx(ratios)
     md = (out / "report.md").read_text()
     assert "![herd gap](herd_gap.png)" in md and "![herd diagnostics](herd_diagnostics.png)" in md
     assert "| Hopper | ROLAH | 2 | 4 | 0.237 [" in md

@@ -1,4 +1,5 @@
-"""benchmarks/herd_ranking.py: the noise ratio of one iteration and a run's means."""
+"""The herd's noise ratio of one iteration (worker/rl/report.py) and a run's means
+(benchmarks/herd_ranking.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.herd_ranking import noise_ratio, summarize
+from benchmarks.herd_ranking import summarize
+from worker.rl.report import herd_noise_ratio as noise_ratio
 
 
 def test_noise_ratio_is_the_mean_error_over_the_herds_spread() -> None:

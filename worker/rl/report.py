@@ -65,6 +65,16 @@ ROW_ORDER = (*ROW_LABELS, *GRID_ROWS)
 DIAGNOSTICS = ("spread", "near_min", "rank_correlation", "same_worst_k")
 """The herd diagnostics the report reads from metrics.jsonl (worker/rl/herd.py,
 herd_diagnostics); the figure plots the first three over training."""
+SUMMARIES = (*DIAGNOSTICS, "noise_ratio")
+"""The table's columns: the diagnostics and the noise ratio (herd_noise_ratio)."""
+DIAGNOSTICS_DEFINITION = (
+    "spread = std / |mean| of the agent-phase R-hat over the herd; near_min = members "
+    "within epsilon (5 % of |min|) of the minimum, out of m; rank correlation = Spearman's "
+    "rho between the adversary-phase and agent-phase rankings; same worst-k = the fraction "
+    "of iterations whose two phases chose the same worst-k; noise ratio = the members' mean "
+    "jackknife standard error of R-hat over the std of R-hat across the herd (near 1: the "
+    "members differ by about one estimate's noise)."
+)
 
 
 # -- inputs -------------------------------------------------------------------
@@ -467,7 +477,21 @@ def run_diagnostics(records: list[dict[str, Any]]) -> dict[str, Any] | None:
     for name in DIAGNOSTICS:
         values = [r["herd"].get(name) for r in kept]
         out[name] = [None if v is None else float(v) for v in values]
+    out["noise_ratio"] = [herd_noise_ratio(r) for r in kept]
     return out
+
+
+def herd_noise_ratio(record: dict[str, Any]) -> float | None:
+    """One iteration's mean jackknife standard error of the members' R-hat
+    (`adversary_return_errors`) over the standard deviation of R-hat across the herd
+    (`adversary_returns`): near 1, the members differ by about one estimate's noise, and
+    the worst-k is drawn by noise as much as by the adversaries. None without a herd of two
+    or more, without errors, or when every estimate is equal."""
+    values, errors = record.get("adversary_returns") or [], record.get("adversary_return_errors")
+    if len(values) < 2 or not errors or any(e is None for e in errors):
+        return None
+    spread = float(np.std(values))
+    return float(np.mean(errors)) / spread if spread > 0 else None
 
 
 def _mean_of(values: list[float | None]) -> float | None:
@@ -491,7 +515,7 @@ def build_herd_diagnostics(
         if not runs:
             continue
         summary: dict[str, Any] = {}
-        for name in DIAGNOSTICS:
+        for name in SUMMARIES:
             means = [m for m in (_mean_of(run[name]) for run in runs) if m is not None]
             summary[name] = seed_cell(means, interval=interval) if means else None
         m = sorted({run["m"] for run in runs})
@@ -505,12 +529,13 @@ def _group_id(g: dict[str, Any]) -> dict[str, Any]:
 
 def herd_diagnostics_markdown(diagnostics: list[dict[str, Any]]) -> list[str]:
     lines = [
-        "| Env | method | runs | m | spread | near_min | rank correlation | same worst-k |",
-        "|---|---|---|---|---|---|---|---|",
+        "| Env | method | runs | m | spread | near_min | rank correlation | same worst-k "
+        "| noise ratio |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for d in diagnostics:
         cells = []
-        for name in DIAGNOSTICS:
+        for name in SUMMARIES:
             c = d["summary"][name]
             cells.append(
                 "-"
@@ -836,13 +861,10 @@ def _markdown(
         parts += [
             "## The herd's diagnostics over training",
             "",
-            "From each run's metrics.jsonl (docs/rl-core.md): spread = std / |mean| of the "
-            "agent-phase R-hat over the herd; near_min = members within epsilon (5 % of "
-            "|min|) of the minimum, out of m; rank correlation = Spearman's rho between the "
-            "adversary-phase and agent-phase rankings; same worst-k = the fraction of "
-            "iterations whose two phases chose the same worst-k. Cells: the mean over "
-            "iterations of each run, then the mean [95 % interval] over runs (seeds). "
-            "Figure: the mean over seeds per iteration, the band the seeds' range.",
+            f"From each run's metrics.jsonl (docs/rl-core.md): {DIAGNOSTICS_DEFINITION} "
+            "Cells: the mean over iterations of each run, then the mean [95 % interval] "
+            "over runs (seeds). Figure: the mean over seeds per iteration, the band the "
+            "seeds' range.",
             "",
             *herd_diagnostics_markdown(diagnostics),
             "",
