@@ -138,3 +138,17 @@ def test_reproduce_py_carries_and_a_new_machine_goes_on(
         / "checkpoints"
         / "iter-000001.pt"
     ).exists()
+
+
+def test_a_needed_checkpoint_that_is_gone_is_skipped_and_the_rest_carried(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A finished train whose final checkpoint an earlier carry let go (its evaluations were
+    done then) but a step needs again (its results were withdrawn): nothing to carry for
+    it, and the half-trained run's checkpoint still goes."""
+    first, results = _interrupted_first_machine(tmp_path), tmp_path / "results"
+    steps = {s.id: s for s in first.load_steps()}
+    first.final_checkpoint(steps[RARL]).unlink()
+    assert "exported 1 steps, carried 1 checkpoints" in _carry(first, results, capsys)
+    carried = sorted(p.relative_to(results).as_posix() for p in results.rglob("*.pt"))
+    assert carried == ["runs/Hopper-v5/rolah-seed0/checkpoints/iter-000001.pt"]

@@ -83,8 +83,9 @@ def carry_checkpoints(src: str | Path, dst: str | Path) -> list[str]:
     written = []
     for rel, slim in sorted(needed.items()):
         out = target.root / rel
-        if out.is_file():
-            continue
+        if out.is_file() or not (source.root / rel).is_file():
+            continue  # carried already, or gone here (an earlier carry let it go): no step
+            # that needs it can run until its train runs again
         out.parent.mkdir(parents=True, exist_ok=True)
         if slim:
             slim_checkpoint(source.root / rel, out)
