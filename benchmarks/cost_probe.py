@@ -69,8 +69,9 @@ def probe(
 
 
 def iteration_times(run_dir: Path) -> list[float]:
-    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
-    return [float(json.loads(line)["wall_time_s"]) for line in lines if line.strip()]
+    from worker.rl.report import read_metrics
+
+    return [float(r["wall_time_s"]) for r in read_metrics(run_dir)]
 
 
 def summarize(

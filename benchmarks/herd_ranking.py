@@ -15,25 +15,23 @@ report has the same table for finished runs; this one reads trains in progress t
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from worker.rl.report import herd_noise_ratio
+from worker.rl.report import SUMMARIES, read_metrics, run_diagnostics
 
 
 def summarize(run_dir: Path) -> dict[str, Any]:
-    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
-    records = [json.loads(line) for line in lines if line.strip()]
+    """The run's iterations and, per diagnostic of the report (report.run_diagnostics),
+    its mean over the iterations that have it (None: none has)."""
+    records = read_metrics(run_dir)
+    diagnostics = run_diagnostics(records) or {}
     out: dict[str, Any] = {"run": str(run_dir), "iterations": len(records)}
-    for name in ("rank_correlation", "same_worst_k", "near_min", "spread"):
-        values = [r["herd"].get(name) for r in records if r.get("herd")]
-        kept = [float(v) for v in values if v is not None]
+    for name in SUMMARIES:
+        kept = [float(v) for v in diagnostics.get(name, []) if v is not None]
         out[name] = float(np.mean(kept)) if kept else None
-    ratios = [x for x in map(herd_noise_ratio, records) if x is not None]
-    out["noise_ratio"] = float(np.mean(ratios)) if ratios else None
     return out
 
 
@@ -45,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("runs", nargs="+", metavar="RUN_DIR")
     args = p.parse_args(argv)
-    names = ("rank_correlation", "same_worst_k", "near_min", "spread", "noise_ratio")
+    names = SUMMARIES
     print("| run | iterations | " + " | ".join(n.replace("_", " ") for n in names) + " |")
     print("|---|---|" + "---|" * len(names))
     for run in args.runs:

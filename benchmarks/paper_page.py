@@ -419,10 +419,10 @@ def probe_text(study: Study, env: str, probe: dict[str, Any] | None) -> str:
     study's measured mean Hopper train of each method: `env`'s five trains per seed.
     "" without a probe of `env`, or before every method has a finished Hopper train."""
     ratios = (probe or {}).get("ratio_to_reference", {}).get(env)
-    methods = _method_order(study.spec.methods)
-    walls = {m: _walls(study, "Hopper-v5", m, "train") for m in methods}
     if probe is None or not ratios or env == probe["reference_env"]:
         return ""
+    methods = _method_order(study.spec.methods)
+    walls = {m: _walls(study, "Hopper-v5", m, "train") for m in methods}
     if any(m not in ratios or not walls[m] for m in methods):
         return ""
     hopper = sum(float(np.mean(walls[m])) for m in methods)

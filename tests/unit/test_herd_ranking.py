@@ -23,8 +23,17 @@ def test_noise_ratio_is_the_mean_error_over_the_herds_spread() -> None:
 def test_a_runs_means_skip_what_an_iteration_lacks(tmp_path: Path) -> None:
     herd = {"rank_correlation": 0.5, "same_worst_k": True, "near_min": 2, "spread": 0.1}
     records = [
-        {"herd": herd, "adversary_returns": [0.0, 2.0], "adversary_return_errors": [1.0, 1.0]},
-        {"herd": {**herd, "rank_correlation": None, "same_worst_k": False, "near_min": 4}},
+        {
+            "iteration": 1,
+            "herd": herd,
+            "adversary_returns": [0.0, 2.0],
+            "adversary_return_errors": [1.0, 1.0],
+        },
+        {
+            "iteration": 2,
+            "herd": {**herd, "rank_correlation": None, "same_worst_k": False, "near_min": 4},
+            "adversary_returns": [1.0, 2.0],  # no errors: no noise ratio this iteration
+        },
     ]
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     out = summarize(tmp_path)

@@ -175,8 +175,7 @@ def selection(
     kind_set = _subset(parser, "--kinds", kinds, list(KINDS), str)
     method_set = _subset(parser, "--methods", methods, list(spec.methods), str)
     return lambda s: (
-        (s.env_id in env_ids and s.seed in seed_set and s.kind in kind_set)
-        and s.method in method_set
+        s.env_id in env_ids and s.seed in seed_set and s.kind in kind_set and s.method in method_set
     )
 
 
