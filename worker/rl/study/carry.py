@@ -21,6 +21,7 @@ runner then skips the finished steps and resumes the rest from those checkpoints
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -112,6 +113,8 @@ def seed_study(results: str | Path, out: str | Path) -> int:
         if not path.is_file() or rel.parts[0] == "report" or (dst / rel).exists():
             continue
         (dst / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, dst / rel)
+        tmp = (dst / rel).with_name(f"{rel.name}.{os.getpid()}.tmp")
+        shutil.copyfile(path, tmp)  # then renamed: a runner starting beside this one
+        os.replace(tmp, dst / rel)  # never reads a half-copied file
         copied += 1
     return copied

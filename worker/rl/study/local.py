@@ -46,8 +46,10 @@ class StepError(RuntimeError):
 
 
 def _write_json(path: Path, data: Any) -> None:
+    """Write DATA to PATH atomically; the temp file is this process's own, so two runners
+    sharing a study directory (split by --methods) never rename each other's."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(data, indent=1) + "\n")
     os.replace(tmp, path)
 
