@@ -1,5 +1,6 @@
-"""worker/rl/stats.py: Student's t against tables, Welch and Holm by hand, interval coverage
-(of a mean and of Welch's difference), and compare_methods' labels."""
+"""worker/rl/stats.py: Student's t and Fisher's F against tables, Welch, Holm and the one-way
+ANOVA by hand, interval coverage (of a mean and of Welch's difference), the ANOVA's p under
+the null and its spread estimate by Monte Carlo, and compare_methods' labels."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ import pytest
 from worker.rl.stats import (
     betainc,
     compare_methods,
+    f_sf,
     fmt_p,
     holm,
     mean_interval,
+    one_way_anova,
     t_cdf,
     t_quantile,
     t_two_sided_p,
@@ -210,3 +213,64 @@ def test_compare_methods_rarely_calls_samples_of_one_distribution_significant() 
 
 def test_fmt_p() -> None:
     assert fmt_p(0.0123) == "0.012" and fmt_p(1.0) == "1.000" and fmt_p(3.2e-5) == "3.2e-05"
+
+
+# -- one-way ANOVA --------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("f", "d1", "d2", "expected"),
+    [
+        (4.10, 2, 10, 0.05),  # the F table's 5 % points
+        (2.87, 4, 20, 0.05),
+        (4.94, 3, 20, 0.01),  # and its 1 % point
+        (1.0, 1, 1, 0.5),  # F(1, 1) is symmetric about 1 in log
+    ],
+)
+def test_f_sf_matches_the_tables(f: float, d1: float, d2: float, expected: float) -> None:
+    assert f_sf(f, d1, d2) == pytest.approx(expected, abs=2e-3)
+
+
+def test_f_sf_of_one_numerator_df_is_the_two_sided_t() -> None:
+    # F(1, d) is T_d squared
+    for t, df in ((1.3, 4.0), (2.5, 17.0), (0.2, 60.0)):
+        assert f_sf(t * t, 1, df) == pytest.approx(t_two_sided_p(t, df), rel=1e-10)
+
+
+def test_anova_matches_a_hand_computation() -> None:
+    groups = [[1.0, 2.0, 3.0], [2.0, 3.0, 4.0], [6.0, 7.0, 8.0]]
+    r = one_way_anova(groups)
+    # means 2, 3, 7 around 4: ms_between = 3 * (4 + 1 + 9) / 2 = 21; ms_within = 6 / 6 = 1
+    assert (r.ms_between, r.ms_within, r.f) == pytest.approx((21.0, 1.0, 21.0))
+    assert (r.df_between, r.df_within, r.n) == (2, 6, 3)
+    assert r.between_sd == pytest.approx(math.sqrt(20.0 / 3.0))
+    assert r.p == pytest.approx(f_sf(21.0, 2, 6))
+    assert 0.001 < r.p < 0.005  # the 1 % point of F(2, 6) is 10.9, the 0.1 % one 27.0
+
+
+def test_anova_degenerate_and_too_small_tables() -> None:
+    assert one_way_anova([[1.0, 1.0], [1.0, 1.0]]).p == 1.0
+    same_within = one_way_anova([[1.0, 1.0], [2.0, 2.0]])
+    assert same_within.f == math.inf and same_within.p == 0.0
+    for bad in ([[1.0, 2.0]], [[1.0], [2.0]], [[1.0, math.nan], [2.0, 3.0]]):
+        with pytest.raises(ValueError):
+            one_way_anova(bad)
+
+
+def test_anova_p_is_uniform_when_the_groups_share_a_mean() -> None:
+    rng = np.random.default_rng(3)
+    p = np.array([one_way_anova(rng.normal(5.0, 2.0, (10, 8))).p for _ in range(2000)])
+    assert abs(float(np.mean(p < 0.05)) - 0.05) < 0.015
+    assert abs(float(np.mean(p < 0.5)) - 0.5) < 0.04
+
+
+def test_anova_between_sd_estimates_the_spread_of_the_true_means() -> None:
+    # Monte Carlo: 10 groups whose true means have sd 1.5, each seen through 20 draws of sd 4
+    rng = np.random.default_rng(4)
+    variances = []
+    for _ in range(2000):
+        means = rng.normal(0.0, 1.5, 10)
+        table = means[:, None] + rng.normal(0.0, 4.0, (10, 20))
+        r = one_way_anova(table)
+        variances.append((r.ms_between - r.ms_within) / r.n)  # unbiased before the clip
+    assert float(np.mean(variances)) == pytest.approx(1.5**2, rel=0.08)

@@ -103,19 +103,21 @@ class Evaluator:
         weights: HerdWeights | None = None,
         engine: RolloutEngine | None = None,
         adversary_deterministic: bool = True,
+        agent_deterministic: bool = True,
     ) -> np.ndarray:
         """One whole episode per env, in one collection; env i starts as episode i % episodes.
 
-        Trained adversaries act with their mean action, or sample from their Gaussian
-        (`adversary_deterministic=False`; the sampling noise is drawn from the env's
-        generator, so it is reproducible)."""
+        The agent acts with its mean action (the tests' rule; `agent_deterministic=False`
+        samples, as in training). Trained adversaries act with their mean action, or sample
+        from their Gaussian (`adversary_deterministic=False`). Sampling noise is drawn from
+        the env's generator, so it is reproducible."""
         n = len(adversary)
         req = CollectRequest(
             adversary=np.asarray(adversary, dtype=np.int64),
             seed=self.spec.seed,
             n_episodes=1,
             horizon=self.horizon,
-            deterministic=True,
+            deterministic=agent_deterministic,
             adversary_deterministic=adversary_deterministic,
             action_noise=action_noise,
             physics=physics,

@@ -1,4 +1,4 @@
-"""Statistics over seeds for the reports: intervals, Welch's test, Holm's correction.
+"""Statistics for the reports: intervals, Welch's test, one-way ANOVA, Holm's correction.
 
 Pure functions on floats (numpy and the standard library only; scipy is not a
 dependency). Student's t distribution is computed from the regularized
@@ -12,6 +12,8 @@ Lentz), so non-integer degrees of freedom (Welch-Satterthwaite) work too:
   result says which was used.
 - `welch_test`: Welch's two-sample t test (unequal variances), two-sided, with
   the matching confidence interval of the difference of the means.
+- `one_way_anova`: do equal-sized groups' means differ (Fisher's F, from the same
+  incomplete beta), and the random-effects spread of the true means.
 - `holm`: Holm-Bonferroni adjusted p-values (family-wise error control under
   any dependence between the tests).
 - `compare_methods`: a reference method (ROLAH in the reports) against every
@@ -261,6 +263,62 @@ def welch_test(
     df = se2 * se2 / (va * va / (na - 1) + vb * vb / (nb - 1))
     half = t_quantile((1.0 + level) / 2.0, df) * math.sqrt(se2)
     return WelchResult(t, df, t_two_sided_p(t, df), diff, na, nb, diff - half, diff + half, level)
+
+
+def f_sf(f: float, d1: float, d2: float) -> float:
+    """P(F >= f) for Fisher's F with (d1, d2) degrees of freedom:
+    I_{d2 / (d2 + d1 f)}(d2 / 2, d1 / 2)."""
+    _check_df(d1)
+    _check_df(d2)
+    if math.isnan(f):
+        raise ValueError("f is NaN")
+    if f <= 0.0:
+        return 1.0
+    if math.isinf(f):
+        return 0.0
+    return _betainc(d2 / 2.0, d1 / 2.0, d2 / (d2 + d1 * f), d1 * f / (d2 + d1 * f))
+
+
+@dataclass(frozen=True)
+class AnovaResult:
+    """One-way analysis of variance of groups of equal size n: do the group means differ?"""
+
+    f: float
+    df_between: int
+    df_within: int
+    p: float
+    ms_between: float
+    ms_within: float
+    between_sd: float
+    """The random-effects estimate of the standard deviation of the true group means,
+    sqrt(max(0, ms_between - ms_within) / n): the spread left once the noise of each
+    group's mean (ms_within / n) is taken out."""
+    n: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def one_way_anova(groups: Sequence[Sequence[float]] | np.ndarray) -> AnovaResult:
+    """F = ms_between / ms_within over a (groups, n) table, p = P(F_{g-1, g(n-1)} >= F).
+
+    Needs two groups of two values each. No spread within any group: F is +inf (p 0)
+    when the means differ, and 0 (p 1) when they do not.
+    """
+    x = np.asarray(groups, dtype=np.float64)
+    if x.ndim != 2 or x.shape[0] < 2 or x.shape[1] < 2:
+        raise ValueError(f"one_way_anova needs a (groups >= 2, n >= 2) table, got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("one_way_anova: the values must be finite")
+    g, n = x.shape
+    means = x.mean(axis=1)
+    ms_between = float(n * ((means - x.mean()) ** 2).sum() / (g - 1))
+    ms_within = float(((x - means[:, None]) ** 2).sum() / (g * (n - 1)))
+    between_sd = math.sqrt(max(0.0, ms_between - ms_within) / n)
+    d1, d2 = g - 1, g * (n - 1)
+    degenerate = 0.0 if ms_between == 0.0 else math.inf  # no spread within any group
+    f = ms_between / ms_within if ms_within > 0.0 else degenerate
+    return AnovaResult(f, d1, d2, f_sf(f, d1, d2), ms_between, ms_within, between_sd, n)
 
 
 def holm(pvalues: Sequence[float]) -> list[float]:
