@@ -213,6 +213,7 @@ def test_compare_methods_rarely_calls_samples_of_one_distribution_significant() 
 
 def test_fmt_p() -> None:
     assert fmt_p(0.0123) == "0.012" and fmt_p(1.0) == "1.000" and fmt_p(3.2e-5) == "3.2e-05"
+    assert fmt_p(0.0) == "< 1e-300" and fmt_p(5e-324) == "4.9e-324"  # underflow, subnormal
 
 
 # -- one-way ANOVA --------------------------------------------------------------

@@ -341,8 +341,11 @@ def holm(pvalues: Sequence[float]) -> list[float]:
 
 
 def fmt_p(p: float) -> str:
-    """0.012, 0.340, 1.000; below 0.001 in scientific notation (3.2e-05)."""
-    return f"{p:.3f}" if p >= 0.001 else f"{p:.1e}"
+    """0.012, 0.340, 1.000; below 0.001 in scientific notation (3.2e-05); a p that
+    underflowed to 0 as "< 1e-300" (a double's smallest normal is about 2.2e-308)."""
+    if p >= 0.001:
+        return f"{p:.3f}"
+    return f"{p:.1e}" if p > 0.0 else "< 1e-300"
 
 
 @dataclass(frozen=True)
