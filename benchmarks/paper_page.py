@@ -40,7 +40,7 @@ from worker.rl.report import (
     load_results,
 )
 from worker.rl.stats import fmt_p
-from worker.rl.study.local import StudyDir
+from worker.rl.study.local import StudyDir, replacements_markdown
 from worker.rl.study.spec import StudySpec
 from worker.rl.study.steps import Step, expand, topological_order
 
@@ -611,6 +611,7 @@ def cross_section(report: dict[str, Any], env: str) -> list[str]:
         "",
         *comparisons_table(_tests(cv["comparisons"], env)),
         "",
+        *replacements_markdown([r for r in cv.get("replacements", []) if r["env_id"] == env]),
     ]
 
 

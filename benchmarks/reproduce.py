@@ -2,7 +2,7 @@
 
     python benchmarks/reproduce.py run [--spec studies/paper-table1.json] [--jobs N]
                                        [--max-steps N] [--envs E,...] [--seeds S,...]
-                                       [--kinds K,...] [--methods M,...]
+                                       [--kinds K,...] [--methods M,...] [--retrain-lost]
     python benchmarks/reproduce.py carry [--spec ...]      (before a sitting ends)
     python benchmarks/reproduce.py report [--results DIR] [--page FILE]
     python benchmarks/reproduce.py report --spec SPEC [--results DIR]
@@ -69,6 +69,12 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--seeds", metavar="S,...", help="only these seeds' steps now")
     run.add_argument("--kinds", metavar="K,...", help="only these kinds of step now")
     run.add_argument("--methods", metavar="M,...", help="only these methods' steps now")
+    run.add_argument(
+        "--retrain-lost",
+        action="store_true",
+        help="a finished run whose checkpoint is gone: train a replacement for the steps "
+        "that need it (`rolah study run --retrain-lost`)",
+    )
     carry = sub.add_parser("carry", help="export, plus the checkpoints the next sitting needs")
     carry.add_argument("--runs", default=str(ROOT / "runs"), help="where checkpoints went")
     rep = sub.add_parser("report", help="regenerate the report from the committed results")
@@ -103,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     for flag in ("envs", "seeds", "kinds", "methods"):
         if getattr(args, flag) is not None:
             extra += [f"--{flag}", getattr(args, flag)]
+    if args.retrain_lost:
+        extra.append("--retrain-lost")
     if Path(results, "steps.json").is_file():  # a new machine goes on from the committed
         extra += ["--from", results]
     return study(

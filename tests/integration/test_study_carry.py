@@ -152,3 +152,62 @@ def test_a_needed_checkpoint_that_is_gone_is_skipped_and_the_rest_carried(
     assert "exported 1 steps, carried 1 checkpoints" in _carry(first, results, capsys)
     carried = sorted(p.relative_to(results).as_posix() for p in results.rglob("*.pt"))
     assert carried == ["runs/Hopper-v5/rolah-seed0/checkpoints/iter-000001.pt"]
+
+
+def test_a_lost_checkpoint_is_trained_again_once_for_the_steps_that_need_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A finished train whose checkpoints are gone: its steps fail and say --retrain-lost;
+    with it, one replacement train (the same config and seed, even with two steps needing
+    it at once) serves them all, every record names it, the report lists it, and the
+    export and carry keep its training on record."""
+    spec, root = StudySpec.from_dict(SPEC), tmp_path / "study"
+    run_study(spec, root, progress=False, select=lambda s: s.kind == "train")
+    sd = StudyDir(root)
+    steps = {s.id: s for s in sd.load_steps()}
+    lost = sd.run_dir("Hopper-v5", "rarl", 0)
+    for ckpt in (lost / "checkpoints").glob("*.pt"):
+        ckpt.unlink()
+    refused = run_study(spec, root, progress=False, report=False)
+    needs_rarl = sorted(refused.failed)
+    assert needs_rarl == [
+        "cross/Hopper-v5/rarl/seed0/rolah",
+        "cross/Hopper-v5/rolah/seed0/rarl",
+        "evaluate/Hopper-v5/rarl/seed0",
+    ]
+    assert all("--retrain-lost" in refused.failed[i] for i in needs_rarl)
+    done = run_study(spec, root, jobs=2, progress=False, retrain_lost=True)
+    assert sorted(done.ran) == needs_rarl and not done.failed
+    replacement = sd.replacement_dir("Hopper-v5", "rarl", 0)
+    assert replacement.name == "rarl-seed0.replacement"
+    assert len((replacement / "metrics.jsonl").read_text().splitlines()) == 2  # trained once
+    ignore = ("num_procs",)
+    own, again = (json.loads((d / "config.json").read_text()) for d in (lost, replacement))
+    assert {k: v for k, v in own.items() if k not in ignore} == {
+        k: v for k, v in again.items() if k not in ignore
+    }
+    for step_id in needs_rarl:
+        record = sd.record(steps[step_id])
+        assert record is not None
+        assert record["replacement_trains"] == ["runs/Hopper-v5/rarl-seed0.replacement"]
+        assert record["replacement_train_wall_time_s"] >= 0.0
+    untouched = sd.record(steps["evaluate/Hopper-v5/rolah/seed0"])
+    assert untouched is not None and "replacement_trains" not in untouched
+    cross = json.loads(
+        (sd.eval_dir(steps["cross/Hopper-v5/rolah/seed0/rarl"]) / "results.json").read_text()
+    )
+    assert "rarl-seed0.replacement" in json.dumps(cross["disturbances"]["cross_herd"])
+    report = json.loads((root / "report" / "report.json").read_text())
+    assert sorted(r["step"] for r in report["cross_validation"]["replacements"]) == needs_rarl
+    assert "used a replacement train" in (root / "report" / "report.md").read_text()
+    # one step pending again: carry takes the replacement's checkpoint, slimmed, and its files
+    sd.record_path(steps["cross/Hopper-v5/rarl/seed0/rolah"]).unlink()
+    results = tmp_path / "results"
+    _carry(sd, results, capsys)
+    kept = results / "runs/Hopper-v5/rarl-seed0.replacement"
+    assert sorted(p.name for p in kept.rglob("*") if p.is_file()) == [
+        "config.json",
+        "iter-000002.pt",
+        "metrics.jsonl",
+    ]
+    assert not list((results / "runs/Hopper-v5/rarl-seed0").glob("checkpoints/*.pt"))

@@ -92,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="first copy in what RESULTS (an export, with carried checkpoints) holds and "
         "DIR lacks: a sitting on a new machine goes on where the last one stopped",
     )
+    run.add_argument(
+        "--retrain-lost",
+        action="store_true",
+        help="where a finished run's final checkpoint is gone and a step needs it, train a "
+        "replacement (same config and seed) into METHOD-seedS.replacement/ and use that",
+    )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument(
         "--export",
@@ -256,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
             progress=not args.no_progress,
             on_finished=on_finished,
             select=select,
+            retrain_lost=args.retrain_lost,
         )
     except StepError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -13,6 +13,9 @@ adds to RESULTS, at the run's own path (runs/ENV/RUN/checkpoints/iter-N.pt):
   herd; about a quarter of the whole);
 - for an unfinished train step, its newest checkpoint whole (resumable), with the run's
   config.json and metrics.jsonl;
+- for a finished train step whose final checkpoint is gone but whose replacement train
+  (`rolah study run --retrain-lost`, worker/rl/study/local.py) a step still needs, the
+  replacement's checkpoint instead, as above, with its config.json and metrics.jsonl;
 
 and removes a carried checkpoint no step needs any more. `seed_study` copies into DIR what
 RESULTS holds and DIR lacks (records, run files, evaluations, carried checkpoints): the
@@ -28,7 +31,7 @@ from pathlib import Path
 from worker.rl.checkpoint import atomic_save
 from worker.rl.run_dir import latest_checkpoint_file
 from worker.rl.study.export import RUN_FILES
-from worker.rl.study.local import StudyDir
+from worker.rl.study.local import REPLACEMENT_SUFFIX, StudyDir
 from worker.rl.study.steps import Step
 
 EVALUATION_KEYS = (
@@ -68,12 +71,24 @@ def needed_checkpoints(sd: StudyDir, steps: list[Step]) -> dict[Path, bool]:
         run = sd.run_dir(s.env_id, s.method, s.seed)
         if s.id in finished:
             if s.id in waiting:
-                out[sd.final_checkpoint(s).relative_to(sd.root)] = True
+                out.update(_final_or_replacement(sd, s))
             continue
         latest = latest_checkpoint_file(run)
         if latest is not None:
             out[latest.relative_to(sd.root)] = False
     return out
+
+
+def _final_or_replacement(sd: StudyDir, train: Step) -> dict[Path, bool]:
+    """A finished train's final checkpoint; where it is gone, its replacement train's
+    (worker/rl/study/local.py, --retrain-lost): slimmed if finished, whole if half-trained."""
+    final = sd.final_checkpoint(train)
+    replacement = sd.replacement_dir(train.env_id, train.method, train.seed)
+    if final.is_file() or not replacement.is_dir():
+        return {final.relative_to(sd.root): True}
+    done = sd.final_checkpoint(train, replacement=True)
+    latest = done if done.is_file() else latest_checkpoint_file(replacement)
+    return {} if latest is None else {latest.relative_to(sd.root): latest == done}
 
 
 def carry_checkpoints(src: str | Path, dst: str | Path) -> list[str]:
@@ -92,7 +107,8 @@ def carry_checkpoints(src: str | Path, dst: str | Path) -> list[str]:
             slim_checkpoint(source.root / rel, out)
         else:
             shutil.copyfile(source.root / rel, out)
-            for name in RUN_FILES:
+        if not slim or rel.parents[1].name.endswith(REPLACEMENT_SUFFIX):
+            for name in RUN_FILES:  # a replacement's own record of its training, too
                 shutil.copyfile(source.root / rel.parents[1] / name, out.parents[1] / name)
         written.append(rel.as_posix())
     for old in sorted(target.root.glob("runs/*/*/checkpoints/*.pt")):

@@ -4,7 +4,8 @@
 
 copies, for every finished step of DIR (a `rolah study run` directory), what its report
 reads: study.json, steps.json, the step records (steps/<id>.json), each train step's
-config.json and metrics.jsonl, each evaluation's results.json; every absolute path under
+config.json and metrics.jsonl (a replacement train's too, where an evaluation used one),
+each evaluation's results.json; every absolute path under
 DIR in them becomes relative to DIR ("runs/Hopper-v5/rolah-seed0/checkpoints/..."), so
 the files say nothing of the machine. Checkpoints, TensorBoard events, logs and figures
 stay behind. `rolah study report RESULTS` then regenerates RESULTS/report/ from them
@@ -83,5 +84,10 @@ def _export_step(
     else:
         results = json.loads((source.root / record["results"]).read_text())
         _write_json(target.root / record["results"], relative_paths(results, root))
+        for run in record.get("replacement_trains", []):  # their training, on record
+            (target.root / run).mkdir(parents=True, exist_ok=True)
+            for name in RUN_FILES:
+                if (source.root / run / name).is_file():
+                    shutil.copyfile(source.root / run / name, target.root / run / name)
     path = target.record_path(step)
     _write_json(path, record)

@@ -4,6 +4,8 @@
     DIR/steps.json                  the expansion (worker/rl/study/steps.py, `plan`)
     DIR/steps/<id>.json             a finished step's result record (id, digest, ...)
     DIR/runs/ENV/METHOD-seedS/      each run (`rolah train`'s directory layout)
+    DIR/runs/ENV/METHOD-seedS.replacement/   a finished run's replacement train, where
+                                    its checkpoint was not kept (`--retrain-lost`)
     DIR/evaluations/ENV/RUN[.cross-SOURCE]/   each evaluation (`rolah evaluate`'s)
     DIR/logs/<id>.log               each step's output
     DIR/report/                     report.md, report.json, the PNGs, progress.json
@@ -14,12 +16,21 @@ from its run's latest checkpoint; an evaluation starts over (it writes its resul
 at its end). `--jobs 1` runs the steps in this process, more runs each step in a
 subprocess (`python -m worker.rl.study.local DIR STEP_ID`), as many at once as
 dependencies allow. After every finished evaluation the report is regenerated.
+
+A finished train's final checkpoint is what its evaluation and cross-validations read. Where
+it is gone (a sitting that did not carry it) and a step still needs it, `--retrain-lost`
+trains a replacement: the same config and seed into METHOD-seedS.replacement/, once (a file
+lock holds off a second step that needs it meanwhile). The step's record names the
+replacements it used (`replacement_trains`) and their train time apart from its own wall
+time; the report lists them. A replacement is not the lost run itself: training is not
+bit-reproducible across machines, so it is another draw of the same protocol.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime
+import fcntl
 import json
 import os
 import subprocess
@@ -37,6 +48,8 @@ from worker.rl.study.spec import StudyError, StudySpec
 from worker.rl.study.steps import Step, expand, plan, topological_order
 
 RECORD_FORMAT = "rolah-study-step"
+REPLACEMENT_SUFFIX = ".replacement"
+"""A replacement train's run directory is its run's name plus this."""
 RESUME_IGNORES = ("iterations", "num_procs", "extra")
 """TrainConfig fields a resumed run may differ in from its checkpoint's."""
 
@@ -65,6 +78,7 @@ class StudyDir:
         self.root = Path(root)
         self.train_iterations: dict[tuple[str, str, int], int] = {}
         """(env, method, seed) -> the run's iterations: where its final checkpoint is."""
+        self.train_steps: dict[tuple[str, str, int], Step] = {}
 
     @property
     def spec_path(self) -> Path:
@@ -81,11 +95,23 @@ class StudyDir:
     def run_dir(self, env_id: str, method: str, seed: int) -> Path:
         return self.root / "runs" / env_id / f"{method}-seed{seed}"
 
-    def final_checkpoint(self, step: Step, method: str | None = None) -> Path:
-        """The final checkpoint of the step's run (or of `method`'s run of its env and seed)."""
+    def replacement_dir(self, env_id: str, method: str, seed: int) -> Path:
+        run = self.run_dir(env_id, method, seed)
+        return run.with_name(run.name + REPLACEMENT_SUFFIX)
+
+    def final_checkpoint(
+        self, step: Step, method: str | None = None, replacement: bool = False
+    ) -> Path:
+        """The final checkpoint of the step's run (or of `method`'s run of its env and
+        seed; of its replacement train's with `replacement`)."""
         m = method or step.method
         iterations = self.train_iterations[(step.env_id, m, step.seed)]
-        return checkpoint_path(self.run_dir(step.env_id, m, step.seed), iterations)
+        where = self.replacement_dir if replacement else self.run_dir
+        return checkpoint_path(where(step.env_id, m, step.seed), iterations)
+
+    def train_step(self, step: Step, method: str) -> Step:
+        """The train step of `method`'s run of the step's env and seed."""
+        return self.train_steps[(step.env_id, method, step.seed)]
 
     def eval_dir(self, step: Step) -> Path:
         name = step.run_name + (f".cross-{step.source}" if step.kind == "cross" else "")
@@ -114,10 +140,9 @@ class StudyDir:
 
     def use_steps(self, steps: list[Step]) -> list[Step]:
         """Take `steps` as the study's (where each run's final checkpoint lies)."""
+        self.train_steps = {(s.env_id, s.method, s.seed): s for s in steps if s.kind == "train"}
         self.train_iterations = {
-            (s.env_id, s.method, s.seed): int(s.config["iterations"])
-            for s in steps
-            if s.kind == "train"
+            key: int(s.config["iterations"]) for key, s in self.train_steps.items()
         }
         return steps
 
@@ -159,37 +184,51 @@ class StudyDir:
 # -- one step -------------------------------------------------------------------------
 
 
-def execute_step(sd: StudyDir, step: Step, num_procs: int = 1) -> dict[str, Any]:
-    """Run one step in this process and write its record; returns the record's body."""
+def execute_step(
+    sd: StudyDir, step: Step, num_procs: int = 1, retrain_lost: bool = False
+) -> dict[str, Any]:
+    """Run one step in this process and write its record; returns the record's body. The
+    record's wall time leaves out any replacement train's (recorded beside it)."""
     start = time.perf_counter()
-    run = _train if step.kind == "train" else _evaluate
-    result = run(sd, step, num_procs)
-    sd.write_record(step, result, time.perf_counter() - start)
+    if step.kind == "train":
+        result = _train(sd, step, num_procs)
+    else:
+        result = _evaluate(sd, step, num_procs, retrain_lost)
+    wall = time.perf_counter() - start - result.get("replacement_train_wall_time_s", 0.0)
+    sd.write_record(step, result, wall)
     return result
 
 
-def _train(sd: StudyDir, step: Step, num_procs: int) -> dict[str, Any]:
+def _train_run(config: TrainConfig, run_dir: Path, num_procs: int) -> int | None:
+    """Train `config` into `run_dir` up to its final checkpoint, resuming from the latest
+    one there; returns the iteration it resumed from (None: from scratch or already done)."""
     from worker.rl.cli_train import train_loop, trim_metrics
     from worker.rl.trainer import HerdTrainer
 
+    if checkpoint_path(run_dir, config.iterations).is_file():
+        return None
+    resumed_from = None
+    run_dir.mkdir(parents=True, exist_ok=True)
+    latest = latest_checkpoint_file(run_dir)
+    if latest is not None:
+        trainer = HerdTrainer.from_checkpoint(str(latest), num_procs=num_procs)
+        _check_same_run(trainer.config, config, latest)
+        trainer.config.iterations = config.iterations
+        trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
+        resumed_from = trainer.iteration
+    else:
+        trainer = HerdTrainer(config)
+    (run_dir / "config.json").write_text(json.dumps(trainer.config.to_dict(), indent=2) + "\n")
+    with trainer:
+        train_loop(trainer, run_dir, progress=False)
+    return resumed_from
+
+
+def _train(sd: StudyDir, step: Step, num_procs: int) -> dict[str, Any]:
     config = TrainConfig.from_dict({**step.config, "num_procs": num_procs}).validate()
     run_dir = sd.run_dir(step.env_id, step.method, step.seed)
     final = checkpoint_path(run_dir, config.iterations)
-    resumed_from = None
-    if not final.is_file():
-        run_dir.mkdir(parents=True, exist_ok=True)
-        latest = latest_checkpoint_file(run_dir)
-        if latest is not None:
-            trainer = HerdTrainer.from_checkpoint(str(latest), num_procs=num_procs)
-            _check_same_run(trainer.config, config, latest)
-            trainer.config.iterations = config.iterations
-            trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
-            resumed_from = trainer.iteration
-        else:
-            trainer = HerdTrainer(config)
-        (run_dir / "config.json").write_text(json.dumps(trainer.config.to_dict(), indent=2) + "\n")
-        with trainer:
-            train_loop(trainer, run_dir, progress=False)
+    resumed_from = _train_run(config, run_dir, num_procs)
     last = _last_metrics(run_dir)
     return {
         "run_dir": os.path.relpath(run_dir, sd.root),
@@ -218,22 +257,57 @@ def _last_metrics(run_dir: Path) -> dict[str, Any]:
     return json.loads(lines[-1]) if lines else {}
 
 
-def _evaluate(sd: StudyDir, step: Step, num_procs: int) -> dict[str, Any]:
+def _evaluate(sd: StudyDir, step: Step, num_procs: int, retrain_lost: bool) -> dict[str, Any]:
     from worker.rl.evaluation import evaluate_checkpoint
 
-    checkpoint = sd.final_checkpoint(step)
+    methods = [step.method] + ([step.source] if step.kind == "cross" and step.source else [])
+    found = [_checkpoint_of(sd, step, m, num_procs, retrain_lost) for m in methods]
     spec = {**step.config, "num_procs": num_procs}
     if step.kind == "cross":
-        spec["cross_herd"] = str(sd.final_checkpoint(step, step.source))
-    for path in [checkpoint] + ([Path(spec["cross_herd"])] if step.kind == "cross" else []):
-        if not path.is_file():
-            raise StepError(f"{step.id}: no checkpoint {path} (its train step is not finished)")
+        spec["cross_herd"] = str(found[1][0])
     out = sd.eval_dir(step)
-    results = evaluate_checkpoint(str(checkpoint), spec, str(out))
+    results = evaluate_checkpoint(str(found[0][0]), spec, str(out))
+    replaced = sorted({os.path.relpath(path.parents[1], sd.root) for path, new, _ in found if new})
+    extra: dict[str, Any] = {}
+    if replaced:
+        extra = {
+            "replacement_trains": replaced,
+            "replacement_train_wall_time_s": sum(seconds for _, _, seconds in found),
+        }
     return {
         "results": os.path.relpath(out / "results.json", sd.root),
         "evaluation_wall_time_s": results.get("wall_time_s"),
+        **extra,
     }
+
+
+def _checkpoint_of(
+    sd: StudyDir, step: Step, method: str, num_procs: int, retrain_lost: bool
+) -> tuple[Path, bool, float]:
+    """The final checkpoint of `method`'s run of the step's env and seed, whether it is a
+    replacement train's, and the seconds spent training that replacement now."""
+    own = sd.final_checkpoint(step, method)
+    replacement = sd.final_checkpoint(step, method, replacement=True)
+    if own.is_file():
+        return own, False, 0.0
+    if replacement.is_file():
+        return replacement, True, 0.0
+    train = sd.train_step(step, method)
+    if not sd.finished(train):
+        raise StepError(f"{step.id}: no checkpoint {own} (its train step is not finished)")
+    if not retrain_lost:
+        raise StepError(
+            f"{step.id}: no checkpoint {own}: {train.id} finished but its checkpoint was not "
+            "kept; --retrain-lost trains a replacement"
+        )
+    start = time.perf_counter()
+    run_dir = replacement.parents[1]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "train.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # a second step needing it waits, then reads it
+        config = TrainConfig.from_dict({**train.config, "num_procs": num_procs}).validate()
+        _train_run(config, run_dir, num_procs)
+    return replacement, True, time.perf_counter() - start
 
 
 # -- the study ------------------------------------------------------------------------
@@ -269,26 +343,28 @@ class Outcome:
         return text
 
 
-def _step_command(sd: StudyDir, step: Step) -> list[str]:
-    return [sys.executable, "-m", "worker.rl.study.local", str(sd.root), step.id]
+def _step_command(sd: StudyDir, step: Step, retrain_lost: bool = False) -> list[str]:
+    command = [sys.executable, "-m", "worker.rl.study.local", str(sd.root), step.id]
+    return command + (["--retrain-lost"] if retrain_lost else [])
 
 
-def _run_in_subprocess(sd: StudyDir, step: Step) -> None:
+def _run_in_subprocess(sd: StudyDir, step: Step, retrain_lost: bool) -> None:
     log = sd.log_path(step)
     log.parent.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    command = _step_command(sd, step, retrain_lost)
     with open(log, "a") as f:
-        rc = subprocess.call(_step_command(sd, step), stdout=f, stderr=subprocess.STDOUT, env=env)
+        rc = subprocess.call(command, stdout=f, stderr=subprocess.STDOUT, env=env)
     if rc != 0:
         raise StepError(f"{step.id} failed (exit {rc}); see {log}")
 
 
-def _run_here(sd: StudyDir, step: Step) -> None:
+def _run_here(sd: StudyDir, step: Step, retrain_lost: bool) -> None:
     log = sd.log_path(step)
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as f, contextlib.redirect_stdout(f):
         try:
-            execute_step(sd, step)
+            execute_step(sd, step, retrain_lost=retrain_lost)
         except Exception as exc:
             import traceback
 
@@ -305,12 +381,14 @@ def run_study(
     report: bool = True,
     on_finished: Callable[[Step], None] | None = None,
     select: Callable[[Step], bool] | None = None,
+    retrain_lost: bool = False,
 ) -> Outcome:
     """Run every pending step of the study in DIR, dependencies first, `jobs` at once;
     `max_steps` stops after starting that many (a test's interruption, or a sitting's
     share); `select` runs only the steps it accepts (a sitting's envs and seeds: the
-    others stay pending, and the plan is the whole study's). The report is regenerated
-    after each finished evaluation."""
+    others stay pending, and the plan is the whole study's); `retrain_lost` trains a
+    replacement for a finished run whose checkpoint is gone (the module's docstring). The
+    report is regenerated after each finished evaluation."""
     from tqdm import tqdm
 
     sd = StudyDir(out)
@@ -334,7 +412,7 @@ def run_study(
                 if ready is None:
                     break
                 pending.remove(ready)
-                running[pool.submit(run_one, sd, ready)] = ready
+                running[pool.submit(run_one, sd, ready, retrain_lost)] = ready
                 started += 1
                 bar.set_postfix_str(", ".join(s.id for s in running.values())[:80])
             if not running:
@@ -429,10 +507,15 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     interval = spec.get("report", {}).get("interval", "student-t")
     evals: list[dict[str, Any]] = []
     crosses: list[dict[str, Any]] = []
+    replacements: list[dict[str, Any]] = []
     for s in steps:
         record = sd.record(s) if s.kind != "train" else None
         if record is None:
             continue
+        if record.get("replacement_trains"):
+            replacements.append(
+                {"step": s.id, "env_id": s.env_id, "runs": record["replacement_trains"]}
+            )
         r = load_results(sd.root / record["results"])
         if r["_run_dir"] is None and r.get("checkpoint") and not os.path.isabs(r["checkpoint"]):
             r["_run_dir"] = run_dir_of(sd.root / r["checkpoint"])  # an export's relative path
@@ -450,7 +533,11 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     cross = _cross_table(crosses, columns, interval)
     cross_comparisons = build_comparisons(cross)
     rep["study"] = {"name": spec.get("name"), "spec": spec, "progress": progress}
-    rep["cross_validation"] = {"table": cross, "comparisons": cross_comparisons}
+    rep["cross_validation"] = {
+        "table": cross,
+        "comparisons": cross_comparisons,
+        "replacements": replacements,
+    }
     _write_json(sd.report_dir / "report.json", rep)
     md = (sd.report_dir / "report.md").read_text()
     kinds = ", ".join(f"{k} {v['done']}/{v['total']}" for k, v in progress["by_kind"].items())
@@ -472,25 +559,44 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         ]
         if cross_comparisons["tests"]:
             extra += [*comparisons_markdown(cross_comparisons), ""]
+    extra += replacements_markdown(replacements)
     (sd.report_dir / "report.md").write_text(
         md.replace("## Runs", "\n".join(extra) + "\n## Runs", 1)
     )
     return rep
 
 
+def replacements_markdown(replacements: list[dict[str, Any]]) -> list[str]:
+    """The steps that read a replacement train (`--retrain-lost`), as a list; [] if none."""
+    if not replacements:
+        return []
+    lines = [
+        "Steps that used a replacement train (the run's own checkpoint was not kept; the "
+        "same config and seed trained again, another draw of the protocol, as training is "
+        "not bit-reproducible across machines):",
+        "",
+    ]
+    lines += [f"- {r['step']}: {', '.join(r['runs'])}" for r in replacements]
+    return [*lines, ""]
+
+
 def main(argv: list[str] | None = None) -> int:
-    """`python -m worker.rl.study.local DIR STEP_ID`: one step, in this process (the
-    runner's subprocess for --jobs above 1)."""
+    """`python -m worker.rl.study.local DIR STEP_ID [--retrain-lost]`: one step, in this
+    process (the runner's subprocess for --jobs above 1)."""
     args = list(sys.argv[1:] if argv is None else argv)
+    retrain_lost = "--retrain-lost" in args
+    args = [a for a in args if a != "--retrain-lost"]
     if len(args) != 2:
-        print("usage: python -m worker.rl.study.local DIR STEP_ID", file=sys.stderr)
+        print(
+            "usage: python -m worker.rl.study.local DIR STEP_ID [--retrain-lost]", file=sys.stderr
+        )
         return 2
     sd = StudyDir(args[0])
     by_id = {s.id: s for s in sd.load_steps()}
     if args[1] not in by_id:
         print(f"error: no step {args[1]} in {sd.plan_path}", file=sys.stderr)
         return 2
-    execute_step(sd, by_id[args[1]])
+    execute_step(sd, by_id[args[1]], retrain_lost=retrain_lost)
     return 0
 
 
