@@ -7,11 +7,25 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 from pathlib import Path
+from typing import Any
 
 from worker.rl.study.carry import seed_study
 from worker.rl.study.local import _write_json
 
 ROUNDS = 300
+
+
+def _race(target: Any, args: list[tuple[Any, ...]]) -> None:
+    """Run `target(*a, errors)` for each `a` in its own process, all at once; fail on any
+    process's error."""
+    errors: mp.Queue = mp.Queue()  # type: ignore[type-arg]
+    procs = [mp.Process(target=target, args=(*a, errors)) for a in args]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    assert [p.exitcode for p in procs] == [0] * len(procs)
+    assert errors.empty(), errors.get()
 
 
 def _hammer(path: str, who: int, errors: mp.Queue) -> None:  # type: ignore[type-arg]
@@ -24,14 +38,7 @@ def _hammer(path: str, who: int, errors: mp.Queue) -> None:  # type: ignore[type
 
 def test_two_processes_writing_one_json_file_never_fail_or_tear(tmp_path: Path) -> None:
     target = tmp_path / "steps.json"
-    errors: mp.Queue = mp.Queue()  # type: ignore[type-arg]
-    procs = [mp.Process(target=_hammer, args=(str(target), who, errors)) for who in (0, 1)]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(60)
-    assert [p.exitcode for p in procs] == [0, 0]
-    assert errors.empty(), errors.get()
+    _race(_hammer, [(str(target), 0), (str(target), 1)])
     last = json.loads(target.read_text())  # whole, from one writer's last round
     assert last["i"] == ROUNDS - 1 and last["who"] in (0, 1)
     assert sorted(f.name for f in tmp_path.iterdir()) == ["steps.json"]  # no temp left
@@ -52,13 +59,6 @@ def test_two_runners_seeding_one_directory_see_only_whole_files(tmp_path: Path) 
     _write_json(src / "steps.json", {"steps": list(range(20000))})
     for i in range(200):
         _write_json(src / "steps" / f"step-{i}.json", {"i": i, "pad": "y" * 5000})
-    errors: mp.Queue = mp.Queue()  # type: ignore[type-arg]
-    procs = [mp.Process(target=_seed, args=(str(src), str(dst), errors)) for _ in range(2)]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(60)
-    assert [p.exitcode for p in procs] == [0, 0]
-    assert errors.empty(), errors.get()
+    _race(_seed, [(str(src), str(dst))] * 2)
     copied = sorted(p.relative_to(dst) for p in dst.rglob("*") if p.is_file())
     assert copied == sorted(p.relative_to(src) for p in src.rglob("*") if p.is_file())
