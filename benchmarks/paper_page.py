@@ -605,7 +605,9 @@ def cross_section(report: dict[str, Any], env: str) -> list[str]:
     return [
         "#### Cross-validation: each agent against another method's herd",
         "",
-        "Same env and seed; a column per agent's method; cells as in Table 1.",
+        "Same env and seed; a column per agent's method; cells as in Table 1. The "
+        "diagonal, a method's agents against their own herds, is Table 1's "
+        "self-cross-validation row, so each herd's row compares every agent against it.",
         "",
         *_table(head, body),
         "",

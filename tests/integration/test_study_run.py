@@ -51,6 +51,14 @@ def check_finished_study(out: Path, steps: int) -> None:
     assert cells and all(c["n"] == 2 for c in cells)
     cross = report["cross_validation"]["table"]["rows"]
     assert {r["row"] for r in cross} == {"cross_herd:rarl", "cross_herd:rolah"}
+    own = {r["row"]: r for r in report["table"]["rows"]}["own_herd"]["cells"]
+    for row in cross:  # the diagonal: each method's agents against their own herds
+        herd = row["row"].removeprefix("cross_herd:")
+        other = "rolah" if herd == "rarl" else "rarl"
+        assert row["cells"][herd] == own[herd] and row["cells"][herd]["n"] == 2
+        assert row["cells"][other]["n"] == 2 and row["cells"][other] != own[other]
+    tests = report["cross_validation"]["comparisons"]["tests"]
+    assert sorted(t["row"] for t in tests) == ["cross_herd:rarl", "cross_herd:rolah"]
     md = (out / "report" / "report.md").read_text()
     assert "## Table 1" in md and "## Cross-validation" in md
 

@@ -443,15 +443,22 @@ def run_study(
 
 
 def _cross_table(
-    crosses: list[dict[str, Any]], columns: list[str], interval: str
+    crosses: list[dict[str, Any]],
+    columns: list[str],
+    interval: str,
+    evals: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Cross-validation as a Table 1 of its own: a row per env and herd source, a column
-    per method (the agent's), cells over seeds (report.table_cell)."""
+    per method (the agent's), cells over seeds (report.table_cell). The diagonal, a
+    method's agents against their own herds, is the evaluations' own_herd test (scored
+    alike: report.md's self-cross-validation row), so each herd's row compares every
+    agent against it, its own included."""
     from worker.rl.report import column_label, column_of, table_cell
 
     rows = []
     for env in sorted({r["env_id"] for r in crosses}):
         env_runs = [r for r in crosses if r["env_id"] == env]
+        own = [r for r in evals or [] if r["env_id"] == env]
         sources = list(
             dict.fromkeys(r["disturbances"]["cross_herd"]["source_method"] for r in env_runs)
         )
@@ -462,6 +469,8 @@ def _cross_table(
             ]
             cells = {
                 c: table_cell([r for r in runs if column_of(r) == c], key, interval)
+                if c != source
+                else table_cell([r for r in own if column_of(r) == c], "own_herd", interval)
                 for c in columns
             }
             label = f"Cross-validation: worst of a {source} herd"
@@ -530,7 +539,7 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     rep = build_report(evals, str(sd.report_dir), command, interval)
     columns = list(rep["table"]["columns"])
     columns += [c for c in sorted({column_of(r) for r in crosses}) if c not in columns]
-    cross = _cross_table(crosses, columns, interval)
+    cross = _cross_table(crosses, columns, interval, evals)
     cross_comparisons = build_comparisons(cross)
     rep["study"] = {"name": spec.get("name"), "spec": spec, "progress": progress}
     rep["cross_validation"] = {
@@ -552,7 +561,9 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         extra += [
             "## Cross-validation: each agent against the worst member of another method's herd",
             "",
-            "Same seed and env; cells as in Table 1 (mean over seeds [95 % interval], n).",
+            "Same seed and env; cells as in Table 1 (mean over seeds [95 % interval], n); "
+            "the diagonal, a method's agents against their own herds, is Table 1's "
+            "self-cross-validation row.",
             "",
             table_markdown(cross),
             "",
