@@ -13,7 +13,7 @@ import pytest
 from worker.rl.checkpoint import CheckpointError, load_agent, load_herd
 from worker.rl.cli_study import main as study_main
 from worker.rl.study.export import relative_paths
-from worker.rl.study.local import StudyDir, run_study
+from worker.rl.study.local import StudyDir, replacement_diverges, run_study
 from worker.rl.study.spec import StudySpec
 from worker.rl.trainer import HerdTrainer
 
@@ -198,8 +198,17 @@ def test_a_lost_checkpoint_is_trained_again_once_for_the_steps_that_need_it(
     )
     assert "rarl-seed0.replacement" in json.dumps(cross["disturbances"]["cross_herd"])
     report = json.loads((root / "report" / "report.json").read_text())
-    assert sorted(r["step"] for r in report["cross_validation"]["replacements"]) == needs_rarl
-    assert "used a replacement train" in (root / "report" / "report.md").read_text()
+    listed = report["cross_validation"]["replacements"]
+    assert sorted(r["step"] for r in listed) == needs_rarl
+    # trained again on the same machine: the same run again, every logged iteration
+    assert all(r["runs"] == {"runs/Hopper-v5/rarl-seed0.replacement": None} for r in listed)
+    md = (root / "report" / "report.md").read_text()
+    assert "used a replacement train" in md and "the same run again" in md
+    log = replacement / "metrics.jsonl"
+    records = [json.loads(ln) for ln in log.read_text().splitlines()]
+    records[1]["env_steps"] += 1  # as a machine that computes otherwise would log
+    log.write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert replacement_diverges(replacement) == records[1]["iteration"] == 2
     # one step pending again: carry takes the replacement's checkpoint, slimmed, and its files
     sd.record_path(steps["cross/Hopper-v5/rarl/seed0/rolah"]).unlink()
     results = tmp_path / "results"

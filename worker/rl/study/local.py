@@ -22,8 +22,9 @@ it is gone (a sitting that did not carry it) and a step still needs it, `--retra
 trains a replacement: the same config and seed into METHOD-seedS.replacement/, once (a file
 lock holds off a second step that needs it meanwhile). The step's record names the
 replacements it used (`replacement_trains`) and their train time apart from its own wall
-time; the report lists them. A replacement is not the lost run itself: training is not
-bit-reproducible across machines, so it is another draw of the same protocol.
+time; the report lists them, each with whether its training log matches the lost run's
+(`replacement_diverges`): training is deterministic on one machine but not across CPUs, so
+a replacement is either the same run again or another draw of the same protocol.
 """
 
 from __future__ import annotations
@@ -522,9 +523,10 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         if record is None:
             continue
         if record.get("replacement_trains"):
-            replacements.append(
-                {"step": s.id, "env_id": s.env_id, "runs": record["replacement_trains"]}
-            )
+            runs = {
+                run: replacement_diverges(sd.root / run) for run in record["replacement_trains"]
+            }
+            replacements.append({"step": s.id, "env_id": s.env_id, "runs": runs})
         r = load_results(sd.root / record["results"])
         if r["_run_dir"] is None and r.get("checkpoint") and not os.path.isabs(r["checkpoint"]):
             r["_run_dir"] = run_dir_of(sd.root / r["checkpoint"])  # an export's relative path
@@ -577,17 +579,50 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     return rep
 
 
+LOGGED = ("episode_return", "env_steps", "agent_steps")
+"""The metrics a replacement's training log is compared on with its run's: what training
+itself computed (not undisturbed_return, an R-hat estimate whose code may have changed
+between the two: the R-hat fix of docs/rl-core.md changed it, not the training)."""
+
+
+def replacement_diverges(replacement: Path) -> int | None:
+    """The first iteration at which a replacement train's metrics.jsonl differs from its
+    run's (LOGGED, exactly); None where every iteration matches (the same run again:
+    training is deterministic on a machine that computes as the first one did) or a
+    log is missing (-1)."""
+    own = replacement.with_name(replacement.name.removesuffix(REPLACEMENT_SUFFIX))
+    logs = [d / "metrics.jsonl" for d in (own, replacement)]
+    if not all(f.is_file() for f in logs):
+        return -1
+    a, b = ([json.loads(ln) for ln in f.read_text().splitlines() if ln.strip()] for f in logs)
+    for x, y in zip(a, b, strict=False):
+        if any(x.get(k) != y.get(k) for k in LOGGED):
+            return int(x["iteration"])
+    return None if len(a) == len(b) else min(len(a), len(b)) + 1
+
+
+def _divergence(first: int | None) -> str:
+    if first is None:
+        return "its training log matches the run's at every iteration: the same run again"
+    if first < 0:
+        return "no training log to compare"
+    return f"its training log departs from the run's at iteration {first}: another draw"
+
+
 def replacements_markdown(replacements: list[dict[str, Any]]) -> list[str]:
     """The steps that read a replacement train (`--retrain-lost`), as a list; [] if none."""
     if not replacements:
         return []
     lines = [
-        "Steps that used a replacement train (the run's own checkpoint was not kept; the "
-        "same config and seed trained again, another draw of the protocol, as training is "
-        "not bit-reproducible across machines):",
+        "Steps that used a replacement train (the run's own checkpoint was not kept, so "
+        "its config and seed trained again; training is deterministic on one machine but "
+        "not across CPUs, so each replacement's log is compared with the run's "
+        f"{', '.join(LOGGED)}):",
         "",
     ]
-    lines += [f"- {r['step']}: {', '.join(r['runs'])}" for r in replacements]
+    for r in replacements:
+        runs = "; ".join(f"{run} ({_divergence(first)})" for run, first in r["runs"].items())
+        lines.append(f"- {r['step']}: {runs}")
     return [*lines, ""]
 
 
