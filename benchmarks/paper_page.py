@@ -31,6 +31,7 @@ from benchmarks.reproduction_report import (
     fmt_paper,
 )
 from worker.rl.config import METHODS, TrainConfig
+from worker.rl.power import POWER, detectable_difference, seeds_needed
 from worker.rl.report import (
     DIAGNOSTICS_DEFINITION,
     METHOD_LABELS,
@@ -534,14 +535,19 @@ def verdict(test: dict[str, Any]) -> str:
     return "significant" if test["p_adj"] < test["alpha"] else "not significant"
 
 
+def _paper_diff(env: str | None, test: dict[str, Any]) -> float | None:
+    """The paper's ROLAH minus the other method on this test's row (None: no such pair)."""
+    paper = PAPER.get(env or "", {}).get(test["row"], {})
+    ours, other = paper.get(test["reference"]), paper.get(test["method"])
+    return None if ours is None or other is None else ours[0] - other[0]
+
+
 def paper_difference(env: str | None, test: dict[str, Any]) -> str:
     """The paper's ROLAH minus the other method on this row, and whether it lies inside our
     interval of the difference ("-" where the paper has no pair, or we did not test)."""
-    paper = PAPER.get(env or "", {}).get(test["row"], {})
-    ours, other = paper.get(test["reference"]), paper.get(test["method"])
-    if ours is None or other is None:
+    diff = _paper_diff(env, test)
+    if diff is None:
         return "-"
-    diff = ours[0] - other[0]
     if test["p"] is None:
         return f"{diff:+.2f}"
     inside = test["diff_lower"] <= diff <= test["diff_upper"]
@@ -582,6 +588,79 @@ def comparisons_table(tests: list[dict[str, Any]], paper_env: str | None = None)
             "reports, not a number on our scale."
         )
     return [note, "", *_table(head, rows)]
+
+
+PAPER_SEEDS = 10
+MAX_SEEDS_SHOWN = 1000
+"""The seeds per method of the paper's tables (its appendix)."""
+SEEDS_NOTE = (
+    "A planning calculation from the same cells (worker/rl/power.py): sd is the two "
+    "methods' pooled standard deviation over seeds, sqrt((sd_ROLAH^2 + sd_other^2) / 2); "
+    "the detectable difference is the true difference the two-sided t test at 5 % finds "
+    "{power} of the time with that many seeds a side (the pooled t test, which the "
+    "Welch test above equals at equal n and spread); the seeds for the paper's difference "
+    "are those a side that find it {power} of the time at 5 % for one test planned alone, "
+    "and at 5 % / {family}, the first step of Holm over this env's {family} tests (> "
+    "{most}: more than that). An sd from a few seeds is itself uncertain, so these are a "
+    "guide to the order of the cost, not a promise."
+)
+
+
+def _pooled_sd(cells: dict[str, Any], test: dict[str, Any]) -> float | None:
+    a, b = cells.get(test["reference"]), cells.get(test["method"])
+    if not a or not b or a.get("std") is None or b.get("std") is None:
+        return None
+    sd = float(np.sqrt((a["std"] ** 2 + b["std"] ** 2) / 2.0))
+    return sd if sd > 0.0 else None
+
+
+def _seeds_cell(diff: float | None, sd: float, alpha: float) -> str:
+    if diff is None:
+        return "-"
+    n = seeds_needed(diff, sd, alpha, most=MAX_SEEDS_SHOWN)
+    return f"> {MAX_SEEDS_SHOWN}" if n is None else str(n)
+
+
+def seeds_section(report: dict[str, Any], env: str) -> list[str]:
+    """Per test of this env with a spread on both sides: the difference these seeds and
+    the paper's would find, and the seeds the paper's difference would take."""
+    cells = {r["row"]: r["cells"] for r in _env_rows(report["table"], env)}
+    tests = _tests(report["comparisons"], env)
+    head = [
+        "disturbance",
+        "ROLAH minus",
+        "sd",
+        "n a side",
+        "detectable with n",
+        f"with {PAPER_SEEDS}",
+        "paper's difference",
+        "seeds for it",
+        "with Holm",
+    ]
+    body = []
+    for t in tests:
+        sd = _pooled_sd(cells.get(t["row"], {}), t)
+        if sd is None or t["p"] is None:
+            continue
+        n, diff = min(t["n_reference"], t["n_method"]), _paper_diff(env, t)
+        body.append(
+            [
+                t["row_label"],
+                column_label(t["method"]),
+                f"{sd:.3f}",
+                str(n),
+                f"{detectable_difference(sd, n):.3f}",
+                f"{detectable_difference(sd, PAPER_SEEDS):.3f}",
+                "-" if diff is None else f"{diff:+.2f}",
+                _seeds_cell(diff, sd, 0.05),
+                _seeds_cell(diff, sd, 0.05 / t["family"]),
+            ]
+        )
+    if not body:
+        return []
+    family = max(t["family"] for t in tests)
+    note = SEEDS_NOTE.format(power=f"{POWER * 100:.0f} %", family=family, most=MAX_SEEDS_SHOWN)
+    return ["#### How many seeds would decide it", "", note, "", *_table(head, body), ""]
 
 
 def _tests(comparisons: dict[str, Any], env: str) -> list[dict[str, Any]]:
@@ -642,6 +721,7 @@ def env_section(study: Study, env: str, title: str, doc: Path, paper: bool) -> l
     out += [*result_table(rows, ABLATION, paper_env), ""]
     out += ["#### ROLAH against each other method", ""]
     out += [*comparisons_table(_tests(report["comparisons"], env), paper_env), ""]
+    out += seeds_section(report, env) if paper else []
     out += cross_section(report, env)
     gap = report["herd_gap"]
     gap_rows = [r for r in gap["rows"] if r["env_id"] == env]

@@ -17,6 +17,7 @@ from benchmarks import paper_page
 from benchmarks.paper_page import MAIN, NO_READING, READING, TORSO, build_page, write_page
 from benchmarks.reproduce import main as reproduce
 from tests.integration.test_study_run import FAST
+from worker.rl.power import t_power
 from worker.rl.study.export import export_study
 from worker.rl.study.local import run_study, write_study_report
 from worker.rl.study.spec import StudySpec
@@ -150,6 +151,32 @@ def test_table_1_cells_are_report_json_s_with_the_papers_beside(tree: Path) -> N
     assert line.endswith(f"| {verdict} |")
     cross = _between(hopper, "#### Cross", "#### Herd gap")
     assert "paper's difference" not in cross  # the paper has no cross-validation numbers
+
+
+def test_the_seeds_needed_are_the_power_of_report_json_s_spread(tree: Path) -> None:
+    page = _page(tree)
+    hopper = _between(page, f"### Hopper-v5: rarl-paper bodies ({MAIN})", "### Hopper-v5: the")
+    section = _between(hopper, "#### How many seeds", "#### Cross")
+    cells = next(
+        r["cells"]
+        for r in _report(tree)["table"]["rows"]
+        if r["env_id"] == "Hopper-v5" and r["row"] == "worst_adversary"
+    )
+    variances = [np.var(cells[m]["values"], ddof=1) for m in ("rolah", "none")]
+    sd = float(np.sqrt(np.mean(variances)))
+    cols = [c.strip() for c in _line(section, "| Worst adversary | Base").split("|")[1:-1]]
+    assert cols[2:4] == [f"{sd:.3f}", "2"]
+    for shown, n in ((cols[4], 2), (cols[5], paper_page.PAPER_SEEDS)):
+        d = float(shown)  # printed to 3 decimals: the 80 % point lies within its rounding
+        assert t_power(d - 5e-4, sd, n) <= 0.8 <= t_power(d + 5e-4, sd, n)
+    assert cols[6] == "+0.42"
+    family = _report(tree)["comparisons"]["tests"][0]["family"]
+    for shown, alpha in ((cols[7], 0.05), (cols[8], 0.05 / family)):
+        n = int(shown)  # the fewest seeds a side that find the paper's +0.42 80 % of the time
+        assert t_power(0.42, sd, n, alpha) >= 0.8
+        assert n == 2 or t_power(0.42, sd, n - 1, alpha) < 0.8
+    torso = page[page.index("### Hopper-v5: the") :]
+    assert "#### How many seeds" not in torso  # no paper numbers: no paper difference to size
 
 
 def test_the_herd_ranking_is_report_json_s_diagnostics(tree: Path) -> None:
