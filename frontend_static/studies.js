@@ -92,9 +92,13 @@ async function submitStudy(e) {
 function methodOf(column) { return column.split(" ")[0]; }  // "rolah (ppo)" -> "rolah"
 
 // The steps of one cell: kind's steps of the env and method (and the herd source for cross).
+// A cross table's diagonal (a method's agents against their own herds) is the evaluations'
+// own_herd test, so its steps are that method's evaluations.
 function cellSteps(steps, kind, env, column, source) {
-  return steps.filter((s) => s.kind === kind && s.env_id === env && s.method === methodOf(column)
-    && (source === null || s.source === source));
+  const own = kind === "cross" && source === methodOf(column);
+  const wanted = own ? "evaluate" : kind;
+  return steps.filter((s) => s.kind === wanted && s.env_id === env && s.method === methodOf(column)
+    && (own || source === null || s.source === source));
 }
 
 // The report's columns, then a column per method whose evaluations have not reported yet.
@@ -176,7 +180,7 @@ function cellNode(row, column, steps, kind) {
     td.append(el("span", { class: "muted", text: "–" }));
   }
   td.append(...seedMark(mine, done, td));
-  if (mine.length) {  // no steps: a cell nothing tests (a method against its own herd)
+  if (mine.length) {  // no steps: a cell nothing tests
     const trains = cellSteps(steps, "train", row.env_id, column, null).sort((a, b) => a.seed - b.seed);
     td.append(runLinks(trains));
   }

@@ -114,14 +114,18 @@ def cells(page: Any, kind: str) -> list[dict[str, Any]]:
 def seed_steps(
     steps: list[dict[str, Any]], kind: str, cell: dict[str, Any]
 ) -> list[dict[str, Any]]:
-    """The steps of kind behind a cell: its env and method (and herd source for cross)."""
+    """The steps of kind behind a cell: its env and method (and herd source for cross; a
+    cross cell of a method against its own herds is that method's evaluations)."""
     source = cell["row"].removeprefix("cross_herd:") if kind == "cross" else None
+    method = cell["column"].split(" ")[0]
+    if source == method:
+        kind, source = "evaluate", None
     return [
         s
         for s in steps
         if s["kind"] == kind
         and s["env_id"] == cell["env"]
-        and s["method"] == cell["column"].split(" ")[0]
+        and s["method"] == method
         and (source is None or s["source"] == source)
     ]
 
@@ -227,13 +231,12 @@ def check_finished(
 ) -> None:
     want = expected(table)
     assert len(shown) == len(want) > 0
+    own = [c for c in shown if c["row"] == f"cross_herd:{c['column']}"]
+    assert len(own) == (2 if kind == "cross" else 0)  # the cross diagonal: RARL's, ROLAH's
     for cell in shown:
         api = want[(cell["env"], cell["row"], cell["column"])]
         assert not cell["pending"] and cell["mark"] == ""
-        if api is None:  # cross: a method is never tested against its own herd here
-            assert kind == "cross" and cell["total"] == 0 and cell["mean"] is None
-            assert cell["runs"] == []
-            continue
+        assert api is not None  # every agent against every herd, its own too (own_herd)
         assert cell["n"] == "2" and api["n"] == 2
         assert as_float(cell["mean"]) == api["mean"]
         assert (as_float(cell["lower"]), as_float(cell["upper"])) == (api["lower"], api["upper"])
