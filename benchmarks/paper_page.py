@@ -31,7 +31,7 @@ from benchmarks.reproduction_report import (
     fmt_paper,
 )
 from worker.rl.config import METHODS, TrainConfig
-from worker.rl.power import POWER, detectable_difference, seeds_needed
+from worker.rl.power import MAX_SEEDS, POWER, detectable_difference, seeds_needed
 from worker.rl.report import (
     DIAGNOSTICS_DEFINITION,
     METHOD_LABELS,
@@ -591,7 +591,6 @@ def comparisons_table(tests: list[dict[str, Any]], paper_env: str | None = None)
 
 
 PAPER_SEEDS = 10
-MAX_SEEDS_SHOWN = 1000
 """The seeds per method of the paper's tables (its appendix)."""
 SEEDS_NOTE = (
     "A planning calculation from the same cells (worker/rl/power.py): sd is the two "
@@ -617,8 +616,8 @@ def _pooled_sd(cells: dict[str, Any], test: dict[str, Any]) -> float | None:
 def _seeds_cell(diff: float | None, sd: float, alpha: float) -> str:
     if diff is None:
         return "-"
-    n = seeds_needed(diff, sd, alpha, most=MAX_SEEDS_SHOWN)
-    return f"> {MAX_SEEDS_SHOWN}" if n is None else str(n)
+    n = seeds_needed(diff, sd, alpha)
+    return f"> {MAX_SEEDS}" if n is None else str(n)
 
 
 def seeds_section(report: dict[str, Any], env: str) -> list[str]:
@@ -652,14 +651,14 @@ def seeds_section(report: dict[str, Any], env: str) -> list[str]:
                 f"{detectable_difference(sd, n):.3f}",
                 f"{detectable_difference(sd, PAPER_SEEDS):.3f}",
                 "-" if diff is None else f"{diff:+.2f}",
-                _seeds_cell(diff, sd, 0.05),
-                _seeds_cell(diff, sd, 0.05 / t["family"]),
+                _seeds_cell(diff, sd, t["alpha"]),
+                _seeds_cell(diff, sd, t["alpha"] / t["family"]),
             ]
         )
     if not body:
         return []
     family = max(t["family"] for t in tests)
-    note = SEEDS_NOTE.format(power=f"{POWER * 100:.0f} %", family=family, most=MAX_SEEDS_SHOWN)
+    note = SEEDS_NOTE.format(power=f"{POWER * 100:.0f} %", family=family, most=MAX_SEEDS)
     return ["#### How many seeds would decide it", "", note, "", *_table(head, body), ""]
 
 

@@ -20,6 +20,7 @@ tests/unit/test_power.py (the level at delta = 0, a textbook value, Monte Carlo)
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -37,6 +38,7 @@ def _phi(x: np.ndarray) -> np.ndarray:
     return 0.5 * _erfc(-x / math.sqrt(2.0)).astype(np.float64)
 
 
+@lru_cache(maxsize=64)
 def _chi2_nodes(df: int) -> tuple[np.ndarray, np.ndarray]:
     """Nodes v and Simpson weights w (summing to about 1) for E[g(V)], V ~ chi^2(df), in
     u = log v: the weight of a node is the density of u there times Simpson's weight."""
@@ -47,7 +49,10 @@ def _chi2_nodes(df: int) -> tuple[np.ndarray, np.ndarray]:
     density = np.exp(log_density - math.lgamma(df / 2.0))
     simpson = np.ones(_GRID)
     simpson[1:-1:2], simpson[2:-1:2] = 4.0, 2.0
-    return np.exp(u), density * simpson * (u[1] - u[0]) / 3.0
+    nodes, weights = np.exp(u), density * simpson * (u[1] - u[0]) / 3.0
+    nodes.setflags(write=False)  # cached: shared by every call with this df
+    weights.setflags(write=False)
+    return nodes, weights
 
 
 def t_power(delta: float, sd: float, n: int, alpha: float = ALPHA) -> float:

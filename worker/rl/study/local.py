@@ -518,14 +518,16 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     evals: list[dict[str, Any]] = []
     crosses: list[dict[str, Any]] = []
     replacements: list[dict[str, Any]] = []
+    divergence: dict[str, int | None] = {}
     for s in steps:
         record = sd.record(s) if s.kind != "train" else None
         if record is None:
             continue
         if record.get("replacement_trains"):
-            runs = {
-                run: replacement_diverges(sd.root / run) for run in record["replacement_trains"]
-            }
+            for run in record["replacement_trains"]:  # one comparison per run, not per step
+                if run not in divergence:
+                    divergence[run] = replacement_diverges(sd.root / run)
+            runs = {run: divergence[run] for run in record["replacement_trains"]}
             replacements.append({"step": s.id, "env_id": s.env_id, "runs": runs})
         r = load_results(sd.root / record["results"])
         if r["_run_dir"] is None and r.get("checkpoint") and not os.path.isabs(r["checkpoint"]):
@@ -590,11 +592,12 @@ def replacement_diverges(replacement: Path) -> int | None:
     run's (LOGGED, exactly); None where every iteration matches (the same run again:
     training is deterministic on a machine that computes as the first one did) or a
     log is missing (-1)."""
+    from worker.rl.report import read_metrics
+
     own = replacement.with_name(replacement.name.removesuffix(REPLACEMENT_SUFFIX))
-    logs = [d / "metrics.jsonl" for d in (own, replacement)]
-    if not all(f.is_file() for f in logs):
+    if not all((d / "metrics.jsonl").is_file() for d in (own, replacement)):
         return -1
-    a, b = ([json.loads(ln) for ln in f.read_text().splitlines() if ln.strip()] for f in logs)
+    a, b = read_metrics(own), read_metrics(replacement)
     for x, y in zip(a, b, strict=False):
         if any(x.get(k) != y.get(k) for k in LOGGED):
             return int(x["iteration"])
