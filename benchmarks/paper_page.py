@@ -40,6 +40,7 @@ from worker.rl.report import (
     herd_gap_markdown,
     load_results,
 )
+from worker.rl.run_dir import latest_checkpoint_file
 from worker.rl.stats import fmt_p
 from worker.rl.study.local import StudyDir, replacements_markdown
 from worker.rl.study.spec import StudySpec
@@ -460,15 +461,153 @@ def _missing_line(
             + (probe_text(study, env, probe) if study.name == MAIN else "")
         )
     each, n = measured
-    head += f"one complete seed cost {_hours(each)} (mean over {_count(n, 'complete seed')}); "
-    if not missing:
-        return head + "the target is met."
-    wall = _num(missing * each / 3600 / JOBS)
-    return head + (
-        f"the {_count(missing, 'missing seed')} of the target would cost about "
-        f"{_hours(missing * each)}, about {wall} h of wall time at --jobs {JOBS} (seeds in "
-        "progress counted whole)."
-    )
+    head += f"one complete seed cost {_hours(each)} (mean over {_count(n, 'complete seed')})"
+    return head + ("; the target is met." if not missing else f"; {missing} missing.")
+
+
+# -- 5b. what the targets still need ---------------------------------------------------------
+
+
+KIND_NOUNS = {"train": "train", "evaluate": "evaluation", "cross": "cross-validation"}
+
+
+@dataclass
+class Remaining:
+    """The pending steps of a target's seeds and their estimated core-seconds."""
+
+    seconds: float = 0.0
+    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(KIND_NOUNS, 0))
+    part_trained: dict[str, int] = field(default_factory=lambda: {"train": 0, "replacement": 0})
+    """Runs with a carried checkpoint short of their last iteration, trains and replacements."""
+    replacements: int = 0
+    from_hopper: int = 0
+    """Steps estimated from the main study's Hopper figures (trains scaled by the probe)."""
+    unknown: int = 0
+    """Steps with nothing measured to estimate them from (left out of `seconds`)."""
+
+
+def target_seeds(study: Study, env: str) -> list[int]:
+    """The seeds that would meet the target soonest: most steps done first, then lowest."""
+    done = {seed: len(study.done(study.env_steps(env, seed))) for seed in study.spec.seeds}
+    ranked = sorted(study.spec.seeds, key=lambda seed: (-done[seed], seed))
+    return sorted(ranked[: TARGETS.get((study.name, env), 0)])
+
+
+def fraction_left(run: Path, iterations: int) -> float:
+    """The share of a train's iterations past its newest checkpoint in the export."""
+    latest = latest_checkpoint_file(run)
+    done = int(latest.stem.split("-")[1]) if latest is not None else 0
+    return max(0.0, 1.0 - done / iterations)
+
+
+def _measured_s(study: Study, env: str, method: str, kind: str) -> float | None:
+    """The mean wall of this env's finished `kind` steps of `method` (crosses: any method's)."""
+    steps = [s for s in study.env_steps(env) if s.kind == kind]
+    walls = [study.wall_s(s) for s in study.done(steps) if kind == "cross" or s.method == method]
+    return float(np.mean(walls)) if walls else None
+
+
+def step_estimate(
+    study: Study, step: Step, main: Study, probe: dict[str, Any] | None
+) -> tuple[float | None, bool]:
+    """A whole step's estimated core-seconds, and whether it is the main study's Hopper figure
+    (a train's scaled by the probe's ratio for this env where there is one) for want of one
+    measured here."""
+    own = _measured_s(study, step.env_id, step.method, step.kind)
+    if own is not None:
+        return own, False
+    hopper = _measured_s(main, "Hopper-v5", step.method, step.kind)
+    if hopper is None:
+        return None, False
+    ratios = (probe or {}).get("ratio_to_reference", {}).get(step.env_id, {})
+    ratio = ratios.get(step.method, 1.0) if step.kind == "train" else 1.0
+    return hopper * float(ratio), True
+
+
+def _lost_trains(study: Study, sd: StudyDir, pending: list[Step]) -> list[Step]:
+    """The finished trains a pending step reads whose final checkpoint the export lacks, and
+    their replacement's too: each needs a replacement train (--retrain-lost)."""
+    by_id = {s.id: s for s in study.steps}
+    lost = {}
+    for need in (n for s in pending for n in s.needs if n in study.records):
+        train = by_id[need]
+        kept = [sd.final_checkpoint(train), sd.final_checkpoint(train, replacement=True)]
+        if not any(p.is_file() for p in kept):
+            lost[need] = train
+    return [lost[k] for k in sorted(lost)]
+
+
+def remaining(study: Study, env: str, main: Study, probe: dict[str, Any] | None) -> Remaining:
+    seeds = target_seeds(study, env)
+    pending = [s for s in study.env_steps(env) if s.seed in seeds and s.id not in study.records]
+    out = Remaining()
+    sd = StudyDir(study.root)
+    sd.use_steps(study.steps)
+    lost = _lost_trains(study, sd, pending)
+    for step, replacement in [(s, False) for s in pending] + [(s, True) for s in lost]:
+        estimate, from_hopper = step_estimate(study, step, main, probe)
+        if replacement:
+            out.replacements += 1
+        else:
+            out.counts[step.kind] += 1
+        if estimate is None:
+            out.unknown += 1
+            continue
+        if step.kind == "train":
+            where = sd.replacement_dir if replacement else sd.run_dir
+            left = fraction_left(
+                where(env, step.method, step.seed),
+                sd.train_iterations[(env, step.method, step.seed)],
+            )
+            out.part_trained["replacement" if replacement else "train"] += 0.0 < left < 1.0
+            estimate *= left
+        out.seconds += estimate
+        out.from_hopper += from_hopper
+    return out
+
+
+def _noun_list(counts: dict[str, int]) -> list[str]:
+    return [_count(n, KIND_NOUNS[k]) for k, n in counts.items() if n]
+
+
+def remaining_line(study: Study, env: str, main: Study, probe: dict[str, Any] | None) -> str:
+    seeds = target_seeds(study, env)
+    head = f"- {study.name}, {env}, seeds {', '.join(map(str, seeds))}: "
+    r = remaining(study, env, main, probe)
+    parts = _noun_list(r.counts)
+    if r.part_trained["train"]:
+        parts[0] += f" ({r.part_trained['train']} part-trained)"
+    if r.replacements:
+        part = r.part_trained["replacement"]
+        parts.append(
+            _count(r.replacements, "replacement train")
+            + (f" ({part} part-trained)" if part else "")
+            + f" for {'a checkpoint' if r.replacements == 1 else 'checkpoints'} not kept"
+        )
+    if not parts:
+        return head + "nothing left."
+    listed = ", ".join(parts[:-1]) + (" and " if len(parts) > 1 else "") + parts[-1]
+    line = head + f"{listed}: about {_hours(r.seconds)}, {_num(r.seconds / 3600 / JOBS)} h "
+    line += f"at --jobs {JOBS}."
+    if r.from_hopper:
+        line += (
+            f" {r.from_hopper} of them from {main.name} Hopper-v5's means (trains scaled by the "
+            "cost probe's ratio where it has one), none of their kind being measured here: a "
+            "guide."
+        )
+    if r.unknown:
+        line += f" {r.unknown} with nothing measured to go by are left out."
+    return line
+
+
+REMAINING_NOTE = (
+    "What the targets still need, step by step: the pending steps of the seeds that would "
+    "meet each target soonest (most steps done first), each at the mean wall time of the "
+    "finished steps of its kind, method and env (a cross-validation: of any method), a "
+    "part-trained run at the share of its iterations past its newest carried checkpoint; "
+    "a finished train whose checkpoint a pending step reads but no sitting kept is trained "
+    "again (`--retrain-lost`) at a train's cost."
+)
 
 
 def cost(studies: list[Study], probe: dict[str, Any] | None = None) -> list[str]:
@@ -499,6 +638,14 @@ def cost(studies: list[Study], probe: dict[str, Any] | None = None) -> list[str]
         *_table([*head, "cross-validation wall per step (min)"], rows),
         "",
         *(_missing_line(s, env, hopper, probe) for s, env in _pairs(studies)),
+        "",
+        REMAINING_NOTE,
+        "",
+        *(
+            remaining_line(s, env, main, probe)
+            for s, env in _pairs(studies)
+            if env in s.spec.envs and (s.name, env) in TARGETS
+        ),
         "",
     ]
 

@@ -253,11 +253,58 @@ def test_the_cost_is_the_step_records_means(tree: Path) -> None:
     per_seed = [sum(_wall(tree, r) for r in records if f"/seed{s}" in r["id"]) for s in (0, 1)]
     hours = _num(float(np.mean(per_seed)) / 3600)
     line = _line(cost, f"- {MAIN}, Hopper-v5:")
-    assert f"one complete seed cost {hours} core-hours (mean over 2 complete seeds)" in line
-    assert f"the 1 missing seed of the target would cost about {hours} core-hours" in line
+    assert line.endswith(
+        f"one complete seed cost {hours} core-hours (mean over 2 complete seeds); 1 missing."
+    )
     walker = _line(cost, f"- {MAIN}, Walker2d-v5:")
     assert f"the only measured figure is {MAIN} Hopper-v5's {hours} core-hours" in walker
     assert "`--jobs 2`" in cost
+
+
+def test_what_the_target_still_needs_is_its_pending_steps_at_the_measured_means(
+    tree: Path,
+) -> None:
+    """Seed 2 (one step done) is the target's third seed: its pending steps at the means of
+    the finished steps of their kind and method (crosses: of any method), and once more the
+    train it finished, whose checkpoint the export does not keep but its evaluation reads."""
+    records = {r["id"]: r for r in (*_records(tree, "train"), *_records(tree, "evaluate"))}
+    records.update({r["id"]: r for r in _records(tree, "cross")})
+    plan = json.loads((tree / "docs" / "reproduction" / MAIN / "steps.json").read_text())
+    steps = [s for s in plan["steps"] if s["env_id"] == "Hopper-v5"]
+
+    def mean(kind: str, method: str) -> float:
+        done = [r for r in records.values() if r["kind"] == kind]
+        same = [r for r in done if kind == "cross" or f"/{method}/" in r["id"]]
+        return float(np.mean([_wall(tree, r) for r in same]))
+
+    pending = [s for s in steps if s["seed"] == 2 and s["id"] not in records]
+    done = [s for s in steps if s["seed"] == 2 and s["id"] in records]
+    assert len(done) == 1 and done[0]["kind"] == "train"  # the fixture's one step of seed 2
+    total = sum(mean(s["kind"], s["method"]) for s in pending)
+    total += mean("train", done[0]["method"])  # its replacement
+    cost = _between(_page(tree), "## Cost (measured)", "## Results per env")
+    line = _line(cost, f"- {MAIN}, Hopper-v5, seeds 0, 1, 2: ")
+    kinds = {k: sum(s["kind"] == k for s in pending) for k in ("train", "evaluate", "cross")}
+    listed = (
+        f"{kinds['train']} trains, {kinds['evaluate']} evaluations, {kinds['cross']} "
+        "cross-validations and 1 replacement train for a checkpoint not kept: "
+    )
+    assert listed in line
+    assert f"about {_num(total / 3600)} core-hours, {_num(total / 7200)} h at --jobs 2." in line
+    assert "Hopper-v5's means" not in line  # every kind is measured on Hopper itself
+    assert f"- {TORSO}, Hopper-v5, seeds 0: nothing left." in cost  # its one seed is done
+
+
+def test_a_part_trained_run_costs_the_share_of_iterations_past_its_newest_checkpoint(
+    tmp_path: Path,
+) -> None:
+    run = tmp_path / "rolah-seed0"
+    assert paper_page.fraction_left(run, 500) == 1.0  # nothing carried: the whole train
+    (run / "checkpoints").mkdir(parents=True)
+    for iteration in (370, 380):  # only the names are read
+        (run / "checkpoints" / f"iter-{iteration:06d}.pt").write_bytes(b"")
+    assert paper_page.fraction_left(run, 500) == pytest.approx(120 / 500)
+    assert paper_page.fraction_left(run, 380) == 0.0
 
 
 def test_the_cost_probe_scales_hoppers_trains_for_an_env_not_run_yet(
