@@ -16,21 +16,34 @@ included verbatim where it exists.
 from __future__ import annotations
 
 import json
-import os
-from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from benchmarks.paper_cost import cost, load_probe
+from benchmarks.paper_study import (
+    ABLATION,
+    EARLIER,
+    NO_READING,
+    READING,
+    STUDIES,
+    TARGETS,
+    Study,
+    coverage_of,
+    load_study,
+    md_table,
+    rel_path,
+    study_env_pairs,
+)
 from benchmarks.reproduction_report import (
     PAPER,
     TABLE1_METHODS,
     fmt,
     fmt_paper,
 )
-from worker.rl.config import METHODS, TrainConfig
+from worker.rl.config import TrainConfig
 from worker.rl.power import MAX_SEEDS, POWER, detectable_difference, seeds_needed
 from worker.rl.report import (
     DIAGNOSTICS_DEFINITION,
@@ -38,122 +51,17 @@ from worker.rl.report import (
     column_label,
     herd_diagnostics_markdown,
     herd_gap_markdown,
-    load_results,
 )
-from worker.rl.run_dir import latest_checkpoint_file
 from worker.rl.stats import fmt_p
-from worker.rl.study.local import StudyDir, replacements_markdown
+from worker.rl.study.local import replacements_markdown
 from worker.rl.study.spec import StudySpec
-from worker.rl.study.steps import Step, expand, topological_order
-
-MAIN = "paper-table1"
-TORSO = "paper-table1-torso"
-STUDIES = (MAIN, TORSO)
-TARGETS: dict[tuple[str, str], int] = {
-    (MAIN, "Hopper-v5"): 3,
-    (MAIN, "Walker2d-v5"): 2,
-    (MAIN, "HalfCheetah-v5"): 2,
-    (TORSO, "Hopper-v5"): 3,
-}
-"""Issue 16's coverage targets: complete seeds per study and env (the torso row on Hopper
-is held to Hopper's 3 seeds)."""
-ABLATION = ("rolah-all", "rolah")
-JOBS = 2
-"""Steps run at once by the sitting that produced the exports, one core each."""
-READING = f"{MAIN}-reading.md"
-EARLIER = "reproduction-earlier.md"
-NO_READING = "No reading yet: the results above are too few to read."
-PROBE = Path(f"{MAIN}-probes") / "cost" / "results.json"
-"""The cost probe's results (benchmarks/cost_probe.py), relative to the results dir."""
-
-
-@dataclass
-class Study:
-    """One study as its export (or, before any export, its spec) has it."""
-
-    name: str
-    root: Path
-    spec: StudySpec
-    source: Path
-    """study.json of the export, else the spec file."""
-    steps: list[Step]
-    records: dict[str, dict[str, Any]] = field(default_factory=dict)
-    report: dict[str, Any] | None = None
-    evals: list[dict[str, Any]] = field(default_factory=list)
-
-    def env_steps(self, env: str, seed: int | None = None) -> list[Step]:
-        return [s for s in self.steps if s.env_id == env and seed in (None, s.seed)]
-
-    def done(self, steps: Iterable[Step]) -> list[Step]:
-        return [s for s in steps if s.id in self.records]
-
-    def iteration_times(self, step: Step) -> list[float]:
-        """A train step's per-iteration wall times from its run's metrics.jsonl (every
-        sitting's; the record's wall_time_s counts the last sitting only)."""
-        path = self.root / "runs" / step.env_id / step.run_name / "metrics.jsonl"
-        lines = path.read_text().splitlines() if path.is_file() else []
-        return [float(json.loads(ln)["wall_time_s"]) for ln in lines if ln.strip()]
-
-    def wall_s(self, step: Step) -> float:
-        """A finished step's wall time: a train step's iterations summed, else its record's."""
-        times = self.iteration_times(step) if step.kind == "train" else []
-        return float(sum(times)) if times else float(self.records[step.id]["wall_time_s"])
-
-
-def load_study(root: Path, spec_file: Path) -> Study:
-    """The export at `root`: its spec, plan, finished records, report and evaluations;
-    without an export (no steps.json), the spec file's plan with nothing finished."""
-    sd = StudyDir(root)
-    if not sd.plan_path.is_file():
-        spec = StudySpec.from_dict(json.loads(spec_file.read_text()))
-        steps = topological_order(expand(spec))
-        return Study(spec.name, root, spec, spec_file, steps)
-    spec = StudySpec.from_dict(sd.spec_dict())
-    steps = sd.load_steps()
-    records = {s.id: r for s in steps if (r := sd.record(s)) is not None}
-    study = Study(spec.name, root, spec, sd.spec_path, steps, records)
-    report = sd.report_dir / "report.json"
-    if records and report.is_file():
-        study.report = json.loads(report.read_text())
-    study.evals = [
-        load_results(root / records[s.id]["results"])
-        for s in steps
-        if s.kind == "evaluate" and s.id in records
-    ]
-    return study
-
-
-# -- small formatting helpers ----------------------------------------------------------
-
-
-def _rel(path: Path, start: Path) -> str:
-    return Path(os.path.relpath(path.resolve(), start.resolve())).as_posix()
-
-
-def _num(x: float) -> str:
-    """1 decimal from 10 up, else 3 significant digits: 812.3, 5.43, 0.00843."""
-    return f"{x:.1f}" if abs(x) >= 10 else f"{x:.3g}"
-
-
-def _mean_n(values: list[float], scale: float = 1.0) -> str:
-    return f"{_num(float(np.mean(values)) / scale)} (n={len(values)})" if values else "-"
-
-
-def _table(head: list[str], rows: Iterable[list[str]]) -> list[str]:
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    return lines + ["| " + " | ".join(r) + " |" for r in rows]
-
-
-def _method_order(methods: Iterable[str]) -> list[str]:
-    return sorted(set(methods), key=lambda m: (METHODS.index(m) if m in METHODS else 99, m))
-
 
 # -- 1. the header -----------------------------------------------------------------------
 
 
 def header(studies: list[Study], base: Path, doc: Path) -> list[str]:
-    dirs = " and ".join(f"{_rel(s.root, base)}/" for s in studies)
-    earlier = _rel(doc.parent / EARLIER, doc.parent)
+    dirs = " and ".join(f"{rel_path(s.root, base)}/" for s in studies)
+    earlier = rel_path(doc.parent / EARLIER, doc.parent)
     return [
         "# Reproducing the paper's claims: the paper's settings",
         "",
@@ -240,7 +148,7 @@ def _spec_diff(main: StudySpec, other: StudySpec) -> list[str]:
 
 
 def _source(study: Study, base: Path) -> str:
-    where = _rel(study.source, base)
+    where = rel_path(study.source, base)
     if study.source.name == "study.json":
         return f"{where} ({study.name})"
     return f"{where} ({study.name}: no export yet, its spec)"
@@ -256,7 +164,7 @@ def protocol(main: Study, torso: Study, base: Path) -> list[str]:
         f"Ours: {_source(main, base)}. Each run trains for the iterations "
         "below; every evaluation is of its final checkpoint.",
         "",
-        *_table(["", "ours", "the paper"], rows),
+        *md_table(["", "ours", "the paper"], rows),
         "",
         f"The torso row, {_source(torso, base)}, is the same protocol but for "
         f"{'; '.join(diff) if diff else 'nothing'}: adversary preset and bodies "
@@ -288,38 +196,8 @@ def normalization(studies: list[Study]) -> list[str]:
 # -- 4. coverage ---------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Coverage:
-    complete: list[int]
-    in_progress: list[int]
-    done: int
-    total: int
-
-
-def coverage_of(study: Study, env: str) -> Coverage:
-    complete, partial = [], []
-    for seed in study.spec.seeds:
-        steps = study.env_steps(env, seed)
-        finished = len(study.done(steps))
-        if steps and finished == len(steps):
-            complete.append(seed)
-        elif finished:
-            partial.append(seed)
-    steps = study.env_steps(env)
-    return Coverage(complete, partial, len(study.done(steps)), len(steps))
-
-
 def _seeds(seeds: list[int]) -> str:
     return f"{', '.join(map(str, seeds))} ({len(seeds)})" if seeds else "none"
-
-
-def _pairs(studies: list[Study]) -> list[tuple[Study, str]]:
-    by_name = {s.name: s for s in studies}
-    pairs = [(s, env) for s in studies for env in s.spec.envs]
-    for name, env in TARGETS:
-        if name in by_name and env not in by_name[name].spec.envs:
-            pairs.append((by_name[name], env))
-    return pairs
 
 
 def _per_seed(study: Study) -> str:
@@ -331,7 +209,7 @@ def _per_seed(study: Study) -> str:
 
 def coverage(studies: list[Study]) -> list[str]:
     rows = []
-    for study, env in _pairs(studies):
+    for study, env in study_env_pairs(studies):
         c = coverage_of(study, env)
         target = TARGETS.get((study.name, env))
         status = "-" if target is None else ("met" if len(c.complete) >= target else "not yet")
@@ -349,305 +227,10 @@ def coverage(studies: list[Study]) -> list[str]:
         f"({_per_seed(studies[0])}), in progress when some have. The targets are issue 16's "
         "(the torso row on Hopper held to Hopper's 3 seeds).",
         "",
-        *_table([*head, "status"], rows),
+        *md_table([*head, "status"], rows),
         "",
     ]
     return lines
-
-
-# -- 5. cost -------------------------------------------------------------------------------
-
-
-def _walls(study: Study, env: str, method: str, kind: str) -> list[float]:
-    steps = [s for s in study.env_steps(env) if s.method == method and s.kind == kind]
-    return [study.wall_s(s) for s in study.done(steps)]
-
-
-def _median_iteration(study: Study, env: str, method: str) -> list[float]:
-    steps = [s for s in study.env_steps(env) if s.method == method and s.kind == "train"]
-    return [float(np.median(t)) for s in study.done(steps) if (t := study.iteration_times(s))]
-
-
-def _train_field(study: Study, env: str, method: str, key: str) -> list[float]:
-    steps = [s for s in study.env_steps(env) if s.method == method and s.kind == "train"]
-    values = [study.records[s.id].get(key) for s in study.done(steps)]
-    return [float(v) for v in values if v is not None]
-
-
-def cost_row(study: Study, env: str, method: str) -> list[str] | None:
-    walls = {k: _walls(study, env, method, k) for k in ("train", "evaluate", "cross")}
-    if not any(walls.values()):
-        return None
-    env_steps = _train_field(study, env, method, "env_steps")
-    agent_steps = _train_field(study, env, method, "agent_steps")
-    return [
-        study.name,
-        env,
-        METHOD_LABELS.get(method, method),
-        _mean_n(walls["train"], 60),
-        _mean_n(_median_iteration(study, env, method)),
-        _mean_n(env_steps, 1e6),
-        _mean_n(agent_steps, 1e6),
-        _mean_n(walls["evaluate"], 60),
-        _mean_n(walls["cross"], 60),
-    ]
-
-
-def seed_cost_s(study: Study, env: str) -> tuple[float, int] | None:
-    """The mean over complete seeds of the sum of their steps' wall times (core-seconds:
-    each step ran on one core), and how many seeds; None before a seed is complete."""
-    sums = [
-        sum(study.wall_s(s) for s in study.env_steps(env, seed))
-        for seed in coverage_of(study, env).complete
-    ]
-    return (float(np.mean(sums)), len(sums)) if sums else None
-
-
-def _count(n: int, noun: str) -> str:
-    return f"{n} {noun}{'' if n == 1 else 's'}"
-
-
-def _hours(seconds: float) -> str:
-    return f"{_num(seconds / 3600)} core-hours"
-
-
-def load_probe(results: Path) -> dict[str, Any] | None:
-    path = results / PROBE
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
-def probe_text(study: Study, env: str, probe: dict[str, Any] | None) -> str:
-    """The probe's train-iteration ratios of `env` to Hopper, method by method, times the
-    study's measured mean Hopper train of each method: `env`'s five trains per seed.
-    "" without a probe of `env`, or before every method has a finished Hopper train."""
-    ratios = (probe or {}).get("ratio_to_reference", {}).get(env)
-    if probe is None or not ratios or env == probe["reference_env"]:
-        return ""
-    methods = _method_order(study.spec.methods)
-    walls = {m: _walls(study, "Hopper-v5", m, "train") for m in methods}
-    if any(m not in ratios or not walls[m] for m in methods):
-        return ""
-    hopper = sum(float(np.mean(walls[m])) for m in methods)
-    scaled = sum(float(np.mean(walls[m])) * ratios[m] for m in methods)
-    each = ", ".join(f"{METHOD_LABELS.get(m, m)} {ratios[m]:.2f}" for m in methods)
-    return (
-        f" A probe ({PROBE.parent.as_posix()}/, benchmarks/cost_probe.py, "
-        f"{probe['iterations']} iterations per train, every env in one run) measured this "
-        f"env's train iterations at {each} times Hopper's. Scaled by them, the mean Hopper "
-        f"trains ({_hours(hopper)} per seed) become about {_hours(scaled)} per seed of "
-        "trains here; the evaluations are not probed. A guide, not a measurement: the "
-        "probe times a train's first iterations, and an iteration's time moves as the "
-        "agent's episodes lengthen over a train."
-    )
-
-
-def _missing_line(
-    study: Study, env: str, hopper: tuple[float, int] | None, probe: dict[str, Any] | None
-) -> str:
-    """One complete seed's measured cost and what the missing seeds of the target would
-    cost; without a complete seed, Hopper's per-seed cost as the only measured figure, and
-    the cost probe's scaling of Hopper's trains where there is one."""
-    target = TARGETS.get((study.name, env), 0)
-    missing = max(0, target - len(coverage_of(study, env).complete))
-    measured = seed_cost_s(study, env)
-    head = f"- {study.name}, {env}: "
-    if measured is None:
-        head += f"no complete seed yet, so no measured per-seed cost ({missing} missing)"
-        if hopper is None:
-            return head + "."
-        return head + (
-            f"; the only measured figure is {MAIN} Hopper-v5's {_hours(hopper[0])} per seed "
-            "(another env's: a guide, not a measurement of this one)."
-            + (probe_text(study, env, probe) if study.name == MAIN else "")
-        )
-    each, n = measured
-    head += f"one complete seed cost {_hours(each)} (mean over {_count(n, 'complete seed')})"
-    return head + ("; the target is met." if not missing else f"; {missing} missing.")
-
-
-# -- 5b. what the targets still need ---------------------------------------------------------
-
-
-KIND_NOUNS = {"train": "train", "evaluate": "evaluation", "cross": "cross-validation"}
-
-
-@dataclass
-class Remaining:
-    """The pending steps of a target's seeds and their estimated core-seconds."""
-
-    seconds: float = 0.0
-    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(KIND_NOUNS, 0))
-    part_trained: dict[str, int] = field(default_factory=lambda: {"train": 0, "replacement": 0})
-    """Runs with a carried checkpoint short of their last iteration, trains and replacements."""
-    replacements: int = 0
-    from_hopper: int = 0
-    """Steps estimated from the main study's Hopper figures (trains scaled by the probe)."""
-    unknown: int = 0
-    """Steps with nothing measured to estimate them from (left out of `seconds`)."""
-
-
-def target_seeds(study: Study, env: str) -> list[int]:
-    """The seeds that would meet the target soonest: most steps done first, then lowest."""
-    done = {seed: len(study.done(study.env_steps(env, seed))) for seed in study.spec.seeds}
-    ranked = sorted(study.spec.seeds, key=lambda seed: (-done[seed], seed))
-    return sorted(ranked[: TARGETS.get((study.name, env), 0)])
-
-
-def fraction_left(run: Path, iterations: int) -> float:
-    """The share of a train's iterations past its newest checkpoint in the export."""
-    latest = latest_checkpoint_file(run)
-    done = int(latest.stem.split("-")[1]) if latest is not None else 0
-    return max(0.0, 1.0 - done / iterations)
-
-
-def _measured_s(study: Study, env: str, method: str, kind: str) -> float | None:
-    """The mean wall of this env's finished `kind` steps of `method` (crosses: any method's)."""
-    steps = [s for s in study.env_steps(env) if s.kind == kind]
-    walls = [study.wall_s(s) for s in study.done(steps) if kind == "cross" or s.method == method]
-    return float(np.mean(walls)) if walls else None
-
-
-def step_estimate(
-    study: Study, step: Step, main: Study, probe: dict[str, Any] | None
-) -> tuple[float | None, bool]:
-    """A whole step's estimated core-seconds, and whether it is the main study's Hopper figure
-    (a train's scaled by the probe's ratio for this env where there is one) for want of one
-    measured here."""
-    own = _measured_s(study, step.env_id, step.method, step.kind)
-    if own is not None:
-        return own, False
-    hopper = _measured_s(main, "Hopper-v5", step.method, step.kind)
-    if hopper is None:
-        return None, False
-    ratios = (probe or {}).get("ratio_to_reference", {}).get(step.env_id, {})
-    ratio = ratios.get(step.method, 1.0) if step.kind == "train" else 1.0
-    return hopper * float(ratio), True
-
-
-def _lost_trains(study: Study, sd: StudyDir, pending: list[Step]) -> list[Step]:
-    """The finished trains a pending step reads whose final checkpoint the export lacks, and
-    their replacement's too: each needs a replacement train (--retrain-lost)."""
-    by_id = {s.id: s for s in study.steps}
-    lost = {}
-    for need in (n for s in pending for n in s.needs if n in study.records):
-        train = by_id[need]
-        kept = [sd.final_checkpoint(train), sd.final_checkpoint(train, replacement=True)]
-        if not any(p.is_file() for p in kept):
-            lost[need] = train
-    return [lost[k] for k in sorted(lost)]
-
-
-def remaining(study: Study, env: str, main: Study, probe: dict[str, Any] | None) -> Remaining:
-    seeds = target_seeds(study, env)
-    pending = [s for s in study.env_steps(env) if s.seed in seeds and s.id not in study.records]
-    out = Remaining()
-    sd = StudyDir(study.root)
-    sd.use_steps(study.steps)
-    lost = _lost_trains(study, sd, pending)
-    for step, replacement in [(s, False) for s in pending] + [(s, True) for s in lost]:
-        estimate, from_hopper = step_estimate(study, step, main, probe)
-        if replacement:
-            out.replacements += 1
-        else:
-            out.counts[step.kind] += 1
-        if estimate is None:
-            out.unknown += 1
-            continue
-        if step.kind == "train":
-            where = sd.replacement_dir if replacement else sd.run_dir
-            left = fraction_left(
-                where(env, step.method, step.seed),
-                sd.train_iterations[(env, step.method, step.seed)],
-            )
-            out.part_trained["replacement" if replacement else "train"] += 0.0 < left < 1.0
-            estimate *= left
-        out.seconds += estimate
-        out.from_hopper += from_hopper
-    return out
-
-
-def _noun_list(counts: dict[str, int]) -> list[str]:
-    return [_count(n, KIND_NOUNS[k]) for k, n in counts.items() if n]
-
-
-def remaining_line(study: Study, env: str, main: Study, probe: dict[str, Any] | None) -> str:
-    seeds = target_seeds(study, env)
-    head = f"- {study.name}, {env}, seeds {', '.join(map(str, seeds))}: "
-    r = remaining(study, env, main, probe)
-    parts = _noun_list(r.counts)
-    if r.part_trained["train"]:
-        parts[0] += f" ({r.part_trained['train']} part-trained)"
-    if r.replacements:
-        part = r.part_trained["replacement"]
-        parts.append(
-            _count(r.replacements, "replacement train")
-            + (f" ({part} part-trained)" if part else "")
-            + f" for {'a checkpoint' if r.replacements == 1 else 'checkpoints'} not kept"
-        )
-    if not parts:
-        return head + "nothing left."
-    listed = ", ".join(parts[:-1]) + (" and " if len(parts) > 1 else "") + parts[-1]
-    line = head + f"{listed}: about {_hours(r.seconds)}, {_num(r.seconds / 3600 / JOBS)} h "
-    line += f"at --jobs {JOBS}."
-    if r.from_hopper:
-        line += (
-            f" {r.from_hopper} of them from {main.name} Hopper-v5's means (trains scaled by the "
-            "cost probe's ratio where it has one), none of their kind being measured here: a "
-            "guide."
-        )
-    if r.unknown:
-        line += f" {r.unknown} with nothing measured to go by are left out."
-    return line
-
-
-REMAINING_NOTE = (
-    "What the targets still need, step by step: the pending steps of the seeds that would "
-    "meet each target soonest (most steps done first), each at the mean wall time of the "
-    "finished steps of its kind, method and env (a cross-validation: of any method), a "
-    "part-trained run at the share of its iterations past its newest carried checkpoint; "
-    "a finished train whose checkpoint a pending step reads but no sitting kept is trained "
-    "again (`--retrain-lost`) at a train's cost."
-)
-
-
-def cost(studies: list[Study], probe: dict[str, Any] | None = None) -> list[str]:
-    lines = ["## Cost (measured)", ""]
-    if not any(s.records for s in studies):
-        return lines + ["Nothing is measured yet: no step has finished.", ""]
-    rows = [
-        row
-        for study in studies
-        for env in study.spec.envs
-        for m in _method_order(study.spec.methods)
-        if (row := cost_row(study, env, m)) is not None
-    ]
-    head = ["study", "env", "method", "train wall (min)", "median iteration (s)"]
-    head += ["env steps per run (M)"]
-    head += ["agent steps per run (M)", "evaluation wall per step (min)"]
-    main = studies[0]
-    hopper = seed_cost_s(main, "Hopper-v5") if "Hopper-v5" in main.spec.envs else None
-    return lines + [
-        "From the exports: a train step's wall time is the sum of its iterations' "
-        "(metrics.jsonl `wall_time_s`, every sitting's), its median iteration beside (what "
-        "a busy spell of the machine moves least); an evaluation's is its record's "
-        "(steps/<id>.json `wall_time_s`); env and agent steps are the train records'. "
-        f"Means over the finished steps (n = steps). Steps ran {JOBS} at a time on a "
-        f"{JOBS}-core machine, one core each (`--jobs {JOBS}`), so a step's wall time is "
-        "its cost in core time.",
-        "",
-        *_table([*head, "cross-validation wall per step (min)"], rows),
-        "",
-        *(_missing_line(s, env, hopper, probe) for s, env in _pairs(studies)),
-        "",
-        REMAINING_NOTE,
-        "",
-        *(
-            remaining_line(s, env, main, probe)
-            for s, env in _pairs(studies)
-            if env in s.spec.envs and (s.name, env) in TARGETS
-        ),
-        "",
-    ]
 
 
 # -- 6. the results per env ----------------------------------------------------------------
@@ -673,7 +256,7 @@ def result_table(
             if paper_env:
                 cells.append(fmt_paper(paper_env, r["row"], m))
         body.append(cells)
-    return _table(head, body)
+    return md_table(head, body)
 
 
 def verdict(test: dict[str, Any]) -> str:
@@ -734,7 +317,7 @@ def comparisons_table(tests: list[dict[str, Any]], paper_env: str | None = None)
             "own normalization (see Normalization): a guide to the size of the effect it "
             "reports, not a number on our scale."
         )
-    return [note, "", *_table(head, rows)]
+    return [note, "", *md_table(head, rows)]
 
 
 PAPER_SEEDS = 10
@@ -806,7 +389,7 @@ def seeds_section(report: dict[str, Any], env: str) -> list[str]:
         return []
     family = max(t["family"] for t in tests)
     note = SEEDS_NOTE.format(power=f"{POWER * 100:.0f} %", family=family, most=MAX_SEEDS)
-    return ["#### How many seeds would decide it", "", note, "", *_table(head, body), ""]
+    return ["#### How many seeds would decide it", "", note, "", *md_table(head, body), ""]
 
 
 def _tests(comparisons: dict[str, Any], env: str) -> list[dict[str, Any]]:
@@ -834,7 +417,7 @@ def cross_section(report: dict[str, Any], env: str) -> list[str]:
         "diagonal, a method's agents against their own herds, is Table 1's "
         "self-cross-validation row, so each herd's row compares every agent against it.",
         "",
-        *_table(head, body),
+        *md_table(head, body),
         "",
         *comparisons_table(_tests(cv["comparisons"], env)),
         "",
@@ -844,7 +427,7 @@ def cross_section(report: dict[str, Any], env: str) -> list[str]:
 
 def figures(study: Study, report: dict[str, Any], doc: Path) -> list[str]:
     links = [
-        f"[{name}]({_rel(study.root / 'report' / name, doc.parent)})"
+        f"[{name}]({rel_path(study.root / 'report' / name, doc.parent)})"
         for name in report.get("figures", [])
     ]
     if not links:

@@ -45,7 +45,8 @@ def _name(spec: Path) -> str:
 def paper_report(results: Path, page: Path) -> int:
     """Each exported paper study's report (from ROOT, so report.md names the directory
     relative to it), then the paper-settings page."""
-    from benchmarks.paper_page import STUDIES, write_page
+    from benchmarks.paper_page import write_page
+    from benchmarks.paper_study import STUDIES
     from worker.rl.cli_study import main as study
 
     results, page = results.resolve(), page.resolve()
