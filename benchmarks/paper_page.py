@@ -53,6 +53,7 @@ from worker.rl.report import (
     herd_gap_markdown,
 )
 from worker.rl.stats import fmt_p
+from worker.rl.study.heldout import HELDOUT_NOTE
 from worker.rl.study.local import replacements_markdown
 from worker.rl.study.spec import StudySpec
 
@@ -396,6 +397,37 @@ def _tests(comparisons: dict[str, Any], env: str) -> list[dict[str, Any]]:
     return [t for t in comparisons["tests"] if t["env_id"] == env]
 
 
+def heldout_section(heldout: dict[str, Any], env: str) -> list[str]:
+    """ROLAH against each method on the herds neither trained against (report.json's
+    cross_validation.heldout, worker/rl/study/heldout.py)."""
+    tests = [t for t in heldout.get("tests", []) if t["env_id"] == env]
+    if not tests:
+        return []
+    head = ["held-out herds", "ROLAH minus", "seeds", "ROLAH", "other", "difference"]
+    head += ["95 % interval", "p", "p_adj", "verdict"]
+    rows = [
+        [
+            t["row_label"].removeprefix("worst of the held-out herds (").removesuffix(")"),
+            column_label(t["method"]),
+            ", ".join(map(str, t["seeds"])),
+            *(f"{float(np.mean(t['values'][m])):.2f}" for m in (t["reference"], t["method"])),
+            f"{t['diff']:+.3f}",
+            "-" if t["p"] is None else f"[{t['diff_lower']:+.3f}, {t['diff_upper']:+.3f}]",
+            "-" if t["p"] is None else fmt_p(t["p"]),
+            "-" if t["p_adj"] is None else fmt_p(t["p_adj"]),
+            verdict(t),
+        ]
+        for t in tests
+    ]
+    return [
+        "**Held-out herds: ROLAH against each method on the herds neither trained against.** "
+        + HELDOUT_NOTE,
+        "",
+        *md_table(head, rows),
+        "",
+    ]
+
+
 def cross_section(report: dict[str, Any], env: str) -> list[str]:
     cv = report.get("cross_validation") or {}
     table = cv.get("table") or {"rows": [], "columns": []}
@@ -421,6 +453,7 @@ def cross_section(report: dict[str, Any], env: str) -> list[str]:
         "",
         *comparisons_table(_tests(cv["comparisons"], env)),
         "",
+        *heldout_section(cv.get("heldout") or {}, env),
         *replacements_markdown([r for r in cv.get("replacements", []) if r["env_id"] == env]),
     ]
 

@@ -19,6 +19,8 @@ from benchmarks.paper_study import MAIN, NO_READING, PROBE, READING, TARGETS, TO
 from benchmarks.reproduce import main as reproduce
 from tests.integration.test_study_run import FAST
 from worker.rl.power import t_power
+from worker.rl.report import column_label
+from worker.rl.stats import paired_test
 from worker.rl.study.export import export_study
 from worker.rl.study.local import run_study, write_study_report
 from worker.rl.study.spec import StudySpec
@@ -198,6 +200,32 @@ def test_the_herd_ranking_is_report_json_s_diagnostics(tree: Path) -> None:
                 else (f"{c['mean']:.3f} [{c['lower']:.3f}, {c['upper']:.3f}]")
             )
             assert f"| {cell} (n=2) |" in line
+
+
+def test_the_held_out_herds_table_is_the_cross_results_lowest_returns(tree: Path) -> None:
+    """Each agent's score at a seed is its lowest cross-validation return over the herds of
+    the methods other than both (read here from the exported results.json files); the page
+    shows report.json's paired tests of them."""
+    crosses = {}
+    for path in (tree / "docs" / "reproduction" / MAIN / "evaluations").glob("*/*/results.json"):
+        r = json.loads(path.read_text())
+        if "cross_herd" in r["disturbances"]:
+            herd = r["disturbances"]["cross_herd"]
+            crosses[(r["method"], r["train_seed"], herd["source_method"])] = herd
+    tests = {t["method"]: t for t in _report(tree)["cross_validation"]["heldout"]["tests"]}
+    assert set(tests) == {"none", "rarl", "rolah-all"}  # QUICK's agents beside ROLAH
+    expected_herds = {"none": ["rarl", "rolah-all"], "rarl": ["rolah-all"], "rolah-all": ["rarl"]}
+    page = _between(_page(tree), "**Held-out herds", "\n\n#")
+    for method, t in tests.items():
+        assert t["herds"] == expected_herds[method] and t["seeds"] == [0, 1]
+        for agent in ("rolah", method):
+            worst = [
+                min(crosses[(agent, s, h)]["normalized_mean"] for h in t["herds"]) for s in (0, 1)
+            ]
+            assert t["values"][agent] == pytest.approx(worst)
+        assert t["p"] == pytest.approx(paired_test(t["values"]["rolah"], t["values"][method]).p)
+        row = f"| {column_label(method)} | 0, 1 | {np.mean(t['values']['rolah']):.2f} | "
+        assert row in page and f"| {t['diff']:+.3f} | [{t['diff_lower']:+.3f}, " in page
 
 
 def test_the_torso_row_is_ours_only(tree: Path) -> None:

@@ -17,6 +17,7 @@ from worker.rl.stats import (
     holm,
     mean_interval,
     one_way_anova,
+    paired_test,
     t_cdf,
     t_quantile,
     t_two_sided_p,
@@ -132,6 +133,47 @@ def test_welchs_interval_covers_the_true_difference_at_about_its_level(
         r = welch_test(rng.normal(1.0, std_a, n_a), rng.normal(0.7, std_b, n_b))
         covered += r.lower <= true_diff <= r.upper
     assert low <= covered / draws <= high
+
+
+def test_paired_t_matches_a_hand_computation() -> None:
+    # d = a - b = (1, 2, 6): mean 3, s_d^2 = (4 + 1 + 9) / 2 = 7, se = sqrt(7 / 3), df 2.
+    r = paired_test([3, 5, 9], [2, 3, 3])
+    assert (r.diff, r.df, r.n_a, r.n_b) == (3.0, 2.0, 3, 3)
+    assert r.t == pytest.approx(3 / math.sqrt(7 / 3), abs=1e-12)  # 1.963961
+    # Student's t with 2 df in closed form: P(|T| > t) = 1 - t / sqrt(2 + t^2)
+    assert r.p == pytest.approx(1 - r.t / math.sqrt(2 + r.t**2), abs=1e-12)  # 0.1885
+    half = 4.302653 * math.sqrt(7 / 3)  # t_{2, 0.975} from the tables
+    assert (r.lower, r.upper) == (pytest.approx(3 - half, abs=1e-5), pytest.approx(3 + half))
+    assert paired_test([3, 5, 9], [2, 3, 3]).p != welch_test([3, 5, 9], [2, 3, 3]).p
+
+
+def test_pairing_takes_out_what_both_sides_share() -> None:
+    """Each pair shares a large offset (a seed's herd strength): the paired test sees the
+    constant +0.1 between them, Welch's two-sample test drowns it in the offsets."""
+    shared = np.array([0.0, 0.5, -0.4, 0.9, -0.7])
+    a = 1.0 + shared + np.array([0.11, 0.09, 0.10, 0.12, 0.08])
+    b = 1.0 + shared
+    assert paired_test(a, b).p < 1e-3 < 0.5 < welch_test(a, b).p
+    assert paired_test([1, 1], [1, 1]).p == 1.0
+    flat = paired_test([2, 3, 4], [1, 2, 3])
+    assert flat.p == 0.0 and flat.t == math.inf and flat.lower == flat.upper == 1.0
+    with pytest.raises(ValueError, match="two pairs"):
+        paired_test([1.0, 2.0], [1.0, 2.0, 3.0])
+
+
+def test_paired_t_rejects_at_its_level_and_its_interval_covers() -> None:
+    """Monte Carlo at n = 3 pairs with a shared offset per pair: under the null the test
+    rejects about 5 % of the time, and the interval covers the true difference about 95 %."""
+    rng = np.random.default_rng(11)
+    draws, rejected, covered = 20_000, 0, 0
+    for _ in range(draws):
+        shared = rng.normal(0.0, 1.0, 3)
+        null = paired_test(shared + rng.normal(0, 0.2, 3), shared + rng.normal(0, 0.2, 3))
+        rejected += null.p < 0.05
+        shifted = paired_test(shared + 0.3 + rng.normal(0, 0.2, 3), shared + rng.normal(0, 0.2, 3))
+        covered += shifted.lower <= 0.3 <= shifted.upper
+    assert 0.044 <= rejected / draws <= 0.056  # 3 binomial sd of 0.0015 either side
+    assert 0.944 <= covered / draws <= 0.956
 
 
 def test_holm_matches_a_hand_computation() -> None:

@@ -12,6 +12,8 @@ Lentz), so non-integer degrees of freedom (Welch-Satterthwaite) work too:
   result says which was used.
 - `welch_test`: Welch's two-sample t test (unequal variances), two-sided, with
   the matching confidence interval of the difference of the means.
+- `paired_test`: Student's paired t test over pairs (the same seed's two agents
+  against the same herds), two-sided, with its interval.
 - `one_way_anova`: do equal-sized groups' means differ (Fisher's F, from the same
   incomplete beta), and the random-effects spread of the true means.
 - `holm`: Holm-Bonferroni adjusted p-values (family-wise error control under
@@ -263,6 +265,33 @@ def welch_test(
     df = se2 * se2 / (va * va / (na - 1) + vb * vb / (nb - 1))
     half = t_quantile((1.0 + level) / 2.0, df) * math.sqrt(se2)
     return WelchResult(t, df, t_two_sided_p(t, df), diff, na, nb, diff - half, diff + half, level)
+
+
+def paired_test(
+    a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray, level: float = LEVEL
+) -> WelchResult:
+    """Student's paired t test of mean(a - b) = 0 over pairs (a_i, b_i), two-sided: with
+    d = a - b, t = mean d / (s_d / sqrt n) (ddof 1), df = n - 1, p = P(|T_df| >= |t|), and
+    the interval mean d -+ t_{df, (1 + level)/2} s_d / sqrt n. Returned as a WelchResult
+    with n_a = n_b = n (the fields mean the same).
+
+    Needs two pairs of equal length. No spread in d: degenerate as in welch_test (t = 0,
+    p = 1 for d all 0, else t = +-inf, p = 0; the interval is the difference alone).
+    """
+    x, y = _finite(a), _finite(b)
+    if x.size != y.size or x.size < 2:
+        raise ValueError(f"paired_test needs two pairs or more, got {x.size} and {y.size}")
+    d = x - y
+    n, diff = int(d.size), float(d.mean())
+    se = math.sqrt(float(d.var(ddof=1)) / n)
+    if se == 0.0:
+        t = 0.0 if diff == 0.0 else math.copysign(math.inf, diff)
+        return WelchResult(t, float(n - 1), float(diff == 0.0), diff, n, n, diff, diff, level)
+    t = diff / se
+    half = t_quantile((1.0 + level) / 2.0, n - 1) * se
+    return WelchResult(
+        t, float(n - 1), t_two_sided_p(t, n - 1), diff, n, n, diff - half, diff + half, level
+    )
 
 
 def f_sf(f: float, d1: float, d2: float) -> float:

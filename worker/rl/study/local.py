@@ -510,6 +510,7 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         run_dir_of,
         table_markdown,
     )
+    from worker.rl.study.heldout import HELDOUT_NOTE, heldout_markdown, heldout_tests
 
     sd = StudyDir(out)
     steps = sd.load_steps()
@@ -545,10 +546,12 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     columns += [c for c in sorted({column_of(r) for r in crosses}) if c not in columns]
     cross = _cross_table(crosses, columns, interval, evals)
     cross_comparisons = build_comparisons(cross)
+    heldout = heldout_tests(crosses)
     rep["study"] = {"name": spec.get("name"), "spec": spec, "progress": progress}
     rep["cross_validation"] = {
         "table": cross,
         "comparisons": cross_comparisons,
+        "heldout": heldout,
         "replacements": replacements,
     }
     _write_json(sd.report_dir / "report.json", rep)
@@ -574,6 +577,15 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         ]
         if cross_comparisons["tests"]:
             extra += [*comparisons_markdown(cross_comparisons), ""]
+        if heldout["tests"]:
+            extra += [
+                "### ROLAH against each method on the herds neither trained against",
+                "",
+                HELDOUT_NOTE,
+                "",
+                *heldout_markdown(heldout),
+                "",
+            ]
     extra += replacements_markdown(replacements)
     (sd.report_dir / "report.md").write_text(
         md.replace("## Runs", "\n".join(extra) + "\n## Runs", 1)
