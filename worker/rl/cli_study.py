@@ -271,7 +271,11 @@ def main(argv: list[str] | None = None) -> int:
     print(outcome.summary(spec.name, report if report.is_file() else None))
     for step_id, error in outcome.failed.items():
         print(f"failed: {step_id}: {error}", file=sys.stderr)
-    return 1 if outcome.failed else 0
+    if outcome.failed:
+        return 1
+    from worker.rl.study.stopping import STOPPED_RC
+
+    return STOPPED_RC if outcome.stopped else 0
 
 
 if __name__ == "__main__":

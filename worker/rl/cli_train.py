@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from worker.rl.config import ConfigError, TrainConfig
@@ -85,7 +86,21 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def train_loop(trainer, run_dir: Path, progress: bool) -> None:
+class TrainStopped(Exception):
+    """train_loop's `should_stop` said so: the run stopped after an iteration, with a
+    checkpoint at it (`iteration`), short of its last."""
+
+    def __init__(self, iteration: int) -> None:
+        super().__init__(f"stopped at iteration {iteration}, checkpointed there")
+        self.iteration = iteration
+
+
+def train_loop(
+    trainer, run_dir: Path, progress: bool, should_stop: Callable[[], bool] | None = None
+) -> None:
+    """Run the trainer's remaining iterations into `run_dir`, a checkpoint every
+    checkpoint_interval and at the last; where `should_stop()` is true after an iteration
+    before the last, a checkpoint there too and TrainStopped (a resume goes on from it)."""
     from tqdm import tqdm
 
     c = trainer.config
@@ -102,6 +117,11 @@ def train_loop(trainer, run_dir: Path, progress: bool) -> None:
                 trainer.save_checkpoint(str(checkpoint_path(run_dir, m.iteration)))
             bar.set_postfix_str(_summary(m), refresh=False)
             bar.update(1)
+            if should_stop is not None and m.iteration < c.iterations and should_stop():
+                if m.iteration % c.checkpoint_interval != 0:
+                    trainer.save_checkpoint(str(checkpoint_path(run_dir, m.iteration)))
+                bar.close()
+                raise TrainStopped(m.iteration)
     bar.close()
     print(f"done: {trainer.iteration} iterations, checkpoints in {run_dir / 'checkpoints'}")
 

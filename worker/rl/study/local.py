@@ -15,7 +15,8 @@ digest is another protocol's: refused). A train step whose record is missing res
 from its run's latest checkpoint; an evaluation starts over (it writes its results only
 at its end). `--jobs 1` runs the steps in this process, more runs each step in a
 subprocess (`python -m worker.rl.study.local DIR STEP_ID`), as many at once as
-dependencies allow. After every finished evaluation the report is regenerated.
+dependencies allow. After every finished evaluation the report is regenerated. SIGTERM
+or SIGINT stops the runner without losing a finished iteration (worker/rl/study/stopping.py).
 
 A finished train's final checkpoint is what its evaluation and cross-validations read. Where
 it is gone (a sitting that did not carry it) and a step still needs it, `--retrain-lost`
@@ -47,6 +48,7 @@ from worker.rl.config import TrainConfig
 from worker.rl.run_dir import checkpoint_path, latest_checkpoint_file
 from worker.rl.study.spec import StudyError, StudySpec
 from worker.rl.study.steps import Step, expand, plan, topological_order
+from worker.rl.study.stopping import CHILDREN, STOP, STOPPED_RC, StepStopped, stop_on_signals
 
 RECORD_FORMAT = "rolah-study-step"
 REPLACEMENT_SUFFIX = ".replacement"
@@ -203,7 +205,7 @@ def execute_step(
 def _train_run(config: TrainConfig, run_dir: Path, num_procs: int) -> int | None:
     """Train `config` into `run_dir` up to its final checkpoint, resuming from the latest
     one there; returns the iteration it resumed from (None: from scratch or already done)."""
-    from worker.rl.cli_train import train_loop, trim_metrics
+    from worker.rl.cli_train import TrainStopped, train_loop, trim_metrics
     from worker.rl.trainer import HerdTrainer
 
     if checkpoint_path(run_dir, config.iterations).is_file():
@@ -221,7 +223,10 @@ def _train_run(config: TrainConfig, run_dir: Path, num_procs: int) -> int | None
         trainer = HerdTrainer(config)
     (run_dir / "config.json").write_text(json.dumps(trainer.config.to_dict(), indent=2) + "\n")
     with trainer:
-        train_loop(trainer, run_dir, progress=False)
+        try:
+            train_loop(trainer, run_dir, progress=False, should_stop=STOP.is_set)
+        except TrainStopped as exc:
+            raise StepStopped(f"{run_dir.name}: {exc}") from exc
     return resumed_from
 
 
@@ -323,6 +328,8 @@ class Outcome:
     ran: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     pending: list[str] = field(default_factory=list)
+    stopped: list[str] = field(default_factory=list)
+    """Steps a signal stopped before their end (worker/rl/study/stopping.py)."""
 
     @property
     def done(self) -> int:
@@ -335,6 +342,8 @@ class Outcome:
         )
         if self.failed:
             text += f", {len(self.failed)} failed"
+        if self.stopped:
+            text += f", {len(self.stopped)} stopped by a signal (a rerun resumes them)"
         if self.pending:
             text += f", {len(self.pending)} pending"
         if self.done == self.total:
@@ -355,7 +364,14 @@ def _run_in_subprocess(sd: StudyDir, step: Step, retrain_lost: bool) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     command = _step_command(sd, step, retrain_lost)
     with open(log, "a") as f:
-        rc = subprocess.call(command, stdout=f, stderr=subprocess.STDOUT, env=env)
+        child = subprocess.Popen(command, stdout=f, stderr=subprocess.STDOUT, env=env)
+        CHILDREN.add(child)
+        try:
+            rc = child.wait()
+        finally:
+            CHILDREN.discard(child)
+    if rc == STOPPED_RC:
+        raise StepStopped(f"{step.id} stopped by a signal; see {log}")
     if rc != 0:
         raise StepError(f"{step.id} failed (exit {rc}); see {log}")
 
@@ -366,6 +382,9 @@ def _run_here(sd: StudyDir, step: Step, retrain_lost: bool) -> None:
     with open(log, "a") as f, contextlib.redirect_stdout(f):
         try:
             execute_step(sd, step, retrain_lost=retrain_lost)
+        except StepStopped as exc:
+            print(f"stopped by a signal: {exc}")
+            raise
         except Exception as exc:
             import traceback
 
@@ -406,9 +425,13 @@ def run_study(
     failed: set[str] = set()
     started = 0
     running: dict[Future[None], Step] = {}
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
+    with stop_on_signals(), ThreadPoolExecutor(max_workers=jobs) as pool:
         while True:
-            while len(running) < jobs and (max_steps is None or started < max_steps):
+            while (
+                len(running) < jobs
+                and (max_steps is None or started < max_steps)
+                and not STOP.is_set()
+            ):
                 ready = next((s for s in pending if all(n in done for n in s.needs)), None)
                 if ready is None:
                     break
@@ -423,6 +446,10 @@ def run_study(
                 step = running.pop(future)
                 try:
                     future.result()
+                except StepStopped:
+                    outcome.stopped.append(step.id)
+                    pending.append(step)
+                    continue
                 except Exception as exc:  # one failed step must not stop the others
                     failed.add(step.id)
                     outcome.failed[step.id] = str(exc)
@@ -657,7 +684,12 @@ def main(argv: list[str] | None = None) -> int:
     if args[1] not in by_id:
         print(f"error: no step {args[1]} in {sd.plan_path}", file=sys.stderr)
         return 2
-    execute_step(sd, by_id[args[1]], retrain_lost=retrain_lost)
+    with stop_on_signals():
+        try:
+            execute_step(sd, by_id[args[1]], retrain_lost=retrain_lost)
+        except StepStopped as exc:
+            print(f"stopped by a signal: {exc}")
+            return STOPPED_RC
     return 0
 
 
