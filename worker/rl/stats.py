@@ -407,6 +407,44 @@ class Comparison:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @classmethod
+    def of(
+        cls,
+        where: tuple[str, str, str],
+        diff: float,
+        n: tuple[int, int],
+        test: WelchResult | None,
+        p_adj: float | None,
+        family: int,
+        alpha: float = ALPHA,
+    ) -> Comparison:
+        """A comparison of (row, reference, method) from its test (None: not tested, for
+        want of 2 values a side) and its Holm-adjusted p, labelled."""
+        significant = None if p_adj is None else p_adj <= alpha
+        if p_adj is None:
+            label = f"n = {min(n)}: not tested"
+        else:
+            label = f"{'' if significant else 'not '}significant (p_adj = {fmt_p(p_adj)})"
+        row, reference, method = where
+        return cls(
+            row=row,
+            reference=reference,
+            method=method,
+            diff=diff,
+            diff_lower=None if test is None else test.lower,
+            diff_upper=None if test is None else test.upper,
+            n_reference=n[0],
+            n_method=n[1],
+            t=None if test is None else test.t,
+            df=None if test is None else test.df,
+            p=None if test is None else test.p,
+            p_adj=p_adj,
+            significant=significant,
+            label=label,
+            family=family,
+            alpha=alpha,
+        )
+
 
 def compare_methods(
     cells: Mapping[str, Mapping[str, Sequence[float] | None]],
@@ -439,29 +477,6 @@ def compare_methods(
     for row, method, a, b in pending:
         test = tests.get((row, method))
         p_adj = None if test is None else adjusted[(row, method)]
-        significant = None if p_adj is None else p_adj <= alpha
-        if p_adj is None:
-            label = f"n = {min(a.size, b.size)}: not tested"
-        else:
-            label = f"{'' if significant else 'not '}significant (p_adj = {fmt_p(p_adj)})"
-        out.append(
-            Comparison(
-                row=row,
-                reference=reference,
-                method=method,
-                diff=float(a.mean() - b.mean()),
-                diff_lower=None if test is None else test.lower,
-                diff_upper=None if test is None else test.upper,
-                n_reference=int(a.size),
-                n_method=int(b.size),
-                t=None if test is None else test.t,
-                df=None if test is None else test.df,
-                p=None if test is None else test.p,
-                p_adj=p_adj,
-                significant=significant,
-                label=label,
-                family=len(keys),
-                alpha=alpha,
-            )
-        )
+        diff, n = float(a.mean() - b.mean()), (int(a.size), int(b.size))
+        out.append(Comparison.of((row, reference, method), diff, n, test, p_adj, len(keys), alpha))
     return out

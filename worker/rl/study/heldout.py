@@ -23,7 +23,7 @@ from typing import Any
 
 from worker.rl.config import METHODS
 from worker.rl.report import METHOD_LABELS
-from worker.rl.stats import ALPHA, Comparison, fmt_p, holm, paired_test
+from worker.rl.stats import ALPHA, Comparison, WelchResult, fmt_p, holm, paired_test
 
 REFERENCE = "rolah"
 ROW = "heldout_herds"
@@ -70,7 +70,7 @@ def worst_over(scores: Scores, method: str, seeds: list[int], herds: list[str]) 
     return [min(scores[method][s][h] for h in herds) for s in seeds]
 
 
-def heldout_tests(crosses: list[dict[str, Any]], alpha: float = ALPHA) -> dict[str, Any]:
+def heldout_tests(crosses: list[dict[str, Any]]) -> dict[str, Any]:
     """ROLAH against every other agent method on their held-out herds, per env."""
     tests: list[dict[str, Any]] = []
     for env in sorted({r["env_id"] for r in crosses}):
@@ -92,7 +92,7 @@ def heldout_tests(crosses: list[dict[str, Any]], alpha: float = ALPHA) -> dict[s
         "difference": "ROLAH's lowest return over the held-out herds minus the other's",
         "test": "Student's paired t test over seeds (stats.paired_test), two-sided",
         "correction": "Holm-Bonferroni over the tests of one env (family-wise error 0.05)",
-        "alpha": alpha,
+        "alpha": ALPHA,
         "tests": tests,
     }
 
@@ -104,34 +104,13 @@ def _test(
     herds: list[str],
     a: list[float],
     b: list[float],
-    t: Any,
+    t: WelchResult | None,
     p_adj: float | None,
     family: int,
-    alpha: float = ALPHA,
 ) -> dict[str, Any]:
-    significant = None if p_adj is None else p_adj <= alpha
-    if p_adj is None:
-        label = f"n = {len(a)}: not tested"
-    else:
-        label = f"{'' if significant else 'not '}significant (p_adj = {fmt_p(p_adj)})"
-    comparison = Comparison(
-        row=ROW,
-        reference=REFERENCE,
-        method=method,
-        diff=float(sum(x - y for x, y in zip(a, b, strict=True)) / len(a)),
-        diff_lower=None if t is None else t.lower,
-        diff_upper=None if t is None else t.upper,
-        n_reference=len(a),
-        n_method=len(b),
-        t=None if t is None else t.t,
-        df=None if t is None else t.df,
-        p=None if t is None else t.p,
-        p_adj=p_adj,
-        significant=significant,
-        label=label,
-        family=family,
-        alpha=alpha,
-    )
+    diff = float(sum(x - y for x, y in zip(a, b, strict=True)) / len(a))
+    where = (ROW, REFERENCE, method)
+    comparison = Comparison.of(where, diff, (len(a), len(b)), t, p_adj, family)
     names = ", ".join(METHOD_LABELS.get(h, h).split(" (")[0] for h in herds)
     return {
         "env_id": env,
