@@ -81,6 +81,32 @@ def test_fast_study_runs_and_a_second_run_redoes_nothing(
     assert "report of 4 evaluations" in capsys.readouterr().out
 
 
+def test_a_train_from_scratch_drops_the_log_of_a_run_whose_checkpoints_were_lost(
+    tmp_path: Path,
+) -> None:
+    """A run directory with a metrics.jsonl but no checkpoint (an export carries a
+    replacement's log without its checkpoint): the train starts over, each iteration
+    logged once, as the log of the same run again."""
+    spec = StudySpec.from_dict({**FAST, "seeds": [0], "train": {**FAST["train"], "iterations": 2}})
+    out = tmp_path / "study"
+    run_study(spec, out, max_steps=1, progress=False)
+    sd = StudyDir(out)
+    train = next(s for s in sd.load_steps() if s.kind == "train")
+    run = sd.run_dir(train.env_id, train.method, train.seed)
+    first = (run / "metrics.jsonl").read_text().splitlines()
+    for checkpoint in (run / "checkpoints").glob("*.pt"):
+        checkpoint.unlink()
+    sd.record_path(train).unlink()
+    again = run_study(spec, out, max_steps=1, progress=False)
+    assert again.ran == [train.id]
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(ln)["iteration"] for ln in lines] == [1, 2]
+    logged = ("episode_return", "env_steps", "agent_steps")
+    assert [[json.loads(ln)[k] for k in logged] for ln in lines] == [
+        [json.loads(ln)[k] for k in logged] for ln in first
+    ]
+
+
 def test_an_interrupted_study_resumes(tmp_path: Path) -> None:
     spec_dict = {
         **FAST,

@@ -217,10 +217,12 @@ def _train_run(config: TrainConfig, run_dir: Path, num_procs: int) -> int | None
         trainer = HerdTrainer.from_checkpoint(str(latest), num_procs=num_procs)
         _check_same_run(trainer.config, config, latest)
         trainer.config.iterations = config.iterations
-        trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
         resumed_from = trainer.iteration
     else:
         trainer = HerdTrainer(config)
+    # the log past the checkpoint resumed from; from scratch, all of it: a run whose
+    # checkpoints were lost (an export carries a replacement's log without them)
+    trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
     (run_dir / "config.json").write_text(json.dumps(trainer.config.to_dict(), indent=2) + "\n")
     with trainer:
         try:
