@@ -166,7 +166,7 @@ def column_label(column: str) -> str:
     return METHOD_LABELS.get(method, method) + (f" {rest}" if rest else "")
 
 
-def _column_order(columns: set[str]) -> list[str]:
+def column_order(columns: set[str]) -> list[str]:
     def key(c: str) -> tuple[int, str]:
         m = c.partition(" ")[0]
         return (METHODS.index(m) if m in METHODS else len(METHODS), c)
@@ -273,7 +273,7 @@ def table_cell(
 def build_table(results: list[dict[str, Any]], interval: str = "student-t") -> dict[str, Any]:
     """{"columns": [...], "rows": [{"env_id", "row", "label", "cells": {column: cell}}]};
     interval: "student-t" or "bootstrap" (from 5 seeds on; see worker.rl.stats)."""
-    columns = _column_order({column_of(r) for r in results})
+    columns = column_order({column_of(r) for r in results})
     envs = sorted({r["env_id"] for r in results})
     rows = []
     for env in envs:
@@ -383,7 +383,7 @@ def build_herd_gap(results: list[dict[str, Any]], interval: str = "student-t") -
     """{"columns", "labels", "rows": [{"env_id", "cells": {column: cell}, "missing": [...]}]}:
     per env and method, the herd gap over seeds (herd_gap_cell); `missing` lists the runs
     without one and why (no herd, no worst-adversary test, other bounds)."""
-    columns = _column_order({column_of(r) for r in results})
+    columns = column_order({column_of(r) for r in results})
     rows = []
     for env in sorted({r["env_id"] for r in results}):
         env_runs = [r for r in results if r["env_id"] == env]
@@ -560,7 +560,7 @@ def mean_grids(results: list[dict[str, Any]]) -> list[tuple[str, list[tuple[str,
     rows = []
     for env in sorted({r["env_id"] for r in results}):
         panels = []
-        for column in _column_order({column_of(r) for r in results if r["env_id"] == env}):
+        for column in column_order({column_of(r) for r in results if r["env_id"] == env}):
             grids = [
                 r["grid"]
                 for r in results
@@ -756,7 +756,7 @@ def run_groups(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     per directory): {"env_id", "column", "label", "dirs", "records": each metrics.jsonl}."""
     out = []
     for env in sorted({r["env_id"] for r in results}):
-        for column in _column_order({column_of(r) for r in results if r["env_id"] == env}):
+        for column in column_order({column_of(r) for r in results if r["env_id"] == env}):
             dirs = dict.fromkeys(
                 r["_run_dir"]
                 for r in results

@@ -21,8 +21,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from worker.rl.config import METHODS
-from worker.rl.report import METHOD_LABELS
+from worker.rl.report import METHOD_LABELS, column_order
 from worker.rl.stats import ALPHA, Comparison, WelchResult, fmt_p, holm, paired_test
 
 REFERENCE = "rolah"
@@ -30,10 +29,6 @@ ROW = "heldout_herds"
 
 Scores = dict[str, dict[int, dict[str, float]]]
 """agent method -> seed -> herd method -> normalized return against that herd's worst."""
-
-
-def _order(methods: set[str]) -> list[str]:
-    return sorted(methods, key=lambda m: (METHODS.index(m) if m in METHODS else 99, m))
 
 
 def cross_scores(crosses: list[dict[str, Any]], env: str) -> Scores:
@@ -56,7 +51,7 @@ def pair_plan(scores: Scores, method: str) -> tuple[list[int], list[str]] | None
     """The seeds and held-out herd methods of ROLAH against `method`; None if none."""
     ours, theirs = scores.get(REFERENCE, {}), scores.get(method, {})
     herds = {h for by_seed in scores.values() for met in by_seed.values() for h in met}
-    candidates = _order(herds - {REFERENCE, method})
+    candidates = column_order(herds - {REFERENCE, method})
     seeds = sorted(
         s
         for s in set(ours) & set(theirs)
@@ -76,7 +71,7 @@ def heldout_tests(crosses: list[dict[str, Any]]) -> dict[str, Any]:
     for env in sorted({r["env_id"] for r in crosses}):
         scores = cross_scores(crosses, env)
         planned = []
-        for method in _order(set(scores) - {REFERENCE}):
+        for method in column_order(set(scores) - {REFERENCE}):
             plan = pair_plan(scores, method)
             if plan is not None:
                 seeds, herds = plan
@@ -108,7 +103,7 @@ def _test(
     p_adj: float | None,
     family: int,
 ) -> dict[str, Any]:
-    diff = float(sum(x - y for x, y in zip(a, b, strict=True)) / len(a))
+    diff = t.diff if t is not None else a[0] - b[0]  # untested: one pair
     where = (ROW, REFERENCE, method)
     comparison = Comparison.of(where, diff, (len(a), len(b)), t, p_adj, family)
     names = ", ".join(METHOD_LABELS.get(h, h).split(" (")[0] for h in herds)
