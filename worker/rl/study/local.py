@@ -46,6 +46,13 @@ from typing import Any
 
 from worker.rl.config import TrainConfig
 from worker.rl.run_dir import checkpoint_path, latest_checkpoint_file
+from worker.rl.study.claims import (
+    BUSY_RC,
+    DONE_ELSEWHERE_RC,
+    StepBusy,
+    StepDoneElsewhere,
+    claim,
+)
 from worker.rl.study.spec import StudyError, StudySpec
 from worker.rl.study.steps import Step, expand, plan, topological_order
 from worker.rl.study.stopping import CHILDREN, STOP, STOPPED_RC, StepStopped, stop_on_signals
@@ -126,6 +133,9 @@ class StudyDir:
     def log_path(self, step: Step) -> Path:
         return self.root / "logs" / f"{_slug(step.id)}.log"
 
+    def lock_path(self, step: Step) -> Path:
+        return self.root / "locks" / f"{_slug(step.id)}.lock"
+
     # -- the plan -------------------------------------------------------------------
 
     def write_plan(self, spec: StudySpec) -> list[Step]:
@@ -191,14 +201,19 @@ def execute_step(
     sd: StudyDir, step: Step, num_procs: int = 1, retrain_lost: bool = False
 ) -> dict[str, Any]:
     """Run one step in this process and write its record; returns the record's body. The
-    record's wall time leaves out any replacement train's (recorded beside it)."""
-    start = time.perf_counter()
-    if step.kind == "train":
-        result = _train(sd, step, num_procs)
-    else:
-        result = _evaluate(sd, step, num_procs, retrain_lost)
-    wall = time.perf_counter() - start - result.get("replacement_train_wall_time_s", 0.0)
-    sd.write_record(step, result, wall)
+    record's wall time leaves out any replacement train's (recorded beside it). The step
+    is claimed first: StepBusy where another runner holds it, StepDoneElsewhere where
+    another runner has finished it (worker/rl/study/claims.py)."""
+    with claim(sd.lock_path(step), step.id):
+        if sd.finished(step):
+            raise StepDoneElsewhere(f"{step.id} was finished by another runner")
+        start = time.perf_counter()
+        if step.kind == "train":
+            result = _train(sd, step, num_procs)
+        else:
+            result = _evaluate(sd, step, num_procs, retrain_lost)
+        wall = time.perf_counter() - start - result.get("replacement_train_wall_time_s", 0.0)
+        sd.write_record(step, result, wall)
     return result
 
 
@@ -332,6 +347,8 @@ class Outcome:
     pending: list[str] = field(default_factory=list)
     stopped: list[str] = field(default_factory=list)
     """Steps a signal stopped before their end (worker/rl/study/stopping.py)."""
+    busy: list[str] = field(default_factory=list)
+    """Steps another runner was running (worker/rl/study/claims.py); also in `pending`."""
 
     @property
     def done(self) -> int:
@@ -348,6 +365,8 @@ class Outcome:
             text += f", {len(self.stopped)} stopped by a signal (a rerun resumes them)"
         if self.pending:
             text += f", {len(self.pending)} pending"
+        if self.busy:
+            text += f" ({len(self.busy)} of them running in another runner)"
         if self.done == self.total:
             text += "; all done"
         if report is not None:
@@ -374,6 +393,10 @@ def _run_in_subprocess(sd: StudyDir, step: Step, retrain_lost: bool) -> None:
             CHILDREN.discard(child)
     if rc == STOPPED_RC:
         raise StepStopped(f"{step.id} stopped by a signal; see {log}")
+    if rc == BUSY_RC:
+        raise StepBusy(f"{step.id} is running in another runner")
+    if rc == DONE_ELSEWHERE_RC:
+        raise StepDoneElsewhere(f"{step.id} was finished by another runner")
     if rc != 0:
         raise StepError(f"{step.id} failed (exit {rc}); see {log}")
 
@@ -386,6 +409,9 @@ def _run_here(sd: StudyDir, step: Step, retrain_lost: bool) -> None:
             execute_step(sd, step, retrain_lost=retrain_lost)
         except StepStopped as exc:
             print(f"stopped by a signal: {exc}")
+            raise
+        except (StepBusy, StepDoneElsewhere) as exc:
+            print(f"not run here: {exc}")
             raise
         except Exception as exc:
             import traceback
@@ -452,6 +478,14 @@ def run_study(
                     outcome.stopped.append(step.id)
                     pending.append(step)
                     continue
+                except StepBusy:  # it and the steps that need it stay pending here
+                    outcome.busy.append(step.id)
+                    continue
+                except StepDoneElsewhere:
+                    done.add(step.id)
+                    outcome.already += 1
+                    bar.update(1)
+                    continue
                 except Exception as exc:  # one failed step must not stop the others
                     failed.add(step.id)
                     outcome.failed[step.id] = str(exc)
@@ -465,7 +499,7 @@ def run_study(
                 if report and step.kind != "train":
                     write_study_report(sd.root)
     bar.close()
-    outcome.pending = [s.id for s in pending + skipped]
+    outcome.pending = [s.id for s in pending + skipped] + outcome.busy
     return outcome
 
 
@@ -692,6 +726,12 @@ def main(argv: list[str] | None = None) -> int:
         except StepStopped as exc:
             print(f"stopped by a signal: {exc}")
             return STOPPED_RC
+        except StepBusy as exc:
+            print(f"not run here: {exc}")
+            return BUSY_RC
+        except StepDoneElsewhere as exc:
+            print(f"not run here: {exc}")
+            return DONE_ELSEWHERE_RC
     return 0
 
 
