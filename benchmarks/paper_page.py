@@ -53,7 +53,7 @@ from worker.rl.report import (
     herd_gap_markdown,
 )
 from worker.rl.stats import fmt_p
-from worker.rl.study.heldout import HELDOUT_NOTE
+from worker.rl.study.heldout import HELDOUT_NOTE, PLAN_SEEDS
 from worker.rl.study.local import replacements_markdown
 from worker.rl.study.spec import StudySpec
 
@@ -397,6 +397,19 @@ def _tests(comparisons: dict[str, Any], env: str) -> list[dict[str, Any]]:
     return [t for t in comparisons["tests"] if t["env_id"] == env]
 
 
+PLAN_KEY = f"detectable_diff_{PLAN_SEEDS}"
+HELDOUT_PLAN_NOTE = (
+    " The last columns plan the paired test (worker/rl/power.py): the spread of the "
+    "per-seed differences, and the true difference the test at 5 % finds 80 % of the time "
+    f"with these seeds and with {PLAN_SEEDS} (a guide: an sd from a few seeds is itself "
+    "uncertain)."
+)
+
+
+def _fmt3(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
 def heldout_section(heldout: dict[str, Any], env: str) -> list[str]:
     """ROLAH against each method on the herds neither trained against (report.json's
     cross_validation.heldout, worker/rl/study/heldout.py)."""
@@ -404,7 +417,8 @@ def heldout_section(heldout: dict[str, Any], env: str) -> list[str]:
     if not tests:
         return []
     head = ["held-out herds", "ROLAH minus", "seeds", "ROLAH", "other", "difference"]
-    head += ["95 % interval", "p", "p_adj", "verdict"]
+    head += ["95 % interval", "p", "p_adj", "verdict", "sd of differences"]
+    head += ["detectable with these seeds", f"with {PLAN_SEEDS}"]
     rows = [
         [
             t["row_label"].removeprefix("worst of the held-out herds (").removesuffix(")"),
@@ -416,12 +430,14 @@ def heldout_section(heldout: dict[str, Any], env: str) -> list[str]:
             "-" if t["p"] is None else fmt_p(t["p"]),
             "-" if t["p_adj"] is None else fmt_p(t["p_adj"]),
             verdict(t),
+            *(_fmt3(t.get(k)) for k in ("sd_diff", "detectable_diff", PLAN_KEY)),
         ]
         for t in tests
     ]
     return [
         "**Held-out herds: ROLAH against each method on the herds neither trained against.** "
-        + HELDOUT_NOTE,
+        + HELDOUT_NOTE
+        + HELDOUT_PLAN_NOTE,
         "",
         *md_table(head, rows),
         "",

@@ -226,6 +226,9 @@ def test_the_held_out_herds_table_is_the_cross_results_lowest_returns(tree: Path
         assert t["p"] == pytest.approx(paired_test(t["values"]["rolah"], t["values"][method]).p)
         row = f"| {column_label(method)} | 0, 1 | {np.mean(t['values']['rolah']):.2f} | "
         assert row in page and f"| {t['diff']:+.3f} | [{t['diff_lower']:+.3f}, " in page
+        d = np.subtract(t["values"]["rolah"], t["values"][method])
+        planned = f"| {t['sd_diff']:.3f} | {t['detectable_diff']:.3f} | "
+        assert t["sd_diff"] == pytest.approx(d.std(ddof=1)) and planned in page
 
 
 def test_the_torso_row_is_ours_only(tree: Path) -> None:

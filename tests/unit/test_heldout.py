@@ -7,6 +7,7 @@ from typing import Any
 
 import pytest
 
+from worker.rl.power import detectable_difference, t_power
 from worker.rl.stats import holm, paired_test
 from worker.rl.study.heldout import cross_scores, heldout_markdown, heldout_tests, pair_plan
 
@@ -84,3 +85,18 @@ def test_one_seed_is_not_tested_and_envs_are_families_of_their_own() -> None:
     assert hopper["diff"] == pytest.approx(0.5)
     assert walker["family"] == 1 and walker["p"] is not None  # no spread: degenerate, p 0
     assert "n = 1: not tested" in heldout_markdown(out)[0]
+
+
+def test_each_test_plans_its_paired_test_from_the_spread_of_its_differences() -> None:
+    tests = {t["method"]: t for t in heldout_tests(results(TABLE))["tests"]}
+    base = tests["none"]  # differences 0.4, 0.1, 0.4
+    assert base["sd_diff"] == pytest.approx(0.1732051, abs=1e-6)
+    assert t_power(base["detectable_diff"], base["sd_diff"], 3, paired=True) == pytest.approx(
+        0.8, abs=1e-4
+    )
+    assert base["detectable_diff_10"] == pytest.approx(
+        detectable_difference(base["sd_diff"], 10, paired=True)
+    )
+    assert base["detectable_diff_10"] < base["detectable_diff"]
+    one = heldout_tests([cross("rolah", 0, "rarl", 1.0), cross("none", 0, "rarl", 0.5)])
+    assert one["tests"][0]["sd_diff"] is None and one["tests"][0]["detectable_diff"] is None

@@ -82,3 +82,36 @@ def test_bad_arguments_are_refused() -> None:
         t_power(0.1, 1.0, 1)
     with pytest.raises(ValueError, match="positive sd"):
         t_power(0.1, 0.0, 3)
+
+
+def _monte_carlo_paired_power(delta: float, sd: float, n: int, reps: int, seed: int) -> float:
+    """Student's paired t test run `reps` times on normal per-seed differences, its
+    rejection rate (stats.paired_test's statistic, vectorized)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(delta, sd, size=(reps, n))
+    t = d.mean(axis=1) / (d.std(axis=1, ddof=1) / math.sqrt(n))
+    return float(np.mean(np.abs(t) > t_quantile(0.975, n - 1)))
+
+
+@pytest.mark.parametrize("n", [2, 3, 10])
+def test_the_paired_test_finds_no_difference_at_the_level(n: int) -> None:
+    assert t_power(0.0, 1.0, n, paired=True) == pytest.approx(0.05, rel=1e-6)
+
+
+@pytest.mark.parametrize(("delta", "n"), [(0.5, 3), (0.3, 5), (0.15, 10)])
+def test_paired_power_matches_running_the_paired_test(delta: float, n: int) -> None:
+    sd, reps = 0.25, 200_000
+    simulated = _monte_carlo_paired_power(delta, sd, n, reps, seed=n)
+    computed = t_power(delta, sd, n, paired=True)
+    assert 0.1 < computed < 0.99
+    assert abs(simulated - computed) < 4.0 * math.sqrt(computed * (1 - computed) / reps)
+    # two-sample seeds of sd / sqrt 2, paired independently, have sd_d = sd: the same lam
+    # on n - 1 df, not 2n - 2, so the paired test has less power
+    assert computed < t_power(delta, sd / math.sqrt(2.0), n)
+
+
+def test_paired_inverses_invert_the_paired_power() -> None:
+    d = detectable_difference(0.25, 3, paired=True)
+    assert t_power(d, 0.25, 3, paired=True) == pytest.approx(0.8, abs=1e-4)
+    assert seeds_needed(d * 1.001, 0.25, paired=True) == 3
+    assert t_power(d, 0.25 / math.sqrt(2.0), 3) > 0.8  # two-sample, independent pairs' sd

@@ -21,11 +21,16 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
+from worker.rl.power import detectable_difference
 from worker.rl.report import METHOD_LABELS, column_order
 from worker.rl.stats import ALPHA, Comparison, WelchResult, fmt_p, holm, paired_test
 
 REFERENCE = "rolah"
 ROW = "heldout_herds"
+PLAN_SEEDS = 10
+"""The seed count the planning figures also size the test for: the paper's."""
 
 Scores = dict[str, dict[int, dict[str, float]]]
 """agent method -> seed -> herd method -> normalized return against that herd's worst."""
@@ -114,6 +119,23 @@ def _test(
         "seeds": seeds,
         "values": {REFERENCE: a, method: b},
         **comparison.to_dict(),
+        **planning(a, b),
+    }
+
+
+def planning(a: list[float], b: list[float]) -> dict[str, float | None]:
+    """The paired test's planning figures (worker/rl/power.py, paired): sd_diff, the spread
+    of the per-seed differences (ddof 1), and the true difference the test at 5 % finds 80 %
+    of the time with these seeds (detectable_diff) and with PLAN_SEEDS pairs; None where
+    one pair, or no spread, leaves nothing to plan from."""
+    d = np.subtract(a, b)
+    sd = float(d.std(ddof=1)) if d.size >= 2 else 0.0
+    if not sd > 0.0:
+        return {"sd_diff": None, "detectable_diff": None, f"detectable_diff_{PLAN_SEEDS}": None}
+    return {
+        "sd_diff": sd,
+        "detectable_diff": detectable_difference(sd, int(d.size), paired=True),
+        f"detectable_diff_{PLAN_SEEDS}": detectable_difference(sd, PLAN_SEEDS, paired=True),
     }
 
 
