@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.paper_across import across_section
 from benchmarks.paper_cost import cost, load_probe
 from benchmarks.paper_study import (
     ABLATION,
@@ -590,6 +591,7 @@ def build_page(results: Path, doc: Path, specs: Mapping[str, Path]) -> str:
         lambda: coverage(studies),
         lambda: cost(studies, load_probe(results)),
         lambda: sections(main, torso, doc),
+        lambda: across_section(main),
         lambda: reading(results),
     ]
     return "\n".join(line for build in builders for line in build())

@@ -182,7 +182,7 @@ def test_report_writes_markdown_json_and_figures(tmp_path: Path) -> None:
     assert "ROLAH minus RARL (1 adv) +0.225 (n = 1: not tested)" in md
     saved = json.loads((tmp_path / "report.json").read_text())
     assert saved["table"] == report["table"] and saved["comparisons"] == report["comparisons"]
-    assert saved["version"] == 5 and saved["normalization"].startswith("normalized by")
+    assert saved["version"] == 6 and saved["normalization"].startswith("normalized by")
     for png in ("heatmaps.png", "histograms.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
 
@@ -379,7 +379,7 @@ def test_report_plots_the_herd_gap_and_the_diagnostics_from_run_dirs(tmp_path: P
         f.write('{"iteration": 3, "herd"')  # a run still writing its last line
     out = tmp_path / "report"
     report = build_report(results, str(out))
-    assert report["version"] == 5
+    assert report["version"] == 6
     assert report["figures"] == [
         "heatmaps.png",
         "histograms.png",

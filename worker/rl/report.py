@@ -8,7 +8,8 @@ them of each run's normalized mean return with a 95 % interval over seeds
 single run there is no interval, and the cell shows that run's own spread
 (over episodes; over adversary seeds for the worst adversary), marked. ROLAH
 is compared with every other method per env and disturbance (Welch's test,
-Holm over the env's tests). Table 1 has a row for self-cross-validation
+Holm over the env's tests) and, over two envs or more, across envs
+(worker/rl/across_envs.py). Table 1 has a row for self-cross-validation
 (`own_herd`: each agent against its own run's herd) and two for the mass x friction grid
 (each run's mean and 10th percentile of its cells, tested like the others); the herd gap (each
 evaluation's `herd_gap`) gets a table of its own, mean and interval over seeds
@@ -28,17 +29,19 @@ from typing import Any
 
 import numpy as np
 
+from worker.rl.across_envs import build_across_envs
 from worker.rl.config import METHODS, TrainConfig
 from worker.rl.run_dir import latest_checkpoint_file
 from worker.rl.stats import LEVEL, compare_methods, fmt_p, mean_interval
 
 FORMAT = "rolah-report"
-VERSION = 5
+VERSION = 6
 """2: cells carry a 95 % interval over seeds (lower, upper, interval) and raw returns; the
 report carries the comparisons (Welch's test, Holm-adjusted p). 3: the own-herd row, the
 herd gap table (`herd_gap`), the herd diagnostics over training (`herd_diagnostics`) and
 each run's adversary setting. 4: the grid rows (`grid_mean`, `grid_p10`), in the table
-and its tests. 5: each test's 95 % interval of the difference (`diff_lower`, `diff_upper`)."""
+and its tests. 5: each test's 95 % interval of the difference (`diff_lower`, `diff_upper`).
+6: the tests across envs (`across_envs`, worker/rl/across_envs.py), over two envs or more."""
 REFERENCE_METHOD = "rolah"
 """The method every other is compared with (ROLAH minus the other)."""
 METHOD_LABELS = {
@@ -355,6 +358,33 @@ def comparisons_markdown(comparisons: dict[str, Any]) -> list[str]:
             diff += f" [{c['diff_lower']:+.3f}, {c['diff_upper']:+.3f}]"
         lines.append(f"- {env}, {c['row_label']}: {ref} minus {other} {diff} ({test}{c['label']})")
     return lines
+
+
+def across_envs_markdown(across: dict[str, Any]) -> str:
+    """report.md's section on the tests across envs (worker/rl/across_envs.py)."""
+    ref = METHOD_LABELS.get(across["reference"], across["reference"])
+    lines = [
+        f"## Across envs: {ref} against each other method",
+        "",
+        f"{across['definition'].capitalize()}. Envs as env (seeds of {ref}, of the other).",
+        "",
+    ]
+    for t in across["tests"]:
+        envs = ", ".join(f"{e['env_id']} ({e['n_reference']}, {e['n_method']})" for e in t["envs"])
+        diff = "-" if t["diff"] is None else f"{t['diff']:+.3f}"
+        if t["p"] is not None:
+            diff += f" [{t['diff_lower']:+.3f}, {t['diff_upper']:+.3f}]"
+            diff += f"; t = {t['t']:.2f}, df = {t['df']:.1f}, p = {fmt_p(t['p'])}"
+        out = ", ".join(
+            f"{e['env_id']} ({e['n_reference']}, {e['n_method']})" for e in t["left_out"]
+        )
+        other = column_label(t["method"])
+        lines.append(
+            f"- {t['row_label']}: {ref} minus {other} {diff} over {envs or 'no env'}"
+            + (f", left out {out}" if out else "")
+            + f" ({t['label']})"
+        )
+    return "\n".join(lines) + "\n\n"
 
 
 # -- the herd gap -------------------------------------------------------------
@@ -685,6 +715,7 @@ def build_report(
     os.makedirs(out_dir, exist_ok=True)
     table = build_table(results, interval)
     comparisons = build_comparisons(table)
+    across = build_across_envs(table, REFERENCE_METHOD)
     gap = build_herd_gap(results, interval)
     diagnostics = build_herd_diagnostics(results, interval)
     grids = mean_grids(results)
@@ -704,6 +735,8 @@ def build_report(
         learning_curves_figure(curves, os.path.join(out_dir, "learning_curves.png"))
         figures.append("learning_curves.png")
     md = _markdown(results, table, comparisons, gap, diagnostics, figures, out_dir, command)
+    if across is not None:
+        md = md.replace("\n## Herd gap", "\n" + across_envs_markdown(across) + "## Herd gap", 1)
     md = md.replace("\n## Runs\n", "\n" + "\n".join(_curves_markdown(curves)) + "## Runs\n", 1)
     Path(out_dir, "report.md").write_text(md)
     report = {
@@ -713,6 +746,7 @@ def build_report(
         "normalization": normalization_heading(results),
         "table": table,
         "comparisons": comparisons,
+        **({"across_envs": across} if across is not None else {}),
         "herd_gap": gap,
         "herd_diagnostics": [
             {**d, "runs": [_relative_run(run, out_dir) for run in d["runs"]]} for d in diagnostics

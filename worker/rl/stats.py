@@ -12,6 +12,8 @@ Lentz), so non-integer degrees of freedom (Welch-Satterthwaite) work too:
   result says which was used.
 - `welch_test`: Welch's two-sample t test (unequal variances), two-sided, with
   the matching confidence interval of the difference of the means.
+- `stratified_welch`: the mean over strata (envs) of each stratum's difference of
+  means, with its Welch-Satterthwaite interval and test (one stratum: `welch_test`).
 - `paired_test`: Student's paired t test over pairs (the same seed's two agents
   against the same herds), two-sided, with its interval.
 - `one_way_anova`: do equal-sized groups' means differ (Fisher's F, from the same
@@ -263,6 +265,41 @@ def welch_test(
         )
     t = diff / math.sqrt(se2)
     df = se2 * se2 / (va * va / (na - 1) + vb * vb / (nb - 1))
+    half = t_quantile((1.0 + level) / 2.0, df) * math.sqrt(se2)
+    return WelchResult(t, df, t_two_sided_p(t, df), diff, na, nb, diff - half, diff + half, level)
+
+
+def stratified_welch(
+    strata: Sequence[tuple[Sequence[float] | np.ndarray, Sequence[float] | np.ndarray]],
+    level: float = LEVEL,
+) -> WelchResult:
+    """The equal-weight mean over E strata (e.g. envs) of each stratum's difference of
+    means, D = (1/E) sum_e (mean a_e - mean b_e), tested against D = 0, two-sided.
+
+    The samples are independent; se^2 = (1/E^2) sum_e (v_ae + v_be) with v = s^2/n (ddof 1),
+    t = D / se, and the Welch-Satterthwaite df of that linear combination,
+    df = (sum v)^2 / sum (v^2 / (n - 1)) over all 2E samples; p = P(|T_df| >= |t|) and the
+    interval D -+ t_{df, (1 + level)/2} se. With one stratum it is `welch_test`. n_a, n_b
+    are the samples' total sizes. Needs two values in every sample; no spread anywhere is
+    degenerate as in welch_test (df = sum (n - 1)).
+    """
+    if not strata:
+        raise ValueError("stratified_welch needs one stratum or more")
+    pairs = [(_finite(a), _finite(b)) for a, b in strata]
+    if min(min(x.size, y.size) for x, y in pairs) < 2:
+        raise ValueError("stratified_welch needs two values in every sample")
+    e = len(pairs)
+    diff = sum(float(x.mean() - y.mean()) for x, y in pairs) / e
+    samples = [s for pair in pairs for s in pair]
+    v = [float(s.var(ddof=1)) / s.size for s in samples]
+    se2 = sum(v) / (e * e)
+    na, nb = sum(int(x.size) for x, _ in pairs), sum(int(y.size) for _, y in pairs)
+    if se2 == 0.0:
+        t = 0.0 if diff == 0.0 else math.copysign(math.inf, diff)
+        df0 = float(sum(s.size - 1 for s in samples))
+        return WelchResult(t, df0, float(diff == 0.0), diff, na, nb, diff, diff, level)
+    t = diff / math.sqrt(se2)
+    df = sum(v) ** 2 / sum(vi * vi / (s.size - 1) for vi, s in zip(v, samples, strict=True))
     half = t_quantile((1.0 + level) / 2.0, df) * math.sqrt(se2)
     return WelchResult(t, df, t_two_sided_p(t, df), diff, na, nb, diff - half, diff + half, level)
 
