@@ -100,3 +100,10 @@ def test_each_test_plans_its_paired_test_from_the_spread_of_its_differences() ->
     assert base["detectable_diff_10"] < base["detectable_diff"]
     one = heldout_tests([cross("rolah", 0, "rarl", 1.0), cross("none", 0, "rarl", 0.5)])
     assert one["tests"][0]["sd_diff"] is None and one["tests"][0]["detectable_diff"] is None
+    line = next(x for x in heldout_markdown(heldout_tests(results(TABLE))) if "Baseline" in x)
+    assert line.endswith(
+        f"sd of the differences {base['sd_diff']:.3f}, the test finds "
+        f"{base['detectable_diff']:.3f} 80 % of the time with these seeds, "
+        f"{base['detectable_diff_10']:.3f} with 10"
+    )
+    assert "sd of the differences" not in heldout_markdown(one)[0]

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from worker.rl.power import detectable_difference
+from worker.rl.power import POWER, detectable_difference
 from worker.rl.report import METHOD_LABELS, column_order
 from worker.rl.stats import ALPHA, Comparison, WelchResult, fmt_p, holm, paired_test
 
@@ -148,6 +148,18 @@ HELDOUT_NOTE = (
 )
 
 
+def _plan_text(test: dict[str, Any]) -> str:
+    """The planning figures of one test, where it has them (see `planning`)."""
+    found, found_10 = test.get("detectable_diff"), test.get(f"detectable_diff_{PLAN_SEEDS}")
+    if found is None or found_10 is None:
+        return ""
+    return (
+        f"; sd of the differences {test['sd_diff']:.3f}, the test finds {found:.3f} "
+        f"{round(POWER * 100)} % of "
+        f"the time with these seeds, {found_10:.3f} with {PLAN_SEEDS}"
+    )
+
+
 def heldout_markdown(heldout: dict[str, Any]) -> list[str]:
     """One line per test: the herds, the two agents' mean scores, the paired difference."""
     lines = []
@@ -165,6 +177,6 @@ def heldout_markdown(heldout: dict[str, Any]) -> list[str]:
         other = METHOD_LABELS.get(c["method"], c["method"])
         lines.append(
             f"- {env}, {c['row_label']}, seeds {seeds}: ROLAH {means} for {other}; "
-            f"ROLAH minus {other} {diff}"
+            f"ROLAH minus {other} {diff}" + _plan_text(c)
         )
     return lines or ["No pair of agents met a herd that neither trained against."]
