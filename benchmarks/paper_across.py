@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from benchmarks.paper_study import Study, md_table
+from benchmarks.paper_study import Study, md_table, paper_cell
 from benchmarks.reproduction_report import PAPER
 from worker.rl.across_envs import MIN_ENVS, MIN_SEEDS
 from worker.rl.report import column_label
@@ -41,16 +41,6 @@ def paper_mean_difference(test: dict[str, Any]) -> float | None:
     return sum(diffs) / len(diffs) if diffs else None
 
 
-def _paper_cell(test: dict[str, Any]) -> str:
-    diff = paper_mean_difference(test)
-    if diff is None:
-        return "-"
-    if test["p"] is None:
-        return f"{diff:+.2f}"
-    inside = test["diff_lower"] <= diff <= test["diff_upper"]
-    return f"{diff:+.2f} ({'inside' if inside else 'outside'})"
-
-
 def _verdict(test: dict[str, Any]) -> str:
     if test["p_adj"] is None:
         return f"not tested ({len(test['envs'])} env(s) with {MIN_SEEDS} seeds a side)"
@@ -66,7 +56,7 @@ def _row(t: dict[str, Any]) -> list[str]:
         "-" if t["diff"] is None else f"{t['diff']:+.3f}",
         f"[{t['diff_lower']:+.3f}, {t['diff_upper']:+.3f}]" if tested else "-",
         f"{t['df']:.1f}" if tested else "-",
-        _paper_cell(t),
+        paper_cell(paper_mean_difference(t), t),
         fmt_p(t["p"]) if tested else "-",
         "-" if t["p_adj"] is None else fmt_p(t["p_adj"]),
         _verdict(t),

@@ -35,6 +35,7 @@ from benchmarks.paper_study import (
     coverage_of,
     load_study,
     md_table,
+    paper_cell,
     rel_path,
     study_env_pairs,
 )
@@ -277,13 +278,7 @@ def _paper_diff(env: str | None, test: dict[str, Any]) -> float | None:
 def paper_difference(env: str | None, test: dict[str, Any]) -> str:
     """The paper's ROLAH minus the other method on this row, and whether it lies inside our
     interval of the difference ("-" where the paper has no pair, or we did not test)."""
-    diff = _paper_diff(env, test)
-    if diff is None:
-        return "-"
-    if test["p"] is None:
-        return f"{diff:+.2f}"
-    inside = test["diff_lower"] <= diff <= test["diff_upper"]
-    return f"{diff:+.2f} ({'inside' if inside else 'outside'})"
+    return paper_cell(_paper_diff(env, test), test)
 
 
 def comparisons_table(tests: list[dict[str, Any]], paper_env: str | None = None) -> list[str]:

@@ -114,6 +114,18 @@ def fmt_mean_n(values: list[float], scale: float = 1.0) -> str:
     return f"{fmt_num(float(np.mean(values)) / scale)} (n={len(values)})" if values else "-"
 
 
+def paper_cell(diff: float | None, test: dict[str, Any]) -> str:
+    """The paper's difference `diff` beside a test of ours, and whether it lies inside our
+    interval of the difference ("-" where the paper has none; no verdict where we did not
+    test)."""
+    if diff is None:
+        return "-"
+    if test["p"] is None:
+        return f"{diff:+.2f}"
+    inside = test["diff_lower"] <= diff <= test["diff_upper"]
+    return f"{diff:+.2f} ({'inside' if inside else 'outside'})"
+
+
 def md_table(head: list[str], rows: Iterable[list[str]]) -> list[str]:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     return lines + ["| " + " | ".join(r) + " |" for r in rows]
