@@ -21,9 +21,14 @@ from worker.rl.study.spec import StudySpec
 # -- the test -----------------------------------------------------------------------
 
 
-def test_one_stratum_is_welchs_test() -> None:
+def test_one_stratum_is_welchs_test_by_hand() -> None:
     a, b = [1.0, 2.0, 3.5], [0.5, 1.0, 1.2, 0.7]
-    assert stratified_welch([(a, b)]) == welch_test(a, b)
+    va, vb = float(np.var(a, ddof=1)) / 3, float(np.var(b, ddof=1)) / 4
+    got = stratified_welch([(a, b)])
+    assert got.diff == pytest.approx(np.mean(a) - np.mean(b))
+    assert got.t == pytest.approx(got.diff / math.sqrt(va + vb))
+    assert got.df == pytest.approx((va + vb) ** 2 / (va**2 / 2 + vb**2 / 3))
+    assert got == welch_test(a, b)
 
 
 def test_two_strata_by_hand() -> None:

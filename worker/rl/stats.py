@@ -254,19 +254,7 @@ def welch_test(
     x, y = _finite(a), _finite(b)
     if x.size < 2 or y.size < 2:
         raise ValueError(f"welch_test needs two values per sample, got {x.size} and {y.size}")
-    na, nb = int(x.size), int(y.size)
-    diff = float(x.mean() - y.mean())
-    va, vb = float(x.var(ddof=1)) / na, float(y.var(ddof=1)) / nb
-    se2 = va + vb
-    if se2 == 0.0:
-        t = 0.0 if diff == 0.0 else math.copysign(math.inf, diff)
-        return WelchResult(
-            t, float(na + nb - 2), float(diff == 0.0), diff, na, nb, diff, diff, level
-        )
-    t = diff / math.sqrt(se2)
-    df = se2 * se2 / (va * va / (na - 1) + vb * vb / (nb - 1))
-    half = t_quantile((1.0 + level) / 2.0, df) * math.sqrt(se2)
-    return WelchResult(t, df, t_two_sided_p(t, df), diff, na, nb, diff - half, diff + half, level)
+    return stratified_welch([(x, y)], level)
 
 
 def stratified_welch(
