@@ -2,8 +2,9 @@
 // spec as JSON; #/studies/ID is one study: its Table 1 and cross-validation table filling in
 // as jobs finish (a cell per env, row and method: mean, 95 % interval and n, marked pending
 // while some of its seeds' steps are queued or running, linking to its runs), its steps and
-// their jobs, the report's files and heatmaps, and a Cancel button. Built on app.js's helpers
-// (api, apiJson, el, single, poll, addPage, downloadLink, blobUrl, banner, fmtTime).
+// their jobs, the report's tests (study_tests.js), its files and heatmaps, and a Cancel
+// button. Built on app.js's helpers (api, apiJson, el, single, poll, addPage, downloadLink,
+// blobUrl, banner, fmtTime).
 //
 // The study page polls like the job page: one refresh at a time (`single`), each checking
 // after every await that the page is still its own (route() starts a new epoch), so a late
@@ -268,6 +269,7 @@ function refreshStudy() {
     const cross = s.steps.some((x) => x.kind === "cross");
     $("#study-cross-panel").hidden = !cross;
     if (cross) drawTable($("#study-cross"), rep && rep.cross_validation && rep.cross_validation.table, s.steps, "cross");
+    drawStudyTests(rep);
     $("#study-steps tbody").replaceChildren(...s.steps.map(stepRow));
     await showReportFiles(report, current);
     if (current() && !ACTIVE.has(s.status) && s.report_steps >= s.progress.done) {
@@ -292,6 +294,7 @@ function enterStudy(match) {
   for (const sel of ["#study-table", "#study-cross", "#study-steps tbody", "#study-files", "#study-figures"]) {
     $(sel).replaceChildren();
   }
+  drawStudyTests(null);
   $("#study-title").textContent = `Study ${study.id}`;
   $("#study-report-state").textContent = "";
   $("#study-cancel").hidden = true;

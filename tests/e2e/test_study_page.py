@@ -1,16 +1,17 @@
 """In the browser, against a real server and two workers: the dashboard's study pages.
 
-studies/smoke.json goes to the service over HTTP; the study page, reached from the nav's
-Studies list, shows Table 1 while the study runs with its unfinished cells marked pending
-(their done/total seeds are the API's evaluate steps), then, once every step succeeded,
-every cell with n = 2 and the mean and interval of the API's report.json, each linking to
-the train jobs of its env and method; the cross-validation table the same way; a row per
-step with its job; the report's files (a download equal to the API's file) and its
+studies/smoke.json, on two envs, goes to the service over HTTP; the study page, reached
+from the nav's Studies list, shows Table 1 while the study runs with its unfinished cells
+marked pending (their done/total seeds are the API's evaluate steps), then, once every
+step succeeded, every cell with n = 2 and the mean and interval of the API's report.json,
+each linking to the train jobs of its env and method; the cross-validation table the same
+way; the tests of ROLAH against RARL per env and across the two envs, each cell the
+report's difference, interval, adjusted p and verdict (frontend_static/study_tests.js); a
+row per step with its job; the report's files (a download equal to the API's file) and its
 heatmaps inline; no token in any address the page asks for. The Cancel button cancels a
 study, and a late answer for a study the user left must not paint the next one
-(frontend_static/studies.js). The spec form shows a
-422's field path. The finished page's screenshot is docs/img/study-page.png (tests/helpers/
-browser.py: ROLAH_SCREENSHOTS=docs/img).
+(frontend_static/studies.js). The spec form shows a 422's field path. The finished page's
+screenshot is docs/img/study-page.png (tests/helpers/browser.py: ROLAH_SCREENSHOTS=docs/img).
 """
 
 from __future__ import annotations
@@ -70,11 +71,14 @@ def submit(c: httpx.Client, spec: dict[str, Any]) -> dict[str, Any]:
     return body
 
 
+ENVS = ["Hopper-v5", "Walker2d-v5"]  # two envs, so the report has its tests across envs
+
+
 @pytest.fixture(scope="module")
 def smoke_study(service: Service) -> int:
-    """studies/smoke.json submitted over HTTP (its id); the tests wait for it themselves."""
+    """studies/smoke.json on two envs, submitted over HTTP (its id); the tests wait for it."""
     with service.client() as c:
-        return int(submit(c, smoke())["id"])
+        return int(submit(c, smoke(envs=ENVS))["id"])
 
 
 def get_study(c: httpx.Client, study_id: int) -> dict[str, Any]:
@@ -171,11 +175,12 @@ def test_the_study_page_fills_in_as_jobs_finish(
         wait_for(partial(shows, page, kind, want), 30, f"the {kind} table to show the report")
         check_finished(cells(page, kind), want, s["steps"], kind)
     check_steps(page, s["steps"])
+    check_tests(page, report["report"])
     # the heatmaps are fetched and drawn after the tables show; beside two trains: > 30 s
     heatmaps = "document.querySelector('#study-heatmaps')?.naturalWidth > 0"
     page.wait_for_function(heatmaps, timeout=120_000)
     assert page.inner_text("#study-status") == "succeeded"
-    assert page.inner_text("#study-progress").startswith("12 of 12 steps done")
+    assert page.inner_text("#study-progress").startswith("24 of 24 steps done")
     assert page.locator("#study-cancel").is_hidden()
     check_download(page, service, smoke_study, "report.md")
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
@@ -232,7 +237,7 @@ def check_finished(
     want = expected(table)
     assert len(shown) == len(want) > 0
     own = [c for c in shown if c["row"] == f"cross_herd:{c['column']}"]
-    assert len(own) == (2 if kind == "cross" else 0)  # the cross diagonal: RARL's, ROLAH's
+    assert len(own) == (2 * len(ENVS) if kind == "cross" else 0)  # the diagonal: RARL's, ROLAH's
     for cell in shown:
         api = want[(cell["env"], cell["row"], cell["column"])]
         assert not cell["pending"] and cell["mark"] == ""
@@ -253,7 +258,63 @@ def check_steps(page: Any, steps: list[dict[str, Any]]) -> None:
     want = [
         [s["id"], s["kind"], "succeeded", str(s["attempt"]), f"#/jobs/{s['job_id']}"] for s in steps
     ]
-    assert rows == want and len(rows) == 12
+    assert rows == want and len(rows) == 12 * len(ENVS)
+
+
+TEST_CELLS_JS = """node => [...node.querySelectorAll('td[data-method]')].map((td) => ({
+  env: td.dataset.env, row: td.dataset.row, method: td.dataset.method,
+  diff: td.dataset.diff, lower: td.dataset.lower, upper: td.dataset.upper,
+  p_adj: td.dataset.pAdj, verdict: td.dataset.verdict,
+  significant: td.classList.contains('significant'),
+  label: td.querySelector('.verdict').textContent,
+}))"""
+
+
+def shown_tests(page: Any, table: str) -> dict[tuple[str, str, str], dict[str, Any]]:
+    found = page.eval_on_selector(table, TEST_CELLS_JS)
+    return {(c["env"], c["row"], c["method"]): c for c in found}
+
+
+def check_test_cells(page: Any, table: str, tests: list[dict[str, Any]]) -> None:
+    """Every test of report.json's family is one cell of the page's table, with the report's
+    difference, interval, adjusted p and verdict, marked where significant; no other cell."""
+    shown = shown_tests(page, table)
+    assert len(shown) == len(tests) > 0
+    for t in tests:
+        cell = shown[(t.get("env_id", ""), t["row"], t["method"])]
+        assert as_float(cell["diff"]) == t["diff"]
+        assert (as_float(cell["lower"]), as_float(cell["upper"])) == (
+            t["diff_lower"],
+            t["diff_upper"],
+        )
+        assert as_float(cell["p_adj"]) == t["p_adj"] and cell["label"] == t["label"]
+        assert cell["significant"] == (t["significant"] is True)
+        assert (
+            cell["verdict"]
+            == {True: "significant", False: "not", None: "untested"}[t["significant"]]
+        )
+
+
+def check_tests(page: Any, report: dict[str, Any]) -> None:
+    """The tests of ROLAH against RARL: per env (both envs), across the two envs (each with
+    two seeds a side, so every test has a p value) and no held-out herd (the study's
+    cross-validation herds are RARL's and ROLAH's, so none is held out from both)."""
+    per_env, across = report["comparisons"]["tests"], report["across_envs"]["tests"]
+    assert {t["env_id"] for t in per_env} == set(ENVS) and {t["method"] for t in per_env} == {
+        "rarl"
+    }
+    check_test_cells(page, "#study-tests", per_env)
+    assert report["across_envs"]["envs"] == ENVS
+    assert all(t["p_adj"] is not None and not t["left_out"] for t in across)
+    check_test_cells(page, "#study-across", across)
+    definition = report["across_envs"]["definition"]
+    assert page.inner_text("#study-across-note") == definition[0].upper() + definition[1:]
+    heads = page.eval_on_selector_all(
+        "#study-tests th[data-method]", "ths => ths.map((th) => th.textContent)"
+    )
+    assert heads == ["ROLAH − RARL (1 adv)"]  # Table 1's labels
+    assert not (report["cross_validation"].get("heldout") or {}).get("tests")
+    assert page.locator("#study-heldout-panel").is_hidden()
 
 
 def check_download(page: Any, service: Service, study_id: int, name: str) -> None:
@@ -301,3 +362,4 @@ def test_cancel_and_a_late_answer_never_paints_the_next_study(
     assert {cell["mark"] for cell in shown} == {"0/2 seeds: 2 failed or cancelled"}
     assert page.inner_text("#study-status") == "cancelled"
     assert page.locator("#study-heatmaps").count() == 0
+    assert page.locator("#study-tests-panel").is_hidden()  # no report: no tests painted
