@@ -2,7 +2,7 @@
 // spec as JSON; #/studies/ID is one study: its Table 1 and cross-validation table filling in
 // as jobs finish (a cell per env, row and method: mean, 95 % interval and n, marked pending
 // while some of its seeds' steps are queued or running, linking to its runs), its steps and
-// their jobs, the report's tests (study_tests.js), its files and heatmaps, and a Cancel
+// their jobs, the report's tests (study_tests.js), its files and figures, and a Cancel
 // button. Built on app.js's helpers (api, apiJson, el, single, poll, addPage, downloadLink,
 // blobUrl, banner, fmtTime).
 //
@@ -12,7 +12,7 @@
 // report counts every succeeded step. Server strings reach the page as text only.
 "use strict";
 
-const study = { id: null, reportAt: null, heatmap: null };
+const study = { id: null, reportAt: null, figures: [] };
 const ACTIVE = new Set(["queued", "running"]);
 
 // --- the list and the submit form ----------------------------------------------------------
@@ -226,23 +226,40 @@ function showReportState(s, report) {
     : "no report yet: it appears once the first evaluation finished";
 }
 
+// What each of the report's figures shows (its alt text); a PNG not named here is shown too.
+const FIGURES = {
+  "heatmaps.png": "heatmaps of the mean return over the mass x friction grid",
+  "histograms.png": "histograms of the return per disturbance",
+  "learning_curves.png": "learning curves, mean and band over seeds",
+  "herd_gap.png": "the herd gap over training",
+  "herd_diagnostics.png": "the herd's ranking over training",
+};
+
+// The report's PNGs as blob URLs (fetched with the bearer header), each a figure with its
+// file name; null where the page was left meanwhile (the URLs are revoked then).
+async function figureNodes(report, current) {
+  const names = Object.keys(report.files).filter((n) => n.endsWith(".png"));
+  const srcs = await Promise.all(names.map((n) => blobUrl(report.files[n])));
+  if (!current()) { srcs.forEach((u) => URL.revokeObjectURL(u)); return null; }
+  const nodes = names.map((n, i) => el("figure", { "data-file": n },
+    el("img", { id: `study-${n.replace(".png", "").replaceAll("_", "-")}`, alt: FIGURES[n] || n, src: srcs[i] }),
+    el("figcaption", { class: "muted", text: n })));
+  for (const u of study.figures) URL.revokeObjectURL(u);
+  state.media = state.media.filter((u) => !study.figures.includes(u));
+  study.figures = srcs;
+  state.media.push(...srcs);  // route() revokes them when the page is left
+  return nodes;
+}
+
 // The report's files (downloaded with the bearer header, never a token in a URL) and its
-// heatmaps inline; both only redrawn when the report changed.
+// figures inline; both only redrawn when the report changed.
 async function showReportFiles(report, current) {
   if (!report || report.updated_at === study.reportAt) return;
   $("#study-files").replaceChildren(...Object.entries(report.files).map(([name, url]) =>
     el("li", { "data-file": name }, downloadLink(name, url, `study-${study.id}-${name}`))));
-  const url = report.files["heatmaps.png"];
-  if (url) {
-    const src = await blobUrl(url);
-    if (!current()) { URL.revokeObjectURL(src); return; }
-    const img = el("img", { id: "study-heatmaps", alt: "heatmaps of the mean return", src });
-    $("#study-figures").replaceChildren(el("p", { class: "muted", text: "heatmaps.png" }), img);
-    if (study.heatmap) URL.revokeObjectURL(study.heatmap);
-    state.media = state.media.filter((u) => u !== study.heatmap);
-    study.heatmap = src;
-    state.media.push(src);  // route() revokes it when the page is left
-  }
+  const nodes = await figureNodes(report, current);
+  if (nodes === null) return;
+  $("#study-figures").replaceChildren(...nodes);
   study.reportAt = report.updated_at;  // only now: a failed fetch is tried again next time
 }
 
@@ -290,7 +307,7 @@ async function cancelStudy() {
 function enterStudy(match) {
   study.id = Number(match[1]);
   study.reportAt = null;
-  study.heatmap = null;
+  study.figures = [];
   for (const sel of ["#study-table", "#study-cross", "#study-steps tbody", "#study-files", "#study-figures"]) {
     $(sel).replaceChildren();
   }

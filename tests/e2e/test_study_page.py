@@ -8,7 +8,7 @@ each linking to the train jobs of its env and method; the cross-validation table
 way; the tests of ROLAH against RARL per env and across the two envs, each cell the
 report's difference, interval, adjusted p and verdict (frontend_static/study_tests.js); a
 row per step with its job; the report's files (a download equal to the API's file) and its
-heatmaps inline; no token in any address the page asks for. The Cancel button cancels a
+figures inline; no token in any address the page asks for. The Cancel button cancels a
 study, and a late answer for a study the user left must not paint the next one
 (frontend_static/studies.js). The spec form shows a 422's field path. The finished page's
 screenshot is docs/img/study-page.png (tests/helpers/browser.py: ROLAH_SCREENSHOTS=docs/img).
@@ -176,9 +176,10 @@ def test_the_study_page_fills_in_as_jobs_finish(
         check_finished(cells(page, kind), want, s["steps"], kind)
     check_steps(page, s["steps"])
     check_tests(page, report["report"])
-    # the heatmaps are fetched and drawn after the tables show; beside two trains: > 30 s
+    # the figures are fetched and drawn after the tables show; beside two trains: > 30 s
     heatmaps = "document.querySelector('#study-heatmaps')?.naturalWidth > 0"
     page.wait_for_function(heatmaps, timeout=120_000)
+    check_figures(page, report)
     assert page.inner_text("#study-status") == "succeeded"
     assert page.inner_text("#study-progress").startswith("24 of 24 steps done")
     assert page.locator("#study-cancel").is_hidden()
@@ -315,6 +316,24 @@ def check_tests(page: Any, report: dict[str, Any]) -> None:
     assert heads == ["ROLAH − RARL (1 adv)"]  # Table 1's labels
     assert not (report["cross_validation"].get("heldout") or {}).get("tests")
     assert page.locator("#study-heldout-panel").is_hidden()
+
+
+def check_figures(page: Any, report: dict[str, Any]) -> None:
+    """Every PNG of the report is drawn inline (loaded, so the authorized fetch worked) as a
+    figure captioned with its file name, in the order of the report's files."""
+    pngs = [name for name in report["files"] if name.endswith(".png")]
+    assert {"heatmaps.png", "learning_curves.png", "herd_gap.png"} <= set(pngs)
+    loaded = (
+        "n => [...document.querySelectorAll('#study-figures img')]"
+        ".filter((i) => i.complete && i.naturalWidth > 0).length === n"
+    )
+    page.wait_for_function(loaded, arg=len(pngs), timeout=30_000)
+    drawn = page.eval_on_selector_all(
+        "#study-figures figure",
+        "fs => fs.map((f) => [f.dataset.file, f.querySelector('figcaption').textContent,"
+        " f.querySelector('img').naturalWidth > 0])",
+    )
+    assert drawn == [[name, name, True] for name in pngs]
 
 
 def check_download(page: Any, service: Service, study_id: int, name: str) -> None:
