@@ -231,16 +231,23 @@ const FIGURES = {
   "heatmaps.png": "heatmaps of the mean return over the mass x friction grid",
   "histograms.png": "histograms of the return per disturbance",
   "learning_curves.png": "learning curves, mean and band over seeds",
-  "herd_gap.png": "the herd gap over training",
+  "herd_gap.png": "the herd gap of each run: its own herd's worst minus the fresh worst",
   "herd_diagnostics.png": "the herd's ranking over training",
 };
 
 // The report's PNGs as blob URLs (fetched with the bearer header), each a figure with its
-// file name; null where the page was left meanwhile (the URLs are revoked then).
+// file name; null where the page was left meanwhile, and an error where a fetch failed
+// (the URLs fetched are revoked in both cases).
 async function figureNodes(report, current) {
   const names = Object.keys(report.files).filter((n) => n.endsWith(".png"));
-  const srcs = await Promise.all(names.map((n) => blobUrl(report.files[n])));
-  if (!current()) { srcs.forEach((u) => URL.revokeObjectURL(u)); return null; }
+  const got = await Promise.allSettled(names.map((n) => blobUrl(report.files[n])));
+  const srcs = got.filter((g) => g.status === "fulfilled").map((g) => g.value);
+  const failed = got.find((g) => g.status === "rejected");
+  if (failed || !current()) {  // a failed fetch: none drawn, tried again on the next refresh
+    srcs.forEach((u) => URL.revokeObjectURL(u));
+    if (failed) throw failed.reason;
+    return null;
+  }
   const nodes = names.map((n, i) => el("figure", { "data-file": n },
     el("img", { id: `study-${n.replace(".png", "").replaceAll("_", "-")}`, alt: FIGURES[n] || n, src: srcs[i] }),
     el("figcaption", { class: "muted", text: n })));
