@@ -6,7 +6,8 @@
 // heldout`, paired over seeds). A cell is the difference (reference minus method), its
 // interval, the report's verdict ("not significant (p_adj = 1.000)") and the seeds behind
 // it; a significant cell is marked. Server strings reach the page as text only. Built on
-// app.js's el; studies.js calls drawStudyTests with each report it reads.
+// app.js's el and studies.js's methodOf; studies.js calls drawStudyTests with each report
+// it reads.
 "use strict";
 
 const signed3 = (v) => `${v >= 0 ? "+" : ""}${v.toFixed(3)}`;
@@ -68,7 +69,7 @@ function showTests(panel, family, label, rowName) {
 // A method's name as Table 1's column label has it ("rarl" -> "RARL (1 adv)").
 function methodLabels(table) {
   const labels = new Map();
-  if (table) table.columns.forEach((c, i) => labels.set(c.split(" ")[0], table.labels[i]));
+  if (table) table.columns.forEach((c, i) => labels.set(methodOf(c), table.labels[i]));
   return (m) => labels.get(m) || m;
 }
 

@@ -176,9 +176,6 @@ def test_the_study_page_fills_in_as_jobs_finish(
         check_finished(cells(page, kind), want, s["steps"], kind)
     check_steps(page, s["steps"])
     check_tests(page, report["report"])
-    # the figures are fetched and drawn after the tables show; beside two trains: > 30 s
-    heatmaps = "document.querySelector('#study-heatmaps')?.naturalWidth > 0"
-    page.wait_for_function(heatmaps, timeout=120_000)
     check_figures(page, report)
     assert page.inner_text("#study-status") == "succeeded"
     assert page.inner_text("#study-progress").startswith("24 of 24 steps done")
@@ -327,7 +324,8 @@ def check_figures(page: Any, report: dict[str, Any]) -> None:
         "n => [...document.querySelectorAll('#study-figures img')]"
         ".filter((i) => i.complete && i.naturalWidth > 0).length === n"
     )
-    page.wait_for_function(loaded, arg=len(pngs), timeout=30_000)
+    # the figures are fetched and drawn after the tables show; beside two trains: > 30 s
+    page.wait_for_function(loaded, arg=len(pngs), timeout=120_000)
     drawn = page.eval_on_selector_all(
         "#study-figures figure",
         "fs => fs.map((f) => [f.dataset.file, f.querySelector('figcaption').textContent,"
