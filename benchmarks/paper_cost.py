@@ -25,7 +25,7 @@ from benchmarks.paper_study import (
     study_env_pairs,
 )
 from worker.rl.report import METHOD_LABELS
-from worker.rl.run_dir import latest_checkpoint_file
+from worker.rl.run_dir import checkpoint_path, latest_checkpoint_file
 from worker.rl.study.local import StudyDir
 from worker.rl.study.steps import Step
 
@@ -34,7 +34,7 @@ from worker.rl.study.steps import Step
 
 def _walls(study: Study, env: str, method: str, kind: str) -> list[float]:
     steps = [s for s in study.env_steps(env) if s.method == method and s.kind == kind]
-    return [study.wall_s(s) for s in study.done(steps)]
+    return [study.wall_s(s) for s in study.measured(steps)]
 
 
 def _median_iteration(study: Study, env: str, method: str) -> list[float]:
@@ -49,7 +49,7 @@ def _train_field(study: Study, env: str, method: str, key: str) -> list[float]:
 
 
 def cost_row(study: Study, env: str, method: str) -> list[str] | None:
-    walls = {k: _walls(study, env, method, k) for k in ("train", "evaluate", "cross")}
+    walls = {k: _walls(study, env, method, k) for k in KIND_NOUNS}
     if not any(walls.values()):
         return None
     env_steps = _train_field(study, env, method, "env_steps")
@@ -63,6 +63,7 @@ def cost_row(study: Study, env: str, method: str) -> list[str] | None:
         fmt_mean_n(env_steps, 1e6),
         fmt_mean_n(agent_steps, 1e6),
         fmt_mean_n(walls["evaluate"], 60),
+        fmt_mean_n(walls["gap"], 60),
         fmt_mean_n(walls["cross"], 60),
     ]
 
@@ -142,7 +143,12 @@ def _missing_line(
 # -- what the targets still need ------------------------------------------------------
 
 
-KIND_NOUNS = {"train": "train", "evaluate": "evaluation", "cross": "cross-validation"}
+KIND_NOUNS = {
+    "train": "train",
+    "evaluate": "evaluation",
+    "gap": "herd-gap point",
+    "cross": "cross-validation",
+}
 
 
 @dataclass
@@ -158,6 +164,8 @@ class Remaining:
     """Steps estimated from the main study's Hopper figures (trains scaled by the probe)."""
     unknown: int = 0
     """Steps with nothing measured to estimate them from (left out of `seconds`)."""
+    lost_points: int = 0
+    """Herd-gap points whose checkpoint no sitting kept: they finish without running."""
 
 
 def target_seeds(study: Study, env: str) -> list[int]:
@@ -177,8 +185,26 @@ def fraction_left(run: Path, iterations: int) -> float:
 def _measured_s(study: Study, env: str, method: str, kind: str) -> float | None:
     """The mean wall of this env's finished `kind` steps of `method` (crosses: any method's)."""
     steps = [s for s in study.env_steps(env) if s.kind == kind]
-    walls = [study.wall_s(s) for s in study.done(steps) if kind == "cross" or s.method == method]
+    walls = [
+        study.wall_s(s) for s in study.measured(steps) if kind == "cross" or s.method == method
+    ]
     return float(np.mean(walls)) if walls else None
+
+
+def gap_from_evaluations(study: Study, step: Step, env: str | None = None) -> float | None:
+    """A herd-gap point's seconds from the run's method's finished evaluations of its env,
+    where no point is measured yet: their undisturbed, own-herd and worst-adversary stages
+    (results.json `timing_s`), the last scaled to the point's worst-adversary seeds; `env`:
+    another env's evaluations instead."""
+    n = int(step.config["worst_adversary_seeds"])
+    parts = []
+    for r in study.evals:
+        t, worst = r.get("timing_s") or {}, r["disturbances"].get("worst_adversary")
+        if r["env_id"] != (env or step.env_id) or r["method"] != step.method or not worst:
+            continue
+        seeds = len(worst["seed_returns"])
+        parts.append(t.get("none", 0.0) + t.get("own_herd", 0.0) + t["worst_adversary"] * n / seeds)
+    return float(np.mean(parts)) if parts else None
 
 
 def step_estimate(
@@ -186,10 +212,14 @@ def step_estimate(
 ) -> tuple[float | None, bool]:
     """A whole step's estimated core-seconds, and whether it is the main study's Hopper figure
     (a train's scaled by the probe's ratio for this env where there is one) for want of one
-    measured here."""
+    measured here. A herd-gap point with none measured: from the evaluations' stages."""
     own = _measured_s(study, step.env_id, step.method, step.kind)
     if own is not None:
         return own, False
+    if step.kind == "gap" and (guess := gap_from_evaluations(study, step)) is not None:
+        return guess, False
+    if step.kind == "gap" and (guess := gap_from_evaluations(main, step, "Hopper-v5")):
+        return guess, True
     hopper = _measured_s(main, "Hopper-v5", step.method, step.kind)
     if hopper is None:
         return None, False
@@ -211,6 +241,19 @@ def _lost_trains(study: Study, sd: StudyDir, pending: list[Step]) -> list[Step]:
     return [lost[k] for k in sorted(lost)]
 
 
+def gap_point_lost(study: Study, sd: StudyDir, step: Step) -> bool:
+    """A pending herd-gap point whose checkpoint the export lacks and no sitting will write:
+    its train finished, or went past the point (its carried checkpoint is later)."""
+    assert step.iteration is not None
+    run = sd.run_dir(step.env_id, step.method, step.seed)
+    if checkpoint_path(run, step.iteration).is_file():
+        return False
+    if step.needs[0] in study.records:
+        return True
+    latest = latest_checkpoint_file(run)
+    return latest is not None and int(latest.stem.split("-")[1]) > step.iteration
+
+
 def remaining(study: Study, env: str, main: Study, probe: dict[str, Any] | None) -> Remaining:
     seeds = target_seeds(study, env)
     pending = [s for s in study.env_steps(env) if s.seed in seeds and s.id not in study.records]
@@ -218,6 +261,9 @@ def remaining(study: Study, env: str, main: Study, probe: dict[str, Any] | None)
     sd = StudyDir(study.root)
     sd.use_steps(study.steps)
     lost = _lost_trains(study, sd, pending)
+    points = [s for s in pending if s.kind == "gap" and gap_point_lost(study, sd, s)]
+    out.lost_points = len(points)
+    pending = [s for s in pending if s not in points]
     for step, replacement in [(s, False) for s in pending] + [(s, True) for s in lost]:
         estimate, from_hopper = step_estimate(study, step, main, probe)
         if replacement:
@@ -258,6 +304,11 @@ def remaining_line(study: Study, env: str, main: Study, probe: dict[str, Any] | 
             + (f" ({part} part-trained)" if part else "")
             + f" for {'a checkpoint' if r.replacements == 1 else 'checkpoints'} not kept"
         )
+    if r.lost_points:
+        parts.append(
+            _count(r.lost_points, "herd-gap point")
+            + " whose checkpoint was not kept (they finish without running)"
+        )
     if not parts:
         return head + "nothing left."
     listed = ", ".join(parts[:-1]) + (" and " if len(parts) > 1 else "") + parts[-1]
@@ -277,7 +328,9 @@ def remaining_line(study: Study, env: str, main: Study, probe: dict[str, Any] | 
 REMAINING_NOTE = (
     "What the targets still need, step by step: the pending steps of the seeds that would "
     "meet each target soonest (most steps done first), each at the mean wall time of the "
-    "finished steps of its kind, method and env (a cross-validation: of any method), a "
+    "finished steps of its kind, method and env (a cross-validation: of any method; a "
+    "herd-gap point, before one is measured: the same method's evaluations' own-herd and "
+    "worst-adversary stages, the latter scaled to the point's seeds), a "
     "part-trained run at the share of its iterations past its newest carried checkpoint; "
     "a finished train whose checkpoint a pending step reads but no sitting kept is trained "
     "again (`--retrain-lost`) at a train's cost."
@@ -298,13 +351,16 @@ def cost(studies: list[Study], probe: dict[str, Any] | None = None) -> list[str]
     head = ["study", "env", "method", "train wall (min)", "median iteration (s)"]
     head += ["env steps per run (M)"]
     head += ["agent steps per run (M)", "evaluation wall per step (min)"]
+    head += ["herd-gap point wall (min)"]
     main = studies[0]
     hopper = seed_cost_s(main, "Hopper-v5") if "Hopper-v5" in main.spec.envs else None
     return lines + [
         "From the exports: a train step's wall time is the sum of its iterations' "
         "(metrics.jsonl `wall_time_s`, every sitting's), its median iteration beside (what "
         "a busy spell of the machine moves least); an evaluation's is its record's "
-        "(steps/<id>.json `wall_time_s`); env and agent steps are the train records'. "
+        "(steps/<id>.json `wall_time_s`), a herd-gap point's too (only those measured: "
+        "one whose checkpoint was not kept finished without running); env and agent steps "
+        "are the train records'. "
         f"Means over the finished steps (n = steps). Steps ran {JOBS} at a time on a "
         f"{JOBS}-core machine, one core each (`--jobs {JOBS}`), so a step's wall time is "
         "its cost in core time.",

@@ -46,6 +46,7 @@ from benchmarks.reproduction_report import (
     fmt_paper,
 )
 from worker.rl.config import TrainConfig
+from worker.rl.gap_curve import gap_curve_markdown
 from worker.rl.power import MAX_SEEDS, POWER, detectable_difference, seeds_needed
 from worker.rl.report import (
     DIAGNOSTICS_DEFINITION,
@@ -114,7 +115,17 @@ def _ours(spec: StudySpec) -> dict[str, str]:
         f"{e['worst_adversary_iterations']} x {e['worst_adversary_batch_size']}",
         "cross-validation": f"herds of {', '.join(spec.cross_validation.methods)}, "
         f"{c['episodes']} episodes; with self: {'yes' if spec.cross_validation.self_ else 'no'}",
+        "herd gap over training": _gap_points(spec),
     }
+
+
+def _gap_points(spec: StudySpec) -> str:
+    points = sorted(spec.herd_gap_curve.iterations)
+    if not points:
+        return "at the last iteration only"
+    seeds = spec.gap_values()["worst_adversary_seeds"]
+    listed = ", ".join(map(str, points))
+    return f"at iterations {listed} and the last, {seeds} fresh adversaries a point"
 
 
 PAPER_PROTOCOL = {
@@ -135,6 +146,7 @@ PAPER_PROTOCOL = {
     "action noise std": "not stated",
     "worst adversary (seeds x iterations x batch)": "10 seeds (iterations, batch not stated)",
     "cross-validation": "each method against the others' herds and its own (the appendix)",
+    "herd gap over training": "not reported (the issue's report asks for it)",
 }
 """The paper's column of the protocol table (its appendix, as the spec's description
 cites it); ours is read from study.json."""
@@ -205,7 +217,12 @@ def _seeds(seeds: list[int]) -> str:
 
 def _per_seed(study: Study) -> str:
     steps = study.env_steps(study.spec.envs[0], study.spec.seeds[0])
-    kinds = {"train": "trains", "evaluate": "evaluations", "cross": "cross-validations"}
+    kinds = {
+        "train": "trains",
+        "evaluate": "evaluations",
+        "gap": "herd-gap points",
+        "cross": "cross-validations",
+    }
     counts = ", ".join(f"{sum(s.kind == k for s in steps)} {v}" for k, v in kinds.items())
     return f"{study.name}: {len(steps)} steps per env and seed, {counts}"
 
@@ -502,8 +519,27 @@ def env_section(study: Study, env: str, title: str, doc: Path, paper: bool) -> l
     if gap_rows:
         out += ["#### Herd gap", "", f"{gap['definition']}.", ""]
         out += [*herd_gap_markdown({**gap, "rows": gap_rows}), ""]
+    out += gap_curve_section(report, env)
     out += herd_ranking_section(report, env)
     return out + figures(study, report, doc)
+
+
+def gap_curve_section(report: dict[str, Any], env: str) -> list[str]:
+    """The herd gap over training of `env` (worker/rl/gap_curve.py), where the study
+    measures it."""
+    curve = report.get("herd_gap_curve")
+    rows = [r for r in (curve or {}).get("rows", []) if r["env_id"] == env]
+    if curve is None or not rows:
+        return []
+    head = [
+        "#### Herd gap over training",
+        "",
+        f"{curve['definition']}. The last iteration is the run's evaluation with its worst "
+        f"side cut to the first {curve['seeds']} seeds"
+        + (" (herd_gap_curve.png)." if "herd_gap_curve.png" in report.get("figures", []) else "."),
+        "",
+    ]
+    return head + gap_curve_markdown({**curve, "rows": rows})
 
 
 HERD_RANKING_NOTE = (

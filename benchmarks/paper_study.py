@@ -62,6 +62,11 @@ class Study:
     def done(self, steps: Iterable[Step]) -> list[Step]:
         return [s for s in steps if s.id in self.records]
 
+    def measured(self, steps: Iterable[Step]) -> list[Step]:
+        """The finished steps that measured something (a herd-gap point whose checkpoint
+        was not kept finished without: worker/rl/study/local.py)."""
+        return [s for s in self.done(steps) if self.records[s.id].get("measured", True)]
+
     def iteration_times(self, step: Step) -> list[float]:
         """A train step's per-iteration wall times from its run's metrics.jsonl (every
         sitting's; the record's wall_time_s counts the last sitting only)."""

@@ -233,6 +233,7 @@ const FIGURES = {
   "learning_curves.png": "learning curves, mean and band over seeds",
   "herd_gap.png": "the herd gap of each run: its own herd's worst minus the fresh worst",
   "herd_diagnostics.png": "the herd's ranking over training",
+  "herd_gap_curve.png": "the herd gap over training, at earlier checkpoints",
 };
 
 // The report's PNGs as blob URLs (fetched with the bearer header), each a figure with its

@@ -167,7 +167,7 @@ def submit_study(
     """Queue a study: a job per step (train, evaluate, cross), each after the jobs it needs.
     A bad field is a 422 whose `loc` is its path in the spec (`train.batch_size`)."""
     try:
-        spec = StudySpec.from_dict(payload)
+        spec = studies.check_servable(StudySpec.from_dict(payload))
     except StudyError as e:
         raise _invalid(e) from e
     with queue_refusals():

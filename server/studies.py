@@ -27,7 +27,7 @@ from server import jobqueue
 from server.db import Database
 from server.models import TERMINAL, Job, JobDependency, JobKind, JobStatus, Study
 from worker.rl.config import TrainConfig
-from worker.rl.study.spec import StudySpec
+from worker.rl.study.spec import StudyError, StudySpec
 from worker.rl.study.steps import Step, expand, topological_order
 
 
@@ -43,6 +43,18 @@ def study_steps(study: Study) -> list[Step]:
     """The study's steps (its plan, recomputed from its stored spec: the same spec gives the
     same steps and ids)."""
     return topological_order(expand(StudySpec.from_dict(study.spec)))
+
+
+def check_servable(spec: StudySpec) -> StudySpec:
+    """StudyError where the spec asks for what the service does not run: herd-gap points
+    (an earlier checkpoint of every run, which the service prunes to keep_checkpoints)."""
+    if spec.herd_gap_curve.iterations:
+        raise StudyError(
+            "herd_gap_curve.iterations",
+            "the service does not run herd-gap points (it keeps only a job's latest "
+            "checkpoints); leave herd_gap_curve out, or run the study with `rolah study run`",
+        )
+    return spec
 
 
 def job_spec(step: Step, job_ids: dict[str, int]) -> dict[str, Any]:
@@ -73,7 +85,7 @@ def create_study(
     """Store the study and queue its jobs; returns (study, created). An Idempotency-Key
     replay with the same body returns the first study; another body: IdempotencyConflict."""
     t = jobqueue.db_now(db) if now is None else now
-    steps = topological_order(expand(spec))
+    steps = topological_order(expand(check_servable(spec)))
     try:
         with db.write() as s:
             jobqueue.check_room(s, len(steps), max_queued)

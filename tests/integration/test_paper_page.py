@@ -393,7 +393,7 @@ def test_with_no_export_the_page_says_nothing_is_finished_or_measured(tmp_path: 
     assert f"No finished evaluation yet (see Coverage): {envs}." in page
     assert _line(page, "| iterations |") == "| iterations | 500 | 500 |"  # from the spec
     assert _line(page, f"| {MAIN} | HalfCheetah-v5 |").endswith(
-        "| 0/260 | >= 2 complete seeds | not yet |"
+        "| 0/420 | >= 2 complete seeds | not yet |"
     )
 
 

@@ -96,6 +96,41 @@ BAD = [
     ),
     (with_(cross_validation__extra=1), "cross_validation.extra: unknown key"),
     (with_(report__interval="wald"), "report.interval: one of ['student-t', 'bootstrap']"),
+    (with_(herd_gap_curve__iterations="100"), "herd_gap_curve.iterations: must be a list"),
+    (with_(herd_gap_curve__iterations=[0]), "herd_gap_curve.iterations[0]: a positive integer"),
+    (with_(herd_gap_curve__iterations=[1, 1]), "herd_gap_curve.iterations[1]: 1 given twice"),
+    (
+        with_(herd_gap_curve__iterations=[2]),
+        "herd_gap_curve.iterations[0]: 2 is not an earlier checkpoint of rarl's runs",
+    ),
+    (
+        with_(
+            herd_gap_curve__iterations=[10, 5], train__iterations=20, train__checkpoint_interval=10
+        ),
+        "herd_gap_curve.iterations[1]: 5 is not an earlier checkpoint",
+    ),
+    (
+        with_(herd_gap_curve__iterations=[1], train__checkpoint_interval=1),
+        "evaluate.worst_adversary_seeds: must be at least 1 for herd_gap_curve",
+    ),
+    (
+        with_(
+            herd_gap_curve__iterations=[1],
+            train__checkpoint_interval=1,
+            evaluate__worst_adversary_seeds=2,
+            herd_gap_curve__evaluate__worst_adversary_seeds=0,
+        ),
+        "herd_gap_curve.evaluate.worst_adversary_seeds: must be at least 1",
+    ),
+    (
+        with_(herd_gap_curve__evaluate__episodes=0),
+        "herd_gap_curve.evaluate.episodes: must be between 1 and",
+    ),
+    (
+        with_(herd_gap_curve__evaluate__own_herd=False),
+        "herd_gap_curve.evaluate.own_herd: set by herd_gap_curve",
+    ),
+    (with_(herd_gap_curve__every=1), "herd_gap_curve.every: unknown key"),
     (with_(trian={}), "trian: unknown key"),
     (with_(format="other"), "format: must be 'rolah-study'"),
     (with_(name="a b"), "name: must match"),
@@ -233,3 +268,54 @@ def test_topological_order_refuses_cycles_and_unknown_steps() -> None:
         "c",
         "d",
     ]
+
+
+GAPS = with_(
+    train__iterations=30,
+    train__checkpoint_interval=10,
+    evaluate__worst_adversary_seeds=10,
+    herd_gap_curve={"iterations": [20, 10], "evaluate": {"worst_adversary_seeds": 3}},
+)
+
+
+def test_herd_gap_points_expand_per_herd_run_and_keep_the_other_steps_digests() -> None:
+    spec = StudySpec.from_dict(GAPS)
+    steps = expand(spec)
+    gaps = [s for s in steps if s.kind == "gap"]
+    assert [s.id for s in gaps if s.seed == 0][:2] == [
+        "gap/Hopper-v5/rarl/seed0/iter10",
+        "gap/Hopper-v5/rarl/seed0/iter20",
+    ]  # sorted by iteration; every method with a herd, none without
+    assert {s.method for s in gaps} == {"rarl", "rap", "rolah"}
+    assert len(gaps) == 3 * 2 * 2
+    for g in gaps:
+        assert g.needs == (f"train/Hopper-v5/{g.method}/seed{g.seed}",)
+        assert g.config["own_herd"] is True and g.config["worst_adversary_seeds"] == 3
+        assert (g.config["grid"], g.config["noise"], g.config["random_adversary"]) == (
+            "none",
+            0.0,
+            False,
+        )
+    assert len({g.digest for g in gaps}) == len(gaps)  # the iteration is in the digest
+    without = {s.id: s.digest for s in expand(StudySpec.from_dict({**GAPS, "herd_gap_curve": {}}))}
+    assert {s.id: s.digest for s in steps if s.kind != "gap"} == without
+    round_trip = [Step.from_dict(json.loads(json.dumps(s.to_dict()))) for s in steps]
+    assert round_trip == steps
+    assert spec.to_dict()["herd_gap_curve"] == {
+        "iterations": [20, 10],
+        "evaluate": {"worst_adversary_seeds": 3},
+    }
+    # evaluations and crosses come before any step of the next seed; gaps before crosses
+    order = [s.kind for s in steps if s.seed == 0]
+    assert order.index("gap") > max(i for i, k in enumerate(order) if k == "evaluate")
+    assert order.index("cross") > max(i for i, k in enumerate(order) if k == "gap")
+
+
+def test_the_service_refuses_herd_gap_points_naming_the_field() -> None:
+    from server.studies import check_servable
+
+    with pytest.raises(StudyError) as info:
+        check_servable(StudySpec.from_dict(GAPS))
+    assert info.value.path == "herd_gap_curve.iterations"
+    plain = StudySpec.from_dict({**GAPS, "herd_gap_curve": {}})
+    assert check_servable(plain) is plain

@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--kinds",
         metavar="KIND,...",
-        help="run only these kinds of step now (train, evaluate, cross; the others stay "
+        help="run only these kinds of step now (train, evaluate, gap, cross; the others stay "
         "pending): e.g. evaluate,cross to evaluate finished runs before training more",
     )
     run.add_argument(

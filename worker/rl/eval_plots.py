@@ -248,6 +248,56 @@ def herd_gap_figure(gap: dict[str, Any], path: str) -> None:
     plt.close(fig)
 
 
+def gap_curve_figure(curve: dict[str, Any], path: str) -> None:
+    """One panel per env: each method's herd gap against the iteration of the checkpoint
+    (mean over seeds, a band where there is an interval, each run's value a dot), zero
+    dashed. `curve` is worker/rl/gap_curve.py's build_gap_curve; normalized values only
+    (a raw-only cell is left out of the figure, not of the table)."""
+    rows = [r for r in curve["rows"] if r["iterations"]]
+    fig, axes = plt.subplots(1, len(rows), figsize=(0.8 + 4.2 * len(rows), 3.4), squeeze=False)
+    for ax, row in zip(axes[0], rows, strict=True):
+        for k, c in enumerate(curve["columns"]):
+            at = [(int(i), cell) for i, cell in row["cells"][c].items() if cell is not None]
+            at = [(i, cell) for i, cell in at if cell["of"] == "normalized"]
+            if not at:
+                continue
+            xs = [i for i, _ in at]
+            ax.plot(
+                xs,
+                [cell["mean"] for _, cell in at],
+                "-o",
+                color=f"C{k}",
+                markersize=3,
+                label=curve["labels"][k],
+            )
+            for i, cell in at:
+                ax.plot([i] * len(cell["values"]), cell["values"], ".", color=f"C{k}", alpha=0.4)
+            band = [(i, cell) for i, cell in at if cell["lower"] is not None]
+            if band:
+                ax.fill_between(
+                    [i for i, _ in band],
+                    [cell["lower"] for _, cell in band],
+                    [cell["upper"] for _, cell in band],
+                    color=f"C{k}",
+                    alpha=0.15,
+                )
+        ax.axhline(0.0, color="k", linestyle="--", linewidth=0.8)
+        ax.set_xlabel("iteration of the checkpoint")
+        ax.set_ylabel("herd gap (normalized)")
+        ax.set_title(
+            f"{row['env_id']}: herd gap over training, {_adversaries(curve['seeds'])} a point",
+            fontsize=8,
+        )
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def _adversaries(n: int) -> str:
+    return f"{n} fresh adversar{'y' if n == 1 else 'ies'}"
+
+
 def _raw_values(cell: dict[str, Any]) -> list[float]:
     return list(cell["values"] if cell["of"] == "raw" else cell["raw_values"])
 

@@ -13,6 +13,8 @@ adds to RESULTS, at the run's own path (runs/ENV/RUN/checkpoints/iter-N.pt):
   herd; about a quarter of the whole);
 - for an unfinished train step, its newest checkpoint whole (resumable), with the run's
   config.json and metrics.jsonl;
+- for a pending herd-gap point (a `gap` step), the run's checkpoint of its iteration,
+  slimmed, where this machine still has it (a half-trained run's newest stays whole);
 - for a finished train step whose final checkpoint is gone but whose replacement train
   (`rolah study run --retrain-lost`, worker/rl/study/local.py) a step still needs, the
   replacement's checkpoint instead, as above, with its config.json and metrics.jsonl;
@@ -29,7 +31,7 @@ import shutil
 from pathlib import Path
 
 from worker.rl.checkpoint import atomic_save
-from worker.rl.run_dir import latest_checkpoint_file
+from worker.rl.run_dir import checkpoint_path, latest_checkpoint_file
 from worker.rl.study.export import RUN_FILES
 from worker.rl.study.local import REPLACEMENT_SUFFIX, StudyDir
 from worker.rl.study.steps import Step
@@ -76,6 +78,12 @@ def needed_checkpoints(sd: StudyDir, steps: list[Step]) -> dict[Path, bool]:
         latest = latest_checkpoint_file(run)
         if latest is not None:
             out[latest.relative_to(sd.root)] = False
+    for s in steps:
+        if s.kind == "gap" and s.id not in finished and s.iteration is not None:
+            path = checkpoint_path(sd.run_dir(s.env_id, s.method, s.seed), s.iteration)
+            if path.is_file():
+                rel = path.relative_to(sd.root)
+                out[rel] = out.get(rel, True)  # whole where it is also a resume point
     return out
 
 

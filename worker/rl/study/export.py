@@ -81,7 +81,7 @@ def _export_step(
             if not (run / name).is_file():
                 raise StepError(f"{step.id}: {run / name} is missing; cannot export the run")
             shutil.copyfile(run / name, out / name)
-    else:
+    elif "results" in record:  # a herd-gap point not measured has none
         results = json.loads((source.root / record["results"]).read_text())
         _write_json(target.root / record["results"], relative_paths(results, root))
         for run in record.get("replacement_trains", []):  # their training, on record

@@ -6,7 +6,7 @@
     DIR/runs/ENV/METHOD-seedS/      each run (`rolah train`'s directory layout)
     DIR/runs/ENV/METHOD-seedS.replacement/   a finished run's replacement train, where
                                     its checkpoint was not kept (`--retrain-lost`)
-    DIR/evaluations/ENV/RUN[.cross-SOURCE]/   each evaluation (`rolah evaluate`'s)
+    DIR/evaluations/ENV/RUN[.cross-SOURCE|.gap-iterI]/   each evaluation (`rolah evaluate`'s)
     DIR/logs/<id>.log               each step's output
     DIR/report/                     report.md, report.json, the PNGs, progress.json
 
@@ -17,6 +17,12 @@ at its end). `--jobs 1` runs the steps in this process, more runs each step in a
 subprocess (`python -m worker.rl.study.local DIR STEP_ID`), as many at once as
 dependencies allow. After every finished evaluation the report is regenerated. SIGTERM
 or SIGINT stops the runner without losing a finished iteration (worker/rl/study/stopping.py).
+
+A herd-gap point (`gap` step) reads the run's checkpoint of its iteration, which the trainer
+kept there (every checkpoint_interval). Where that checkpoint is gone (a sitting that
+carried only the final one), the point cannot be measured any more without training the run
+again: the step's record says so (`measured`: false, with the reason) and the report lists
+it as not measured.
 
 A finished train's final checkpoint is what its evaluation and cross-validations read. Where
 it is gone (a sitting that did not carry it) and a step still needs it, `--retrain-lost`
@@ -125,6 +131,8 @@ class StudyDir:
 
     def eval_dir(self, step: Step) -> Path:
         name = step.run_name + (f".cross-{step.source}" if step.kind == "cross" else "")
+        if step.kind == "gap":
+            name += f".gap-iter{step.iteration}"
         return self.root / "evaluations" / step.env_id / name
 
     def record_path(self, step: Step) -> Path:
@@ -210,6 +218,8 @@ def execute_step(
         start = time.perf_counter()
         if step.kind == "train":
             result = _train(sd, step, num_procs)
+        elif step.kind == "gap":
+            result = _gap(sd, step, num_procs)
         else:
             result = _evaluate(sd, step, num_procs, retrain_lost)
         wall = time.perf_counter() - start - result.get("replacement_train_wall_time_s", 0.0)
@@ -301,6 +311,27 @@ def _evaluate(sd: StudyDir, step: Step, num_procs: int, retrain_lost: bool) -> d
         "results": os.path.relpath(out / "results.json", sd.root),
         "evaluation_wall_time_s": results.get("wall_time_s"),
         **extra,
+    }
+
+
+def _gap(sd: StudyDir, step: Step, num_procs: int) -> dict[str, Any]:
+    """The herd gap at the run's checkpoint of the step's iteration; where it was not kept,
+    a record saying so (`measured` false): no later sitting can measure it either."""
+    from worker.rl.evaluation import evaluate_checkpoint
+
+    assert step.iteration is not None
+    path = checkpoint_path(sd.run_dir(step.env_id, step.method, step.seed), step.iteration)
+    if not path.is_file():
+        reason = "the run's checkpoint of that iteration was not kept"
+        print(f"{step.id}: not measured: {reason} ({path})")
+        return {"measured": False, "iteration": step.iteration, "reason": reason}
+    out = sd.eval_dir(step)
+    results = evaluate_checkpoint(str(path), {**step.config, "num_procs": num_procs}, str(out))
+    return {
+        "measured": True,
+        "iteration": step.iteration,
+        "results": os.path.relpath(out / "results.json", sd.root),
+        "evaluation_wall_time_s": results.get("wall_time_s"),
     }
 
 
@@ -453,6 +484,8 @@ def run_study(
     failed: set[str] = set()
     started = 0
     running: dict[Future[None], Step] = {}
+    stale = False
+    """Finished steps the report does not show yet (herd-gap points not measured)."""
     with stop_on_signals(), ThreadPoolExecutor(max_workers=jobs) as pool:
         while True:
             while (
@@ -497,10 +530,19 @@ def run_study(
                 if on_finished is not None:
                     on_finished(step)
                 if report and step.kind != "train":
-                    write_study_report(sd.root)
+                    stale = not _measured(sd, step)  # a point not measured: at the end
+                    if not stale:
+                        write_study_report(sd.root)
+    if stale:
+        write_study_report(sd.root)
     bar.close()
     outcome.pending = [s.id for s in pending + skipped] + outcome.busy
     return outcome
+
+
+def _measured(sd: StudyDir, step: Step) -> bool:
+    record = sd.record(step)
+    return record is None or record.get("measured", True) is not False
 
 
 # -- the report -----------------------------------------------------------------------
@@ -581,11 +623,16 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     interval = spec.get("report", {}).get("interval", "student-t")
     evals: list[dict[str, Any]] = []
     crosses: list[dict[str, Any]] = []
+    gaps: list[dict[str, Any]] = []
+    not_measured: list[dict[str, Any]] = []
     replacements: list[dict[str, Any]] = []
     divergence: dict[str, int | None] = {}
     for s in steps:
         record = sd.record(s) if s.kind != "train" else None
         if record is None:
+            continue
+        if record.get("measured") is False:
+            not_measured.append(_not_measured(s, record))
             continue
         if record.get("replacement_trains"):
             for run in record["replacement_trains"]:  # one comparison per run, not per step
@@ -597,7 +644,7 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         if r["_run_dir"] is None and r.get("checkpoint") and not os.path.isabs(r["checkpoint"]):
             r["_run_dir"] = run_dir_of(sd.root / r["checkpoint"])  # an export's relative path
         r["_study_step"] = s.id
-        (evals if s.kind == "evaluate" else crosses).append(r)
+        {"evaluate": evals, "gap": gaps}.get(s.kind, crosses).append(r)
     progress = progress_of(sd, steps)
     sd.report_dir.mkdir(parents=True, exist_ok=True)
     _write_json(sd.report_dir / "progress.json", progress)
@@ -617,6 +664,7 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         "heldout": heldout,
         "replacements": replacements,
     }
+    gap_lines = _gap_curve_section(rep, steps, gaps, evals, not_measured, sd.report_dir)
     _write_json(sd.report_dir / "report.json", rep)
     md = (sd.report_dir / "report.md").read_text()
     kinds = ", ".join(f"{k} {v['done']}/{v['total']}" for k, v in progress["by_kind"].items())
@@ -649,11 +697,58 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
                 *heldout_markdown(heldout),
                 "",
             ]
-    extra += replacements_markdown(replacements)
+    extra += gap_lines + replacements_markdown(replacements)
     (sd.report_dir / "report.md").write_text(
         md.replace("## Runs", "\n".join(extra) + "\n## Runs", 1)
     )
     return rep
+
+
+def _not_measured(step: Step, record: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "env_id": step.env_id,
+        "method": step.method,
+        "train_seed": step.seed,
+        "iteration": step.iteration,
+        "reason": record.get("reason", "not measured"),
+    }
+
+
+def _gap_curve_section(
+    rep: dict[str, Any],
+    steps: list[Step],
+    gaps: list[dict[str, Any]],
+    evals: list[dict[str, Any]],
+    not_measured: list[dict[str, Any]],
+    out_dir: Path,
+) -> list[str]:
+    """The herd gap over training (worker/rl/gap_curve.py) into `rep` (`herd_gap_curve`,
+    its figure in `figures`) and its report.md lines; nothing where the study has no
+    herd-gap steps."""
+    from worker.rl.eval_plots import gap_curve_figure
+    from worker.rl.gap_curve import build_gap_curve, gap_curve_markdown
+
+    gap_steps = [s for s in steps if s.kind == "gap"]
+    if not gap_steps:
+        return []
+    n_seeds = int(gap_steps[0].config["worst_adversary_seeds"])
+    interval = rep["study"]["spec"].get("report", {}).get("interval", "student-t")
+    curve = build_gap_curve(gaps, evals, n_seeds, not_measured, interval)
+    rep["herd_gap_curve"] = curve
+    if any(row["iterations"] for row in curve["rows"]) and gaps:
+        gap_curve_figure(curve, str(out_dir / "herd_gap_curve.png"))
+        rep["figures"].append("herd_gap_curve.png")
+    return [
+        "## The herd gap over training",
+        "",
+        f"{curve['definition']}. The last iteration's point is the run's own evaluation, "
+        f"its worst side cut to the first {n_seeds} seed{'s' if n_seeds != 1 else ''}, so "
+        "that every point is over as "
+        "many fresh adversaries.",
+        "",
+        *gap_curve_markdown(curve),
+        *(["![herd gap over training](herd_gap_curve.png)", ""] if gaps else []),
+    ]
 
 
 LOGGED = ("episode_return", "env_steps", "agent_steps")

@@ -7,6 +7,7 @@
       "method_overrides": {"rolah": {TrainConfig fields}},
       "evaluate": {EvalSpec fields},
       "cross_validation": {"methods": [...], "self": true, "evaluate": {EvalSpec fields}},
+      "herd_gap_curve": {"iterations": [100, 200], "evaluate": {EvalSpec fields}},
       "report": {"interval": "student-t"}
     }
 
@@ -17,7 +18,11 @@ that the REST API takes, except the three the study sets itself (env_id, method,
 run's config is validated by `TrainConfig.validate`, every evaluation by
 `EvalSpec.from_dict`; their errors come back as `StudyError(path, message)` with the
 path of the value at fault (`train.batch_size`, `method_overrides.rap.herd_size`,
-`envs[1]`, `cross_validation.evaluate.episodes`). Standard library and the option
+`envs[1]`, `cross_validation.evaluate.episodes`). `herd_gap_curve` measures the herd gap
+at earlier checkpoints of every run with a herd: at each listed iteration (a multiple of
+the runs' checkpoint_interval, before their last), the agent against its own herd and a
+freshly trained worst adversary, nothing else (`herd_gap_curve.evaluate` over `evaluate`
+and GAP_DEFAULTS). Standard library and the option
 declarations only: the API process can validate a study without torch or MuJoCo.
 """
 
@@ -51,6 +56,10 @@ CROSS_DEFAULTS: dict[str, Any] = {
 it is the agent against another run's herd, nothing else (its undisturbed episodes are
 always run: they normalize under `normalization` nominal)."""
 
+GAP_DEFAULTS: dict[str, Any] = {"grid": "none", "noise": 0.0, "random_adversary": False}
+"""What a herd-gap point skips unless `herd_gap_curve.evaluate` asks for it: it is the own
+herd and the worst-adversary test (own_herd is always set)."""
+
 TOP_KEYS = (
     "format",
     "version",
@@ -63,9 +72,11 @@ TOP_KEYS = (
     "method_overrides",
     "evaluate",
     "cross_validation",
+    "herd_gap_curve",
     "report",
 )
 CROSS_KEYS = ("methods", "self", "evaluate")
+GAP_KEYS = ("iterations", "evaluate")
 REPORT_KEYS = ("interval",)
 
 
@@ -95,6 +106,15 @@ class CrossValidation:
 
 
 @dataclass(frozen=True)
+class HerdGapCurve:
+    iterations: tuple[int, ...] = ()
+    """The earlier checkpoints (iterations) at which each herd run's gap is measured; the
+    last iteration's is its evaluation's (none listed: no herd-gap steps)."""
+    evaluate: dict[str, Any] = field(default_factory=dict)
+    """EvalSpec overrides of the herd-gap evaluations (over `evaluate` and GAP_DEFAULTS)."""
+
+
+@dataclass(frozen=True)
 class StudySpec:
     name: str
     envs: tuple[str, ...]
@@ -106,6 +126,7 @@ class StudySpec:
     cross_validation: CrossValidation
     interval: str = "student-t"
     description: str = ""
+    herd_gap_curve: HerdGapCurve = field(default_factory=HerdGapCurve)
 
     # -- what the steps run -------------------------------------------------------
 
@@ -135,6 +156,12 @@ class StudySpec:
             "own_herd": False,
         }
 
+    def gap_values(self) -> dict[str, Any]:
+        """A herd-gap point's evaluation (EvalSpec, users' form): the own herd and the
+        worst adversary at an earlier checkpoint (the runner picks the checkpoint)."""
+        over = self.herd_gap_curve.evaluate
+        return {**api_fields(EvalSpec), **self.evaluate, **GAP_DEFAULTS, **over, "own_herd": True}
+
     def to_dict(self) -> dict[str, Any]:
         """The spec as JSON, every section present (what the study directory stores)."""
         return {
@@ -152,6 +179,10 @@ class StudySpec:
                 "methods": list(self.cross_validation.methods),
                 "self": self.cross_validation.self_,
                 "evaluate": dict(self.cross_validation.evaluate),
+            },
+            "herd_gap_curve": {
+                "iterations": list(self.herd_gap_curve.iterations),
+                "evaluate": dict(self.herd_gap_curve.evaluate),
             },
             "report": {"interval": self.interval},
         }
@@ -191,6 +222,7 @@ class StudySpec:
         evaluate = _section(data, "evaluate")
         _fields(evaluate, "evaluate", EvalSpec, own_herd="cross_validation.self")
         cross = _cross(data, methods)
+        gap_curve = _gap_curve(data)
         report = _section(data, "report")
         _known(report, REPORT_KEYS, "report.")
         interval = report.get("interval", "student-t")
@@ -207,6 +239,7 @@ class StudySpec:
             cross_validation=cross,
             interval=interval,
             description=description,
+            herd_gap_curve=gap_curve,
         )
         spec.validate()
         return spec
@@ -231,7 +264,38 @@ class StudySpec:
             inner = exc.key in self.cross_validation.evaluate or exc.key in CROSS_DEFAULTS
             path = f"cross_validation.evaluate.{exc.key}" if inner else f"evaluate.{exc.key}"
             raise StudyError(path, exc.message) from None
+        self._validate_gap_curve()
         return self
+
+    def _validate_gap_curve(self) -> None:
+        """Each point a checkpoint every herd run keeps, before its last; a gap evaluation
+        with a worst-adversary test (the gap's other side)."""
+        over = self.herd_gap_curve.evaluate
+        try:
+            gap = EvalSpec.from_dict(self.gap_values())
+        except SpecError as exc:
+            inner = exc.key in over or exc.key in GAP_DEFAULTS
+            path = f"herd_gap_curve.evaluate.{exc.key}" if inner else f"evaluate.{exc.key}"
+            raise StudyError(path, exc.message) from None
+        if not self.herd_gap_curve.iterations:
+            return
+        for method in (m for m in self.methods if m != "none"):
+            for env in self.envs:
+                c = self.train_config(env, method, self.seeds[0])
+                for i, at in enumerate(self.herd_gap_curve.iterations):
+                    if at >= c.iterations or at % c.checkpoint_interval:
+                        raise StudyError(
+                            f"herd_gap_curve.iterations[{i}]",
+                            f"{at} is not an earlier checkpoint of {method}'s runs on {env}: "
+                            f"a multiple of checkpoint_interval {c.checkpoint_interval} below "
+                            f"iterations {c.iterations}",
+                        )
+        if gap.worst_adversary_seeds < 1:
+            where = "herd_gap_curve.evaluate" if "worst_adversary_seeds" in over else "evaluate"
+            raise StudyError(
+                f"{where}.worst_adversary_seeds",
+                "must be at least 1 for herd_gap_curve: the gap needs a worst-adversary test",
+            )
 
     def _train_path(self, name: str, env_index: int, method_index: int) -> str:
         method = self.methods[method_index]
@@ -327,3 +391,21 @@ def _cross(data: dict[str, Any], methods: tuple[str, ...]) -> CrossValidation:
     own = {"own_herd": "cross_validation.self"}
     _fields(evaluate, "cross_validation.evaluate", EvalSpec, **own)
     return CrossValidation(tuple(chosen), self_, dict(evaluate))
+
+
+def _gap_curve(data: dict[str, Any]) -> HerdGapCurve:
+    section = _section(data, "herd_gap_curve")
+    _known(section, GAP_KEYS, "herd_gap_curve.")
+    points = section.get("iterations", [])
+    if not isinstance(points, list):
+        raise StudyError("herd_gap_curve.iterations", f"must be a list, got {points!r}")
+    for i, at in enumerate(points):
+        if isinstance(at, bool) or not isinstance(at, int) or at < 1:
+            raise StudyError(f"herd_gap_curve.iterations[{i}]", f"a positive integer, got {at!r}")
+        if at in points[:i]:
+            raise StudyError(f"herd_gap_curve.iterations[{i}]", f"{at} given twice")
+    evaluate = section.get("evaluate", {})
+    if not isinstance(evaluate, dict):
+        raise StudyError("herd_gap_curve.evaluate", "must be an object")
+    _fields(evaluate, "herd_gap_curve.evaluate", EvalSpec, own_herd="herd_gap_curve (always)")
+    return HerdGapCurve(tuple(points), dict(evaluate))

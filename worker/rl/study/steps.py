@@ -9,7 +9,10 @@ For every env, method and seed:
   cross_validation.methods other than METHOD: the run's final checkpoint against every
   member of SOURCE's run's herd (same env and seed); `config` is the EvalSpec without
   the cross_herd checkpoint, which the runner names (a path locally, a checkpoint id in
-  the service).
+  the service);
+- `gap/ENV/METHOD/seedS/iterI` after that train, for every iteration I of the spec's
+  herd_gap_curve and every METHOD with a herd: the herd gap at the run's checkpoint of
+  iteration I (`config`: the EvalSpec of the own herd and the worst adversary).
 
 A step's `id` is stable (the same spec gives the same ids; adding seeds, envs or methods
 adds steps and keeps the others'), so a store keyed by it (a directory, a database table)
@@ -27,7 +30,7 @@ from typing import Any
 
 from worker.rl.study.spec import StudySpec
 
-KINDS = ("train", "evaluate", "cross")
+KINDS = ("train", "evaluate", "gap", "cross")
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,8 @@ class Step:
     source: str | None = None
     """cross: the method whose run's herd the agent faces."""
     digest: str = ""
+    iteration: int | None = None
+    """gap: the iteration of the run's checkpoint it evaluates."""
 
     @property
     def run_name(self) -> str:
@@ -59,6 +64,7 @@ class Step:
             "needs": list(self.needs),
             "digest": self.digest,
             "config": self.config,
+            **({} if self.iteration is None else {"iteration": self.iteration}),
         }
 
     @classmethod
@@ -73,6 +79,7 @@ class Step:
             needs=tuple(d["needs"]),
             source=d.get("source"),
             digest=d["digest"],
+            iteration=d.get("iteration"),
         )
 
 
@@ -88,27 +95,37 @@ def cross_id(env_id: str, method: str, seed: int, source: str) -> str:
     return f"cross/{env_id}/{method}/seed{seed}/{source}"
 
 
-def digest_of(kind: str, config: dict[str, Any], needs: list[str]) -> str:
-    text = json.dumps({"kind": kind, "config": config, "needs": needs}, sort_keys=True)
+def gap_id(env_id: str, method: str, seed: int, iteration: int) -> str:
+    return f"gap/{env_id}/{method}/seed{seed}/iter{iteration}"
+
+
+def digest_of(
+    kind: str, config: dict[str, Any], needs: list[str], iteration: int | None = None
+) -> str:
+    what: dict[str, Any] = {"kind": kind, "config": config, "needs": needs}
+    if iteration is not None:  # a gap step's checkpoint (the other kinds' digests unchanged)
+        what["iteration"] = iteration
+    text = json.dumps(what, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def expand(spec: StudySpec) -> list[Step]:
     """Every step of the study, in a topological order: seed by seed (so a finished seed is
     complete), within a seed env by env, its trains (herd methods first, the costly ones),
-    then the evaluations, then the cross-validations."""
+    then the evaluations, then the herd-gap points, then the cross-validations."""
     steps: list[Step] = []
     digests: dict[str, str] = {}
 
     def add(kind: str, env: str, method: str, seed: int, config: dict[str, Any], **kw: Any) -> None:
         sid = kw.pop("id")
         needs = tuple(kw.pop("needs", ()))
-        digest = digest_of(kind, config, [digests[n] for n in needs])
+        digest = digest_of(kind, config, [digests[n] for n in needs], kw.get("iteration"))
         digests[sid] = digest
         steps.append(Step(sid, kind, env, method, seed, config, needs, digest=digest, **kw))
 
     evaluate = spec.evaluate_values()
     cross = spec.cross_values()
+    gap = spec.gap_values()
     order = sorted(spec.methods, key=lambda m: m == "none")
     for seed in spec.seeds:
         for env in spec.envs:
@@ -118,6 +135,11 @@ def expand(spec: StudySpec) -> list[Step]:
             for m in order:
                 needs = [train_id(env, m, seed)]
                 add("evaluate", env, m, seed, evaluate, id=evaluate_id(env, m, seed), needs=needs)
+            for m in (m for m in order if m != "none"):
+                for at in sorted(spec.herd_gap_curve.iterations):
+                    sid = gap_id(env, m, seed, at)
+                    needs = [train_id(env, m, seed)]
+                    add("gap", env, m, seed, gap, id=sid, needs=needs, iteration=at)
             for m in order:
                 for source in spec.cross_validation.methods:
                     if source == m:
