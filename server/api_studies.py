@@ -53,6 +53,8 @@ class StudyStep(BaseModel):
     method: str
     seed: int
     source: str | None
+    iteration: int | None = None
+    """A herd-gap point's checkpoint iteration (kind `gap`)."""
     needs: list[str]
     job_id: int
     status: str
@@ -114,6 +116,7 @@ def study_public(db: Database, study: Study, with_steps: bool) -> StudyPublic:
             method=r.step.method,
             seed=r.step.seed,
             source=r.step.source,
+            iteration=r.step.iteration,
             needs=list(r.step.needs),
             job_id=r.job.id,
             status=r.job.status,
@@ -167,7 +170,7 @@ def submit_study(
     """Queue a study: a job per step (train, evaluate, cross), each after the jobs it needs.
     A bad field is a 422 whose `loc` is its path in the spec (`train.batch_size`)."""
     try:
-        spec = studies.check_servable(StudySpec.from_dict(payload))
+        spec = StudySpec.from_dict(payload)
     except StudyError as e:
         raise _invalid(e) from e
     with queue_refusals():

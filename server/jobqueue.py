@@ -443,21 +443,43 @@ def record_checkpoint(
 
 
 def prune_checkpoints(db: Database, lease: Lease, keep: int) -> list[str]:
-    """Drop all but the newest `keep` checkpoint rows (0 keeps all); returns their paths."""
+    """Drop all but the newest `keep` checkpoint rows (0 keeps all), and those an unfinished
+    job that needs this one names by iteration (a study's herd-gap point,
+    `checkpoint_iteration`); returns their paths."""
     if keep <= 0:
         return []
     with db.write() as s:
         _touch(s, lease, _now(s, None))
+        spared = _named_iterations(s, lease.job_id)
         old = s.scalars(
             select(Checkpoint)
             .where(Checkpoint.job_id == lease.job_id)
             .order_by(Checkpoint.iteration.desc())
             .offset(keep)
         ).all()
+        old = [c for c in old if c.iteration not in spared]
         paths = [c.path for c in old]
         if old:
             s.execute(delete(Checkpoint).where(Checkpoint.id.in_([c.id for c in old])))
     return paths
+
+
+def _named_iterations(s: Session, job_id: int) -> set[int]:
+    """The checkpoint iterations of `job_id` that its unfinished dependents name."""
+    specs = s.scalars(
+        select(Job.spec)
+        .join(JobDependency, JobDependency.job_id == Job.id)
+        .where(JobDependency.needs_job_id == job_id, Job.status.not_in(TERMINAL))
+    ).all()
+    named = (spec.get("checkpoint_iteration") for spec in specs if isinstance(spec, dict))
+    return {int(i) for i in named if i is not None}
+
+
+def checkpoint_row_at(db: Database, job_id: int, iteration: int) -> Checkpoint | None:
+    with db.read() as s:
+        return s.scalars(
+            select(Checkpoint).where(Checkpoint.job_id == job_id, Checkpoint.iteration == iteration)
+        ).first()
 
 
 def record_artifact(

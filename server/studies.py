@@ -7,7 +7,10 @@ needs; the queue (server/jobqueue.py) claims a job only after the jobs it needs 
 - a train step: a `train` job whose spec is the run's full TrainConfig (as POST /jobs);
 - an evaluate or cross step: an `evaluate` job naming its agent by the train job whose final
   checkpoint it takes (`checkpoint_of_job`; cross: also `cross_herd_of_job`), resolved by
-  the worker when it runs, after that job succeeded.
+  the worker when it runs, after that job succeeded;
+- a herd-gap point (`gap`): an `evaluate` job naming the train job and the iteration of
+  the checkpoint it takes (`checkpoint_iteration`); the train job keeps that checkpoint
+  past keep_checkpoints while the point's job is unfinished (jobqueue.prune_checkpoints).
 
 A study's status is its jobs' (`study_status`); cancelling it cancels every unfinished job.
 Imports no FastAPI and no MuJoCo.
@@ -27,7 +30,7 @@ from server import jobqueue
 from server.db import Database
 from server.models import TERMINAL, Job, JobDependency, JobKind, JobStatus, Study
 from worker.rl.config import TrainConfig
-from worker.rl.study.spec import StudyError, StudySpec
+from worker.rl.study.spec import StudySpec
 from worker.rl.study.steps import Step, expand, topological_order
 
 
@@ -45,18 +48,6 @@ def study_steps(study: Study) -> list[Step]:
     return topological_order(expand(StudySpec.from_dict(study.spec)))
 
 
-def check_servable(spec: StudySpec) -> StudySpec:
-    """StudyError where the spec asks for what the service does not run: herd-gap points
-    (an earlier checkpoint of every run, which the service prunes to keep_checkpoints)."""
-    if spec.herd_gap_curve.iterations:
-        raise StudyError(
-            "herd_gap_curve.iterations",
-            "the service does not run herd-gap points (it keeps only a job's latest "
-            "checkpoints); leave herd_gap_curve out, or run the study with `rolah study run`",
-        )
-    return spec
-
-
 def job_spec(step: Step, job_ids: dict[str, int]) -> dict[str, Any]:
     """The spec of the job that runs `step`; `job_ids` maps the steps it needs to jobs."""
     if step.kind == "train":
@@ -69,6 +60,8 @@ def job_spec(step: Step, job_ids: dict[str, int]) -> dict[str, Any]:
     }
     if step.kind == "cross":
         spec["cross_herd_of_job"] = job_ids[step.needs[1]]
+    if step.kind == "gap":
+        spec["checkpoint_iteration"] = step.iteration
     return spec
 
 
@@ -85,7 +78,7 @@ def create_study(
     """Store the study and queue its jobs; returns (study, created). An Idempotency-Key
     replay with the same body returns the first study; another body: IdempotencyConflict."""
     t = jobqueue.db_now(db) if now is None else now
-    steps = topological_order(expand(check_servable(spec)))
+    steps = topological_order(expand(spec))
     try:
         with db.write() as s:
             jobqueue.check_room(s, len(steps), max_queued)

@@ -178,14 +178,21 @@ def _agent_checkpoint(
     ctx: JobContext, spec: dict[str, Any], by_id: str, of_job: str
 ) -> Path | None:
     """The checkpoint a spec names: a checkpoint row's id, or (a study's steps) the final
-    checkpoint of a train job, which succeeded before this job was claimed."""
+    checkpoint of a train job, which succeeded before this job was claimed; with
+    `checkpoint_iteration` (a herd-gap point), the agent's checkpoint of that iteration."""
     if spec.get(by_id) is not None:
         return _checkpoint_by_id(ctx, int(spec[by_id]))
     if spec.get(of_job) is None:
         return None
-    row = jobqueue.latest_checkpoint_row(ctx.db, int(spec[of_job]))
+    job, at = int(spec[of_job]), spec.get("checkpoint_iteration")
+    if of_job == "checkpoint_of_job" and at is not None:
+        row = jobqueue.checkpoint_row_at(ctx.db, job, int(at))
+        if row is None:
+            raise RuntimeError(f"job {job} has no checkpoint of iteration {at}")
+        return _verified_checkpoint(ctx, row)
+    row = jobqueue.latest_checkpoint_row(ctx.db, job)
     if row is None:
-        raise RuntimeError(f"job {spec[of_job]} has no checkpoint ({of_job})")
+        raise RuntimeError(f"job {job} has no checkpoint ({of_job})")
     return _verified_checkpoint(ctx, row)
 
 

@@ -132,7 +132,7 @@ def test_cancelling_a_study_cancels_every_unfinished_job(client, db):
         ({"methods": ["rolah", "nope"]}, ["body", "methods[1]"]),
         ({"evaluate": {"episodes": 0}}, ["body", "evaluate", "episodes"]),
         ({"bogus": 1}, ["body", "bogus"]),
-        ({"herd_gap_curve": {"iterations": [1]}}, ["body", "herd_gap_curve", "iterations"]),
+        ({"herd_gap_curve": {"iterations": [5]}}, ["body", "herd_gap_curve", "iterations[0]"]),
     ],
 )
 def test_a_bad_spec_is_a_422_naming_the_field_and_stores_nothing(client, db, change, loc):

@@ -107,3 +107,48 @@ def test_a_study_runs_through_a_worker_and_matches_the_local_runner(client, db, 
     assert tables(again) == tables(service)
     with db.read() as s:
         assert s.scalar(select(Study.reported_steps)) == 12
+
+
+def test_herd_gap_points_run_through_a_worker_on_checkpoints_kept_past_pruning(
+    client, db, settings, tmp_path
+):
+    """keep_checkpoints 1 would drop iteration 1's checkpoint at iteration 2; the point's
+    job names it, so the train job keeps it, and the curve equals the local runner's."""
+    spec = {
+        **json.loads(SMOKE.read_text()),
+        "seeds": [0],
+        "evaluate": {
+            "grid": "none",
+            "episodes": 2,
+            "noise": 0.0,
+            "random_adversary": False,
+            "worst_adversary_seeds": 2,
+            "worst_adversary_iterations": 2,
+            "worst_adversary_min_iterations": 1,
+            "worst_adversary_batch_size": 200,
+            "horizon": 50,
+        },
+        "cross_validation": {"methods": []},
+        "herd_gap_curve": {"iterations": [1], "evaluate": {"worst_adversary_seeds": 1}},
+    }
+    r = client.post("/api/v1/studies", json=spec)
+    assert r.status_code == 201, r.text
+    study = r.json()
+    Runner(settings.model_copy(update={"keep_checkpoints": 1}), "w1").run(once=True)
+    got = client.get(f"/api/v1/studies/{study['id']}").json()
+    assert got["status"] == "succeeded", [(s["id"], s["status"]) for s in got["steps"]]
+    steps = {s["id"]: s for s in got["steps"]}
+    for method in ("rarl", "rolah"):
+        train = steps[f"train/Hopper-v5/{method}/seed0"]["job_id"]
+        kept = client.get(f"/api/v1/jobs/{train}/checkpoints").json()
+        assert [c["iteration"] for c in kept] == [1, 3]  # 2 pruned, 1 spared for the point
+        assert steps[f"gap/Hopper-v5/{method}/seed0/iter1"]["iteration"] == 1
+        gap = steps[f"gap/Hopper-v5/{method}/seed0/iter1"]["job_id"]
+        assert client.get(f"/api/v1/jobs/{gap}").json()["spec"]["checkpoint_iteration"] == 1
+    service = client.get(f"/api/v1/studies/{study['id']}/report").json()
+    assert "herd_gap_curve.png" in service["files"]
+    curve = service["report"]["herd_gap_curve"]
+    assert curve["rows"][0]["iterations"] == [1, 3]
+    run_study(StudySpec.from_dict(spec), tmp_path / "local", jobs=1, progress=False)
+    local = json.loads((tmp_path / "local" / "report" / "report.json").read_text())
+    assert curve == local["herd_gap_curve"]

@@ -309,13 +309,3 @@ def test_herd_gap_points_expand_per_herd_run_and_keep_the_other_steps_digests() 
     order = [s.kind for s in steps if s.seed == 0]
     assert order.index("gap") > max(i for i, k in enumerate(order) if k == "evaluate")
     assert order.index("cross") > max(i for i, k in enumerate(order) if k == "gap")
-
-
-def test_the_service_refuses_herd_gap_points_naming_the_field() -> None:
-    from server.studies import check_servable
-
-    with pytest.raises(StudyError) as info:
-        check_servable(StudySpec.from_dict(GAPS))
-    assert info.value.path == "herd_gap_curve.iterations"
-    plain = StudySpec.from_dict({**GAPS, "herd_gap_curve": {}})
-    assert check_servable(plain) is plain
