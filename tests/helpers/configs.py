@@ -25,3 +25,17 @@ TINY_TRAIN: dict[str, Any] = {
 def tiny_config(method: str = "rolah", **overrides: Any) -> TrainConfig:
     """TINY_TRAIN as a TrainConfig in one rollout process, with `overrides` on top."""
     return TrainConfig.from_dict({**TINY_TRAIN, "method": method, "num_procs": 1, **overrides})
+
+
+GAP_EVALUATE: dict[str, Any] = {
+    "grid": "none",
+    "episodes": 2,
+    "noise": 0.0,
+    "random_adversary": False,
+    "worst_adversary_seeds": 2,
+    "worst_adversary_iterations": 2,
+    "worst_adversary_min_iterations": 1,
+    "worst_adversary_batch_size": 200,
+    "horizon": 50,
+}
+"""A study's evaluation cut to what the herd gap reads (own herd, worst adversary), tiny."""

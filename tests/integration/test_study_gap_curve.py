@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from tests.helpers.configs import GAP_EVALUATE
 from worker.rl.cli_study import main as study_main
 from worker.rl.gap_curve import gap_at_seeds
 from worker.rl.report import load_results
@@ -25,17 +26,7 @@ SMOKE = json.loads((ROOT / "studies" / "smoke.json").read_text())
 GAPS: dict[str, Any] = {
     **SMOKE,
     "name": "gaps",
-    "evaluate": {
-        "grid": "none",
-        "episodes": 2,
-        "noise": 0.0,
-        "random_adversary": False,
-        "worst_adversary_seeds": 2,
-        "worst_adversary_iterations": 2,
-        "worst_adversary_min_iterations": 1,
-        "worst_adversary_batch_size": 200,
-        "horizon": 50,
-    },
+    "evaluate": GAP_EVALUATE,
     "cross_validation": {"methods": []},
     "herd_gap_curve": {"iterations": [2], "evaluate": {"worst_adversary_seeds": 1}},
 }

@@ -14,6 +14,7 @@ from sqlalchemy import select, update
 
 from server.db import Database
 from server.models import Job, JobEvent, Study
+from tests.helpers.configs import GAP_EVALUATE
 from worker.rl.study.local import run_study
 from worker.rl.study.spec import StudySpec
 from worker.runner import Runner
@@ -117,17 +118,7 @@ def test_herd_gap_points_run_through_a_worker_on_checkpoints_kept_past_pruning(
     spec = {
         **json.loads(SMOKE.read_text()),
         "seeds": [0],
-        "evaluate": {
-            "grid": "none",
-            "episodes": 2,
-            "noise": 0.0,
-            "random_adversary": False,
-            "worst_adversary_seeds": 2,
-            "worst_adversary_iterations": 2,
-            "worst_adversary_min_iterations": 1,
-            "worst_adversary_batch_size": 200,
-            "horizon": 50,
-        },
+        "evaluate": GAP_EVALUATE,
         "cross_validation": {"methods": []},
         "herd_gap_curve": {"iterations": [1], "evaluate": {"worst_adversary_seeds": 1}},
     }
