@@ -38,13 +38,15 @@ FORMAT = "rolah-cost-probe"
 
 def probe_spec(spec: dict[str, Any], iterations: int, env: str, method: str) -> dict[str, Any]:
     """The study cut to one env, one method, seed 0 and `iterations` iterations,
-    checkpointing only at the end (no cross-validation: only its train runs)."""
+    checkpointing only at the end (no cross-validation and no herd-gap points: only its
+    train runs)."""
     cut = json.loads(json.dumps(spec))
     cut["name"] = f"{spec['name']}-cost-probe-{env}-{method}"
     cut["envs"], cut["methods"], cut["seeds"] = [env], [method], [0]
     cut["train"]["iterations"] = iterations
     cut["train"]["checkpoint_interval"] = iterations
     cut.setdefault("cross_validation", {})["methods"] = []
+    cut.pop("herd_gap_curve", None)
     return cut
 
 

@@ -21,7 +21,7 @@ def test_the_probe_cuts_the_study_to_one_env_method_seed_0_and_n_iterations() ->
     assert cut["envs"] == ["Walker2d-v5"] and cut["methods"] == ["rolah"] and cut["seeds"] == [0]
     assert cut["train"]["iterations"] == cut["train"]["checkpoint_interval"] == 4
     assert cut["train"]["batch_size"] == spec["train"]["batch_size"] == 4000
-    assert cut["cross_validation"]["methods"] == []
+    assert cut["cross_validation"]["methods"] == [] and "herd_gap_curve" not in cut
     assert StudySpec.from_dict(cut).name == "paper-table1-cost-probe-Walker2d-v5-rolah"
     assert spec["train"]["iterations"] == 500 and spec["seeds"] == list(range(10))
 
