@@ -260,7 +260,8 @@ def remaining(study: Study, env: str, main: Study, probe: dict[str, Any] | None)
     out = Remaining()
     sd = StudyDir(study.root)
     sd.use_steps(study.steps)
-    lost = _lost_trains(study, sd, pending)
+    lost = _lost_trains(study, sd, [s for s in pending if s.kind != "gap"])  # a point reads
+    # an earlier checkpoint, never the final one a replacement stands in for
     points = [s for s in pending if s.kind == "gap" and gap_point_lost(study, sd, s)]
     out.lost_points = len(points)
     pending = [s for s in pending if s not in points]
