@@ -31,6 +31,8 @@ QUICK: dict[str, Any] = {
     "name": MAIN,
     "methods": ["none", "rarl", "rolah", "rolah-all"],
     "seeds": [0, 1, 2],
+    "train": {**FAST["train"], "iterations": 2, "checkpoint_interval": 1},
+    "herd_gap_curve": {"iterations": [1]},
     "evaluate": {
         **FAST["evaluate"],
         "worst_adversary_seeds": 1,
@@ -39,8 +41,9 @@ QUICK: dict[str, Any] = {
         "worst_adversary_batch_size": 100,
     },
 }
-"""FAST with a worst-adversary test (Table 1's row with the paper's numbers) and the
-ablation's ROLAH-all; seeds 0 and 1 run whole, seed 2 one step (in progress)."""
+"""FAST with a worst-adversary test (Table 1's row with the paper's numbers), the
+ablation's ROLAH-all and a herd-gap point at iteration 1 of 2; seeds 0 and 1 run whole,
+seed 2 one step (in progress)."""
 TORSO_QUICK: dict[str, Any] = {
     **FAST,
     "name": TORSO,
@@ -202,6 +205,25 @@ def test_the_herd_ranking_is_report_json_s_diagnostics(tree: Path) -> None:
             assert f"| {cell} (n=2) |" in line
 
 
+def test_the_herd_gap_over_training_is_report_json_s_curve(tree: Path) -> None:
+    page = _page(tree)
+    hopper = _between(page, f"### Hopper-v5: rarl-paper bodies ({MAIN})", "### Hopper-v5: the")
+    section = _between(hopper, "#### Herd gap over training", "#### The herd's ranking")
+    curve = _report(tree)["herd_gap_curve"]
+    (row,) = curve["rows"]
+    assert row["iterations"] == [1, 2] and curve["columns"] == ["rarl", "rolah", "rolah-all"]
+    for at in ("1", "2"):
+        cells = []
+        for c in curve["columns"]:
+            cell = row["cells"][c][at]
+            assert cell["n"] == 2 and cell["of"] == "normalized"  # seeds 0 and 1
+            mean = f"{cell['mean']:.3f}"
+            cells.append(f"{mean} [{cell['lower']:.3f}, {cell['upper']:.3f}] (n=2)")
+        assert f"| {at} | " + " | ".join(cells) + " |" in section
+    # seed 2's one finished train kept no checkpoint in the export: its point is pending
+    assert "Not measured" not in section and "(herd_gap_curve.png)." in section
+
+
 def test_the_held_out_herds_table_is_the_cross_results_lowest_returns(tree: Path) -> None:
     """Each agent's score at a seed is its lowest cross-validation return over the herds of
     the methods other than both (read here from the exported results.json files); the page
@@ -298,9 +320,10 @@ def test_what_the_target_still_needs_is_its_pending_steps_at_the_measured_means(
 ) -> None:
     """Seed 2 (one step done) is the target's third seed: its pending steps at the means of
     the finished steps of their kind and method (crosses: of any method), and once more the
-    train it finished, whose checkpoint the export does not keep but its evaluation reads."""
+    train it finished, whose checkpoint the export does not keep but its evaluation reads;
+    that run's herd-gap point has no checkpoint either: it costs nothing and is listed."""
     records = {r["id"]: r for r in (*_records(tree, "train"), *_records(tree, "evaluate"))}
-    records.update({r["id"]: r for r in _records(tree, "cross")})
+    records.update({r["id"]: r for r in (*_records(tree, "cross"), *_records(tree, "gap"))})
     plan = json.loads((tree / "docs" / "reproduction" / MAIN / "steps.json").read_text())
     steps = [s for s in plan["steps"] if s["env_id"] == "Hopper-v5"]
 
@@ -312,14 +335,19 @@ def test_what_the_target_still_needs_is_its_pending_steps_at_the_measured_means(
     pending = [s for s in steps if s["seed"] == 2 and s["id"] not in records]
     done = [s for s in steps if s["seed"] == 2 and s["id"] in records]
     assert len(done) == 1 and done[0]["kind"] == "train"  # the fixture's one step of seed 2
+    lost = [s for s in pending if s["kind"] == "gap" and s["method"] == done[0]["method"]]
+    pending = [s for s in pending if s not in lost]
+    assert len(lost) == 1
     total = sum(mean(s["kind"], s["method"]) for s in pending)
     total += mean("train", done[0]["method"])  # its replacement
     cost = _between(_page(tree), "## Cost (measured)", "## Results per env")
     line = _line(cost, f"- {MAIN}, Hopper-v5, seeds 0, 1, 2: ")
-    kinds = {k: sum(s["kind"] == k for s in pending) for k in ("train", "evaluate", "cross")}
+    kinds = {k: sum(s["kind"] == k for s in pending) for k in ("train", "evaluate", "gap", "cross")}
     listed = (
-        f"{kinds['train']} trains, {kinds['evaluate']} evaluations, {kinds['cross']} "
-        "cross-validations and 1 replacement train for a checkpoint not kept: "
+        f"{kinds['train']} trains, {kinds['evaluate']} evaluations, {kinds['gap']} herd-gap "
+        f"points, {kinds['cross']} cross-validations, 1 replacement train for a checkpoint not "
+        "kept and 1 herd-gap point whose checkpoint was not kept (they finish without "
+        "running): "
     )
     assert listed in line
     assert f"about {_num(total / 3600)} core-hours, {_num(total / 7200)} h at --jobs 2." in line
