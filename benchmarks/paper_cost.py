@@ -218,7 +218,7 @@ def step_estimate(
         return own, False
     if step.kind == "gap" and (guess := gap_from_evaluations(study, step)) is not None:
         return guess, False
-    if step.kind == "gap" and (guess := gap_from_evaluations(main, step, "Hopper-v5")):
+    if step.kind == "gap" and (guess := gap_from_evaluations(main, step, "Hopper-v5")) is not None:
         return guess, True
     hopper = _measured_s(main, "Hopper-v5", step.method, step.kind)
     if hopper is None:
