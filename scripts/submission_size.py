@@ -6,7 +6,7 @@ A submission is every commit after the last one that landed (BASE). It is refuse
 when its commits, packed as git sends them, pass 512 MiB, or when the diffs of all its
 commits, added up as text, pass 256 MiB. A file added in one commit and removed in a
 later one counts twice, and a binary file counts at its patch's size (`git diff
---binary`: compressed, then base85, about 1.25 bytes a byte of a checkpoint). A study's
+--binary`: compressed, then base85, about 1.1 to 1.2 bytes a byte of a checkpoint). A study's
 carried checkpoints (docs/studies.md) are what can pass it: carry once a sitting, at its
 end, and run this before stopping. It prints each commit's diff size, the largest files
 of the range, the sums and the limits.
