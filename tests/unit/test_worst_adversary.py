@@ -6,8 +6,10 @@ The stopping rule is a pure function of the curve; the rest runs tiny real evalu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -224,3 +226,28 @@ def test_the_worst_adversary_is_saved_and_scores_as_in_the_results(
         ev.close()
     got = alone["deterministic_episode_returns"][0]
     assert got == worst["deterministic_episode_returns"][worst["worst_seed"]]
+
+
+def _attack(n_seeds: int, num_procs: int) -> dict[str, Any]:
+    spec = EvalSpec.from_dict(
+        {"episodes": 2, "grid": None, "force_bound": 30.0, "worst_adversary_seeds": n_seeds}
+    )
+    spec = dataclasses.replace(spec, num_procs=num_procs)
+    ev = Evaluator(tiny_agent(), spec)
+    norm = make_normalization("reference", "Hopper-v5", 0.0)
+    rule = StopRule(max_iterations=8, min_iterations=2, patience=1, window=1, min_delta=0.0)
+    try:
+        return run_worst_adversary(ev, norm, Progress(1.0, None), 1.0, rule)
+    finally:
+        ev.close()
+
+
+def test_the_first_seeds_of_a_larger_attack_are_the_smaller_attack() -> None:
+    """A herd-gap point's last iteration cuts the run's 10-seed attack to its first n seeds
+    (worker/rl/gap_curve.py): that is the n-seed attack itself, bit for bit, even where the
+    larger one ran in two rollout processes and its seeds stopped at different times."""
+    small, large = _attack(3, 1), _attack(5, 2)
+    assert len(set(large["iterations"])) > 1  # seeds leave the collection at different times
+    assert large["seeds"][:3] == small["seeds"]
+    for key in ("iterations", "stopped", "training_curves", "seed_returns", "episode_returns"):
+        assert large[key][:3] == small[key], key
