@@ -464,6 +464,38 @@ def prune_checkpoints(db: Database, lease: Lease, keep: int) -> list[str]:
     return paths
 
 
+def drop_spared_checkpoints(db: Database, keep: int) -> list[str]:
+    """Drop the checkpoint rows that `prune_checkpoints` spared once no job names them any
+    more: of each ended job, all but its newest `keep` (0 keeps all) whose iteration no
+    unfinished job that needs it names (a herd-gap point that ran, was cancelled or failed
+    names none). Returns their paths, for the caller to remove after this commit. Unfenced:
+    an ended job's checkpoints are written by no one."""
+    if keep <= 0:
+        return []
+    with db.write() as s:
+        over = s.scalars(
+            select(Checkpoint.job_id)
+            .join(Job, Job.id == Checkpoint.job_id)
+            .where(Job.status.in_(TERMINAL))
+            .group_by(Checkpoint.job_id)
+            .having(func.count(Checkpoint.id) > keep)
+        ).all()
+        old: list[Checkpoint] = []
+        for job_id in over:
+            spared = _named_iterations(s, job_id)
+            rows = s.scalars(
+                select(Checkpoint)
+                .where(Checkpoint.job_id == job_id)
+                .order_by(Checkpoint.iteration.desc())
+                .offset(keep)
+            ).all()
+            old += [c for c in rows if c.iteration not in spared]
+        paths = [c.path for c in old]
+        if old:
+            s.execute(delete(Checkpoint).where(Checkpoint.id.in_([c.id for c in old])))
+    return paths
+
+
 def _named_iterations(s: Session, job_id: int) -> set[int]:
     """The checkpoint iterations of `job_id` that its unfinished dependents name."""
     specs = s.scalars(

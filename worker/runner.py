@@ -52,6 +52,7 @@ class Runner:
         self.jobs_done = 0
         self.last_reap = float("-inf")
         self.last_repair = float("-inf")
+        self.last_drop = float("-inf")
         self.owns_signals = False
         """True once this runner handles the process's signals (it may then signal itself)."""
 
@@ -69,11 +70,13 @@ class Runner:
                     if self._reap_if_due():
                         continue  # a lost worker's job is queued again: claim it
                     self._repair_reports()
+                    self._drop_spared(idle=True)
                     if once:
                         break
                     self.stopping.wait(self.settings.poll_interval_s)
                     continue
                 self.execute(*claimed)
+                self._drop_spared()
                 self.jobs_done += 1
                 if max_jobs is not None and self.jobs_done >= max_jobs:
                     break
@@ -99,6 +102,25 @@ class Runner:
         for r in reaped:
             log.warning("reaped job %s attempt %s -> %s", r.job_id, r.attempt, r.new_status)
         return sum(r.new_status == JobStatus.queued for r in reaped)
+
+    def _drop_spared(self, idle: bool = False) -> None:
+        """After each job, and idle at most every reaper interval: remove the checkpoints a
+        train kept past keep_checkpoints for herd-gap points that have all ended (ran,
+        cancelled or failed; jobqueue.drop_spared_checkpoints), rows first, then files."""
+        now = time.monotonic()
+        if idle and now - self.last_drop < self.settings.reaper_interval_s:
+            return
+        self.last_drop = now
+        try:
+            paths = jobqueue.drop_spared_checkpoints(self.db, self.settings.keep_checkpoints)
+        except OperationalError as e:  # busy: the next round tries again
+            log.warning("drop spared checkpoints: %s", e)
+            return
+        for path in paths:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(self.root / path)
+        if paths:
+            log.info("removed %d checkpoints no herd-gap point needs any more", len(paths))
 
     def _claim(self) -> tuple[jobqueue.Lease, Any] | None:
         try:

@@ -13,7 +13,7 @@ import pytest
 from sqlalchemy import select, update
 
 from server.db import Database
-from server.models import Job, JobEvent, Study
+from server.models import Checkpoint, Job, JobEvent, Study
 from tests.helpers.configs import GAP_EVALUATE
 from worker.rl.study.local import run_study
 from worker.rl.study.spec import StudySpec
@@ -114,7 +114,8 @@ def test_herd_gap_points_run_through_a_worker_on_checkpoints_kept_past_pruning(
     client, db, settings, tmp_path
 ):
     """keep_checkpoints 1 would drop iteration 1's checkpoint at iteration 2; the point's
-    job names it, so the train job keeps it, and the curve equals the local runner's."""
+    job names it, so the train job keeps it until the point has run, and the curve equals
+    the local runner's. Then the spare goes, row and file."""
     spec = {
         **json.loads(SMOKE.read_text()),
         "seeds": [0],
@@ -125,14 +126,28 @@ def test_herd_gap_points_run_through_a_worker_on_checkpoints_kept_past_pruning(
     r = client.post("/api/v1/studies", json=spec)
     assert r.status_code == 201, r.text
     study = r.json()
-    Runner(settings.model_copy(update={"keep_checkpoints": 1}), "w1").run(once=True)
+    keep_one = settings.model_copy(update={"keep_checkpoints": 1})
+    Runner(keep_one, "w1").run(once=True, max_jobs=2)  # the two trains come first
+    steps = {s["id"]: s for s in client.get(f"/api/v1/studies/{study['id']}").json()["steps"]}
+    trains = {m: steps[f"train/Hopper-v5/{m}/seed0"]["job_id"] for m in ("rarl", "rolah")}
+    spared = {}
+    for method, train in trains.items():
+        assert steps[f"train/Hopper-v5/{method}/seed0"]["status"] == "succeeded"
+        kept = client.get(f"/api/v1/jobs/{train}/checkpoints").json()
+        assert [c["iteration"] for c in kept] == [1, 3]  # 2 pruned, 1 spared for the point
+        with db.read() as s:
+            row = s.scalars(select(Checkpoint).where(Checkpoint.job_id == train)).first()
+        assert row is not None and row.iteration == 1
+        spared[method] = Path(settings.data_dir) / row.path
+        assert spared[method].is_file()
+    Runner(keep_one, "w1").run(once=True)
     got = client.get(f"/api/v1/studies/{study['id']}").json()
     assert got["status"] == "succeeded", [(s["id"], s["status"]) for s in got["steps"]]
     steps = {s["id"]: s for s in got["steps"]}
-    for method in ("rarl", "rolah"):
-        train = steps[f"train/Hopper-v5/{method}/seed0"]["job_id"]
+    for method, train in trains.items():
         kept = client.get(f"/api/v1/jobs/{train}/checkpoints").json()
-        assert [c["iteration"] for c in kept] == [1, 3]  # 2 pruned, 1 spared for the point
+        assert [c["iteration"] for c in kept] == [3]  # the point ran: its spare is gone
+        assert not spared[method].exists()
         assert steps[f"gap/Hopper-v5/{method}/seed0/iter1"]["iteration"] == 1
         gap = steps[f"gap/Hopper-v5/{method}/seed0/iter1"]["job_id"]
         assert client.get(f"/api/v1/jobs/{gap}").json()["spec"]["checkpoint_iteration"] == 1
@@ -143,3 +158,36 @@ def test_herd_gap_points_run_through_a_worker_on_checkpoints_kept_past_pruning(
     run_study(StudySpec.from_dict(spec), tmp_path / "local", jobs=1, progress=False)
     local = json.loads((tmp_path / "local" / "report" / "report.json").read_text())
     assert curve == local["herd_gap_curve"]
+
+
+def test_a_cancelled_herd_gap_point_leaves_no_spared_checkpoint(client, db, settings):
+    """A point cancelled while queued never reaches a worker; an idle worker's sweep drops
+    the checkpoint its train kept for it all the same, row and file."""
+    spec = {
+        **json.loads(SMOKE.read_text()),
+        "methods": ["rolah"],
+        "seeds": [0],
+        "evaluate": GAP_EVALUATE,
+        "cross_validation": {"methods": []},
+        "herd_gap_curve": {"iterations": [1], "evaluate": {"worst_adversary_seeds": 1}},
+    }
+    r = client.post("/api/v1/studies", json=spec)
+    assert r.status_code == 201, r.text
+    study = r.json()["id"]
+    keep_one = settings.model_copy(update={"keep_checkpoints": 1})
+    Runner(keep_one, "w1").run(once=True, max_jobs=1)  # the train only
+    steps = {s["id"]: s for s in client.get(f"/api/v1/studies/{study}").json()["steps"]}
+    train = steps["train/Hopper-v5/rolah/seed0"]["job_id"]
+    with db.read() as s:
+        spared = s.scalars(
+            select(Checkpoint).where(Checkpoint.job_id == train, Checkpoint.iteration == 1)
+        ).one()
+    file = Path(settings.data_dir) / spared.path
+    assert file.is_file()
+    assert client.post(f"/api/v1/studies/{study}/cancel").status_code == 200
+    steps = {s["id"]: s for s in client.get(f"/api/v1/studies/{study}").json()["steps"]}
+    assert steps["gap/Hopper-v5/rolah/seed0/iter1"]["status"] == "cancelled"
+    Runner(keep_one, "w1").run(once=True)  # nothing to claim: idle, it sweeps
+    kept = client.get(f"/api/v1/jobs/{train}/checkpoints").json()
+    assert [c["iteration"] for c in kept] == [3]
+    assert not file.exists()
