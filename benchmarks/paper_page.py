@@ -534,9 +534,12 @@ def gap_curve_section(report: dict[str, Any], env: str) -> list[str]:
     head = [
         "#### Herd gap over training",
         "",
-        f"{curve['definition']}. The last iteration is the run's evaluation with its worst "
-        f"side cut to the first {curve['seeds']} seeds"
-        + (" (herd_gap_curve.png)." if "herd_gap_curve.png" in report.get("figures", []) else "."),
+        f"{curve['definition']}. {curve['last_point']}"
+        + (
+            " Figure: herd_gap_curve.png."
+            if "herd_gap_curve.png" in report.get("figures", [])
+            else ""
+        ),
         "",
     ]
     return head + gap_curve_markdown({**curve, "rows": rows})

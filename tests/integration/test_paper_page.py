@@ -221,7 +221,8 @@ def test_the_herd_gap_over_training_is_report_json_s_curve(tree: Path) -> None:
             cells.append(f"{mean} [{cell['lower']:.3f}, {cell['upper']:.3f}] (n=2)")
         assert f"| {at} | " + " | ".join(cells) + " |" in section
     # seed 2's one finished train kept no checkpoint in the export: its point is pending
-    assert "Not measured" not in section and "(herd_gap_curve.png)." in section
+    assert "Not measured" not in section and "Figure: herd_gap_curve.png." in section
+    assert curve["last_point"] in section  # the report's sentence, declared once
 
 
 def test_the_held_out_herds_table_is_the_cross_results_lowest_returns(tree: Path) -> None:

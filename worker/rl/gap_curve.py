@@ -19,7 +19,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from worker.rl.report import column_label, column_of, column_order, herd_gap_cell
+from worker.rl.report import (
+    column_label,
+    column_of,
+    column_order,
+    fmt_interval,
+    herd_gap_cell,
+)
 
 
 def gap_at_seeds(r: dict[str, Any], n_seeds: int) -> dict[str, Any] | None:
@@ -87,6 +93,7 @@ def build_gap_curve(
         "at the run's checkpoint of "
         "iteration t; mean and 95 % interval over runs (seeds)",
         "seeds": n_seeds,
+        "last_point": last_point_note(n_seeds),
         "columns": columns,
         "labels": [column_label(c) for c in columns],
         "rows": rows,
@@ -96,11 +103,19 @@ def build_gap_curve(
 def _fmt(cell: dict[str, Any] | None) -> str:
     if cell is None:
         return "-"
-    value = f"{cell['mean']:.3f}" if cell["of"] == "normalized" else f"raw {cell['mean']:.1f}"
-    if cell["lower"] is not None:
-        digits = 3 if cell["of"] == "normalized" else 1
-        value += f" [{cell['lower']:.{digits}f}, {cell['upper']:.{digits}f}]"
-    return f"{value} (n={cell['n']})"
+    normalized = cell["of"] == "normalized"
+    value = fmt_interval(cell["mean"], cell["lower"], cell["upper"], 3 if normalized else 1)
+    return f"{value if normalized else 'raw ' + value} (n={cell['n']})"
+
+
+def last_point_note(n_seeds: int) -> str:
+    """What a curve's last point is (the report's, the paper page's and the dashboard's
+    words, through report.json's `herd_gap_curve.last_point`)."""
+    seeds = f"{n_seeds} seed{'s' if n_seeds != 1 else ''}"
+    return (
+        "The last iteration's point is the run's own evaluation, its worst side cut to the "
+        f"first {seeds}, so that every point is over as many fresh adversaries."
+    )
 
 
 def gap_curve_markdown(curve: dict[str, Any]) -> list[str]:

@@ -439,7 +439,7 @@ def build_herd_gap(results: list[dict[str, Any]], interval: str = "student-t") -
     }
 
 
-def _fmt_interval(mean: float, lower: float | None, upper: float | None, digits: int) -> str:
+def fmt_interval(mean: float, lower: float | None, upper: float | None, digits: int) -> str:
     if lower is None or upper is None:
         return f"{mean:.{digits}f}"
     return f"{mean:.{digits}f} [{lower:.{digits}f}, {upper:.{digits}f}]"
@@ -450,12 +450,12 @@ def _fmt_gap(cell: dict[str, Any] | None) -> str:
         return "-"
     one = " †" if cell["lower"] is None else ""
     if cell["of"] == "raw":
-        value = _fmt_interval(cell["mean"], cell["lower"], cell["upper"], 1)
+        value = fmt_interval(cell["mean"], cell["lower"], cell["upper"], 1)
         return f"raw {value} (n={cell['n']}){one}"
     raw = cell["raw"]
     return (
-        f"{_fmt_interval(cell['mean'], cell['lower'], cell['upper'], 3)} (n={cell['n']}){one}; "
-        f"raw {_fmt_interval(raw['mean'], raw['lower'], raw['upper'], 1)}"
+        f"{fmt_interval(cell['mean'], cell['lower'], cell['upper'], 3)} (n={cell['n']}){one}; "
+        f"raw {fmt_interval(raw['mean'], raw['lower'], raw['upper'], 1)}"
     )
 
 
@@ -570,7 +570,7 @@ def herd_diagnostics_markdown(diagnostics: list[dict[str, Any]]) -> list[str]:
             cells.append(
                 "-"
                 if c is None
-                else f"{_fmt_interval(c['mean'], c['lower'], c['upper'], 3)} (n={c['n']})"
+                else f"{fmt_interval(c['mean'], c['lower'], c['upper'], 3)} (n={c['n']})"
             )
         m = ", ".join(str(v) for v in d["m"])
         env = d["env_id"].removesuffix("-v5")

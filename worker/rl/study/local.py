@@ -741,10 +741,7 @@ def _gap_curve_section(
     return [
         "## The herd gap over training",
         "",
-        f"{curve['definition']}. The last iteration's point is the run's own evaluation, "
-        f"its worst side cut to the first {n_seeds} seed{'s' if n_seeds != 1 else ''}, so "
-        "that every point is over as "
-        "many fresh adversaries.",
+        f"{curve['definition']}. {curve['last_point']}",
         "",
         *gap_curve_markdown(curve),
         *(["![herd gap over training](herd_gap_curve.png)", ""] if gaps else []),
