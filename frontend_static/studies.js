@@ -2,9 +2,9 @@
 // spec as JSON; #/studies/ID is one study: its Table 1 and cross-validation table filling in
 // as jobs finish (a cell per env, row and method: mean, 95 % interval and n, marked pending
 // while some of its seeds' steps are queued or running, linking to its runs), its steps and
-// their jobs, the report's tests (study_tests.js), its files and figures, and a Cancel
-// button. Built on app.js's helpers (api, apiJson, el, single, poll, addPage, downloadLink,
-// blobUrl, banner, fmtTime).
+// their jobs, the report's tests (study_tests.js), the herd gap over training
+// (study_gap_curve.js), its files and figures, and a Cancel button. Built on app.js's
+// helpers (api, apiJson, el, single, poll, addPage, downloadLink, blobUrl, banner, fmtTime).
 //
 // The study page polls like the job page: one refresh at a time (`single`), each checking
 // after every await that the page is still its own (route() starts a new epoch), so a late
@@ -129,13 +129,17 @@ function rowsOf(table, steps, kind) {
 
 const fmt3 = (v) => v.toFixed(3);
 
+// A cell's mean, interval and n; a cell of raw values only (a herd gap without a
+// normalization: `of` "raw") at one decimal, marked raw.
 function cellValue(cell) {
   const pct = Math.round(100 * cell.level);
+  const rawOnly = cell.of === "raw";
+  const f = rawOnly ? (v) => v.toFixed(1) : fmt3;
   const interval = cell.lower === null || cell.lower === undefined
     ? cell.interval_detail || "no interval"
-    : `${pct} % CI [${fmt3(cell.lower)}, ${fmt3(cell.upper)}]`;
-  const raw = cell.raw ? `, raw ${cell.raw.mean.toFixed(1)}` : "";
-  return [el("div", { class: "mean", text: fmt3(cell.mean) }),
+    : `${pct} % CI [${f(cell.lower)}, ${f(cell.upper)}]`;
+  const raw = cell.raw ? `, raw ${cell.raw.mean.toFixed(1)}` : rawOnly ? ", raw" : "";
+  return [el("div", { class: "mean", text: f(cell.mean) }),
     el("div", { class: "muted", text: interval }),
     el("div", { class: "muted", text: `n = ${cell.n}${raw}` })];
 }
@@ -295,6 +299,7 @@ function refreshStudy() {
     $("#study-cross-panel").hidden = !cross;
     if (cross) drawTable($("#study-cross"), rep && rep.cross_validation && rep.cross_validation.table, s.steps, "cross");
     drawStudyTests(rep);
+    drawGapCurve(rep);
     $("#study-steps tbody").replaceChildren(...s.steps.map(stepRow));
     await showReportFiles(report, current);
     if (current() && !ACTIVE.has(s.status) && s.report_steps >= s.progress.done) {
@@ -320,6 +325,7 @@ function enterStudy(match) {
     $(sel).replaceChildren();
   }
   drawStudyTests(null);
+  drawGapCurve(null);
   $("#study-title").textContent = `Study ${study.id}`;
   $("#study-report-state").textContent = "";
   $("#study-cancel").hidden = true;

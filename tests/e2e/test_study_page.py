@@ -26,6 +26,7 @@ import httpx
 import pytest
 
 from tests.helpers.browser import CHROMIUM, LIVE_ENV, SCREENSHOTS
+from tests.helpers.configs import GAP_EVALUATE
 from tests.helpers.service import Service, start_service, stop_service, wait_for
 
 SMOKE = Path(__file__).resolve().parents[2] / "studies" / "smoke.json"
@@ -313,6 +314,8 @@ def check_tests(page: Any, report: dict[str, Any]) -> None:
     assert heads == ["ROLAH − RARL (1 adv)"]  # Table 1's labels
     assert not (report["cross_validation"].get("heldout") or {}).get("tests")
     assert page.locator("#study-heldout-panel").is_hidden()
+    assert "herd_gap_curve" not in report  # a study without the curve shows no panel of it
+    assert page.locator("#study-gap-curve-panel").is_hidden()
 
 
 def check_figures(page: Any, report: dict[str, Any]) -> None:
@@ -380,3 +383,71 @@ def test_cancel_and_a_late_answer_never_paints_the_next_study(
     assert page.inner_text("#study-status") == "cancelled"
     assert page.locator("#study-heatmaps").count() == 0
     assert page.locator("#study-tests-panel").is_hidden()  # no report: no tests painted
+
+
+GAP_CELLS_JS = """node => [...node.querySelectorAll('td[data-method]')].map((td) => ({
+  env: td.closest('table').dataset.env, method: td.dataset.method, at: td.dataset.iteration,
+  mean: td.dataset.mean ?? null, lower: td.dataset.lower ?? null, upper: td.dataset.upper ?? null,
+  n: td.dataset.n ?? null, of: td.dataset.of ?? null,
+  text: [...td.querySelectorAll('div')].map((d) => d.textContent),
+}))"""
+
+
+def gap_cells_shown(page: Any) -> dict[tuple[str, str, str], dict[str, Any]]:
+    shown = page.eval_on_selector("#study-gap-curve", GAP_CELLS_JS)
+    return {(c["env"], c["method"], c["at"]): c for c in shown}
+
+
+def shows_curve(page: Any, curve: dict[str, Any]) -> bool:
+    """Whether the panel has exactly the final curve's cells, with their means and n (the
+    page polls: an earlier report's values may still be on it)."""
+    want = {
+        (row["env_id"], c, str(at)): row["cells"][c][str(at)]
+        for row in curve["rows"]
+        for at in row["iterations"]
+        for c in curve["columns"]
+    }
+    got = gap_cells_shown(page)
+    return got.keys() == want.keys() and all(
+        (as_float(got[k]["mean"]), got[k]["n"]) == (v["mean"], str(v["n"])) for k, v in want.items()
+    )
+
+
+@pytest.mark.slow  # about a minute; CI runs it (-m "slow or not slow")
+def test_the_study_page_shows_the_herd_gap_over_training(page: Any, service: Service) -> None:
+    """A study with herd_gap_curve: per env a row per iteration, a column per method, each
+    cell report.json's mean, interval and n; the definition, the last point's sentence and
+    the not-measured notes as the report words them."""
+    spec = smoke(
+        methods=["rarl", "rolah"],
+        evaluate=GAP_EVALUATE,
+        cross_validation={"methods": []},
+        herd_gap_curve={"iterations": [1, 2], "evaluate": {"worst_adversary_seeds": 1}},
+    )
+    with service.client() as c:
+        study_id = int(submit(c, spec)["id"])
+    _, report = wait_finished(service, study_id)
+    curve = report["report"]["herd_gap_curve"]
+    (row,) = curve["rows"]
+    assert row["iterations"] == [1, 2, 3] and curve["columns"] == ["rarl", "rolah"]
+    open_dashboard(page, service)
+    page.goto(f"{service.base}/#/studies/{study_id}")
+    page.wait_for_selector("#study-gap-curve-panel:not([hidden])", timeout=30_000)
+    wait_for(partial(shows_curve, page, curve), 30, "the panel to show the final curve")
+    got = gap_cells_shown(page)
+    for at in row["iterations"]:
+        for c in curve["columns"]:
+            cell, td = row["cells"][c][str(at)], got[("Hopper-v5", c, str(at))]
+            assert cell["n"] == 2 and td["n"] == "2" and td["of"] == cell["of"] == "normalized"
+            assert (as_float(td["lower"]), as_float(td["upper"])) == (cell["lower"], cell["upper"])
+            assert td["text"] == [
+                f"{cell['mean']:.3f}",
+                f"95 % CI [{cell['lower']:.3f}, {cell['upper']:.3f}]",
+                f"n = 2, raw {cell['raw']['mean']:.1f}",
+            ]
+    note = page.inner_text("#study-gap-curve-note")
+    assert curve["last_point"] in note and note.startswith(curve["definition"][0].upper())
+    notes = page.eval_on_selector_all(
+        "#study-gap-curve .gap-missing li", "lis => lis.map((li) => li.textContent)"
+    )
+    assert notes == row["missing_notes"]

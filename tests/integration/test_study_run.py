@@ -253,3 +253,48 @@ def test_envs_and_seeds_run_a_part_and_the_rest_stays_pending(
         with pytest.raises(SystemExit):
             run_cli(FAST, tmp_path, out, flag, value)
         assert flag in capsys.readouterr().err
+
+
+READER = """
+import json, pathlib, sys
+path, stop = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
+reads, bad = 0, []
+while not stop.exists():
+    try:
+        keys = sorted(json.loads(path.read_text()))
+    except (FileNotFoundError, ValueError) as e:
+        keys = [type(e).__name__]
+    reads += 1
+    if "cross_validation" not in keys or "study" not in keys:
+        bad.append(keys)
+print(json.dumps({"reads": reads, "bad": bad[:3], "n_bad": len(bad)}))
+"""
+"""Reads report.json in a loop in its own process (no GIL shared with the writer) until a
+stop file appears; prints how many reads and which were not a whole study report."""
+
+
+def test_a_reader_never_sees_a_half_regenerated_report(tmp_path: Path) -> None:
+    """The service serves DIR/report/ while workers regenerate it: report.json is always a
+    whole study report (build_report's first version of it, without the study's sections,
+    stays in the staging directory; never a half-written file), and no staging directory
+    is left behind."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "study"
+    assert run_cli(FAST, tmp_path, out) == 0
+    stop = tmp_path / "stop"
+    reader = subprocess.Popen(
+        [sys.executable, "-c", READER, str(out / "report" / "report.json"), str(stop)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        for _ in range(6):
+            write_study_report(out)
+    finally:
+        stop.touch()
+        seen = json.loads(reader.communicate(timeout=60)[0])
+    assert seen["reads"] > 100
+    assert seen["n_bad"] == 0, seen
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith("report")) == ["report"]

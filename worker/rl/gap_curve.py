@@ -86,7 +86,15 @@ def build_gap_curve(
             for r in env_runs
             if r["herd_gap"] is None
         ]
-        rows.append({"env_id": env, "iterations": iterations, "cells": cells, "missing": missing})
+        rows.append(
+            {
+                "env_id": env,
+                "iterations": iterations,
+                "cells": cells,
+                "missing": missing,
+                "missing_notes": missing_notes(missing),
+            }
+        )
     return {
         "definition": "min_i R(theta_t, phi_i,t of the run's own herd) - min over the first "
         f"{n_seeds} worst-adversary seed{'s' if n_seeds != 1 else ''} s of R(theta_t, phi_s), "
@@ -133,21 +141,28 @@ def gap_curve_markdown(curve: dict[str, Any]) -> list[str]:
             lines.append("")
         else:
             lines += ["No point measured.", ""]
-        by_reason: dict[str, dict[tuple[str, tuple[int, ...]], list[str]]] = {}
-        for reason, run_points in _missing_runs(row["missing"]).items():
-            for (method, seed), ats in run_points.items():
-                key = (method, tuple(ats))
-                by_reason.setdefault(reason, {}).setdefault(key, []).append(str(seed))
-        for reason, groups in by_reason.items():
-            whats = "; ".join(
-                f"{column_label(m)} seed{'s' if len(seeds) > 1 else ''} {', '.join(seeds)} "
-                f"at {', '.join(map(str, ats))}"
-                for (m, ats), seeds in groups.items()
-            )
-            lines.append(f"- Not measured ({reason}): {whats}.")
-        if by_reason:
-            lines.append("")
+        notes = missing_notes(row["missing"])
+        lines += [f"- {note}" for note in notes] + ([""] if notes else [])
     return lines
+
+
+def missing_notes(missing: list[dict[str, Any]]) -> list[str]:
+    """A sentence per reason naming the points not measured, by method, seeds and
+    iterations (a row's `missing_notes`: the report's, the page's and the dashboard's)."""
+    by_reason: dict[str, dict[tuple[str, tuple[int, ...]], list[str]]] = {}
+    for reason, run_points in _missing_runs(missing).items():
+        for (method, seed), ats in run_points.items():
+            key = (method, tuple(ats))
+            by_reason.setdefault(reason, {}).setdefault(key, []).append(str(seed))
+    notes = []
+    for reason, groups in by_reason.items():
+        whats = "; ".join(
+            f"{column_label(m)} seed{'s' if len(seeds) > 1 else ''} {', '.join(seeds)} "
+            f"at {', '.join(map(str, ats))}"
+            for (m, ats), seeds in groups.items()
+        )
+        notes.append(f"Not measured ({reason}): {whats}.")
+    return notes
 
 
 def _missing_runs(missing: list[dict[str, Any]]) -> dict[str, dict[tuple[str, Any], list[int]]]:

@@ -41,6 +41,7 @@ import datetime
 import fcntl
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -606,16 +607,7 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     """Regenerate DIR/report/ from the finished evaluations (report.build_report: Table 1,
     comparisons, herd gap, herd diagnostics, figures) plus the cross-validation table and
     the study's progress; None (and only progress.json) before any evaluation finished."""
-    from worker.rl.report import (
-        build_comparisons,
-        build_report,
-        column_of,
-        comparisons_markdown,
-        load_results,
-        run_dir_of,
-        table_markdown,
-    )
-    from worker.rl.study.heldout import HELDOUT_NOTE, heldout_markdown, heldout_tests
+    from worker.rl.report import load_results, run_dir_of
 
     sd = StudyDir(out)
     steps = sd.load_steps()
@@ -650,8 +642,49 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     _write_json(sd.report_dir / "progress.json", progress)
     if not evals:
         return None
+    records = (evals, crosses, gaps, not_measured, replacements)
     command = f"rolah study report {sd.root}"
-    rep = build_report(evals, str(sd.report_dir), command, interval)
+    staging = sd.root / f"report.{os.getpid()}.tmp"  # beside report/: the same relative paths
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        rep = _build_study_report(staging, steps, spec, command, interval, progress, records)
+        _publish(staging, sd.report_dir)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return rep
+
+
+def _publish(staging: Path, report_dir: Path) -> None:
+    """Move each file of `staging` into `report_dir` (os.replace: a reader never sees a
+    half-written file), report.json last, so a reader of it finds the figures it names and
+    never a report.json without the study's sections (the service serves this directory
+    while workers regenerate it)."""
+    files = sorted(p for p in staging.iterdir() if p.is_file())
+    for path in sorted(files, key=lambda p: p.name == "report.json"):
+        os.replace(path, report_dir / path.name)
+
+
+def _build_study_report(
+    out_dir: Path,
+    steps: list[Step],
+    spec: dict[str, Any],
+    command: str,
+    interval: str,
+    progress: dict[str, Any],
+    records: tuple[list[dict[str, Any]], ...],
+) -> dict[str, Any]:
+    """The study's report.json, report.md and figures, written into `out_dir`."""
+    from worker.rl.report import (
+        build_comparisons,
+        build_report,
+        column_of,
+        comparisons_markdown,
+        table_markdown,
+    )
+    from worker.rl.study.heldout import HELDOUT_NOTE, heldout_markdown, heldout_tests
+
+    evals, crosses, gaps, not_measured, replacements = records
+    rep = build_report(evals, str(out_dir), command, interval)
     columns = list(rep["table"]["columns"])
     columns += [c for c in sorted({column_of(r) for r in crosses}) if c not in columns]
     cross = _cross_table(crosses, columns, interval, evals)
@@ -664,9 +697,9 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
         "heldout": heldout,
         "replacements": replacements,
     }
-    gap_lines = _gap_curve_section(rep, steps, gaps, evals, not_measured, sd.report_dir)
-    _write_json(sd.report_dir / "report.json", rep)
-    md = (sd.report_dir / "report.md").read_text()
+    gap_lines = _gap_curve_section(rep, steps, gaps, evals, not_measured, out_dir)
+    _write_json(out_dir / "report.json", rep)
+    md = (out_dir / "report.md").read_text()
     kinds = ", ".join(f"{k} {v['done']}/{v['total']}" for k, v in progress["by_kind"].items())
     extra = [
         f"## Study {spec.get('name')}: {progress['done']}/{progress['steps']} steps done",
@@ -698,9 +731,7 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
                 "",
             ]
     extra += gap_lines + replacements_markdown(replacements)
-    (sd.report_dir / "report.md").write_text(
-        md.replace("## Runs", "\n".join(extra) + "\n## Runs", 1)
-    )
+    (out_dir / "report.md").write_text(md.replace("## Runs", "\n".join(extra) + "\n## Runs", 1))
     return rep
 
 
