@@ -110,22 +110,33 @@ def test_a_study_runs_through_a_worker_and_matches_the_local_runner(client, db, 
         assert s.scalar(select(Study.reported_steps)) == 12
 
 
+def gap_study(**changes: Any) -> dict[str, Any]:
+    """The smoke study on seed 0, cut to what a herd-gap point at iteration 1 needs."""
+    return {
+        **json.loads(SMOKE.read_text()),
+        "seeds": [0],
+        "evaluate": GAP_EVALUATE,
+        "cross_validation": {"methods": []},
+        "herd_gap_curve": {"iterations": [1], "evaluate": {"worst_adversary_seeds": 1}},
+        **changes,
+    }
+
+
+def submit_study(client: Any, spec: dict[str, Any]) -> dict[str, Any]:
+    r = client.post("/api/v1/studies", json=spec)
+    assert r.status_code == 201, r.text
+    body: dict[str, Any] = r.json()
+    return body
+
+
 def test_herd_gap_points_run_through_a_worker_on_checkpoints_kept_past_pruning(
     client, db, settings, tmp_path
 ):
     """keep_checkpoints 1 would drop iteration 1's checkpoint at iteration 2; the point's
     job names it, so the train job keeps it until the point has run, and the curve equals
     the local runner's. Then the spare goes, row and file."""
-    spec = {
-        **json.loads(SMOKE.read_text()),
-        "seeds": [0],
-        "evaluate": GAP_EVALUATE,
-        "cross_validation": {"methods": []},
-        "herd_gap_curve": {"iterations": [1], "evaluate": {"worst_adversary_seeds": 1}},
-    }
-    r = client.post("/api/v1/studies", json=spec)
-    assert r.status_code == 201, r.text
-    study = r.json()
+    spec = gap_study()
+    study = submit_study(client, spec)
     keep_one = settings.model_copy(update={"keep_checkpoints": 1})
     Runner(keep_one, "w1").run(once=True, max_jobs=2)  # the two trains come first
     steps = {s["id"]: s for s in client.get(f"/api/v1/studies/{study['id']}").json()["steps"]}
@@ -163,17 +174,7 @@ def test_herd_gap_points_run_through_a_worker_on_checkpoints_kept_past_pruning(
 def test_a_cancelled_herd_gap_point_leaves_no_spared_checkpoint(client, db, settings):
     """A point cancelled while queued never reaches a worker; an idle worker's sweep drops
     the checkpoint its train kept for it all the same, row and file."""
-    spec = {
-        **json.loads(SMOKE.read_text()),
-        "methods": ["rolah"],
-        "seeds": [0],
-        "evaluate": GAP_EVALUATE,
-        "cross_validation": {"methods": []},
-        "herd_gap_curve": {"iterations": [1], "evaluate": {"worst_adversary_seeds": 1}},
-    }
-    r = client.post("/api/v1/studies", json=spec)
-    assert r.status_code == 201, r.text
-    study = r.json()["id"]
+    study = submit_study(client, gap_study(methods=["rolah"]))["id"]
     keep_one = settings.model_copy(update={"keep_checkpoints": 1})
     Runner(keep_one, "w1").run(once=True, max_jobs=1)  # the train only
     steps = {s["id"]: s for s in client.get(f"/api/v1/studies/{study}").json()["steps"]}
