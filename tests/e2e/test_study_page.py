@@ -451,3 +451,5 @@ def test_the_study_page_shows_the_herd_gap_over_training(page: Any, service: Ser
         "#study-gap-curve .gap-missing li", "lis => lis.map((li) => li.textContent)"
     )
     assert notes == row["missing_notes"]
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.locator("#study-gap-curve-panel").screenshot(path=str(SCREENSHOTS / "study-gap-curve.png"))
