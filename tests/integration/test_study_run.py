@@ -277,12 +277,19 @@ def test_a_reader_never_sees_a_half_regenerated_report(tmp_path: Path) -> None:
     """The service serves DIR/report/ while workers regenerate it: report.json is always a
     whole study report (build_report's first version of it, without the study's sections,
     stays in the staging directory; never a half-written file), and no staging directory
-    is left behind."""
+    is left behind, nor one a killed runner left."""
     import subprocess
     import sys
 
     out = tmp_path / "study"
     assert run_cli(FAST, tmp_path, out) == 0
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        text=True,
+        capture_output=True,
+        check=True,
+    )
+    (out / f"report.{dead.stdout.strip()}.tmp").mkdir()  # a killed runner's staging left
     stop = tmp_path / "stop"
     reader = subprocess.Popen(
         [sys.executable, "-c", READER, str(out / "report" / "report.json"), str(stop)],

@@ -645,13 +645,33 @@ def write_study_report(out: str | Path) -> dict[str, Any] | None:
     records = (evals, crosses, gaps, not_measured, replacements)
     command = f"rolah study report {sd.root}"
     staging = sd.root / f"report.{os.getpid()}.tmp"  # beside report/: the same relative paths
-    shutil.rmtree(staging, ignore_errors=True)
+    _drop_dead_staging(sd.root)
     try:
         rep = _build_study_report(staging, steps, spec, command, interval, progress, records)
         _publish(staging, sd.report_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return rep
+
+
+def _drop_dead_staging(root: Path) -> None:
+    """Remove the staging directories (report.PID.tmp) of processes no longer running (a
+    runner killed while it regenerated the report), and this process's own; a live
+    runner's beside this one is left alone."""
+    for old in root.glob("report.*.tmp"):
+        pid = old.name.split(".")[1]
+        if pid.isdigit() and (int(pid) == os.getpid() or not _alive(int(pid))):
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _publish(staging: Path, report_dir: Path) -> None:
