@@ -450,14 +450,7 @@ def prune_checkpoints(db: Database, lease: Lease, keep: int) -> list[str]:
         return []
     with db.write() as s:
         _touch(s, lease, _now(s, None))
-        spared = _named_iterations(s, lease.job_id)
-        old = s.scalars(
-            select(Checkpoint)
-            .where(Checkpoint.job_id == lease.job_id)
-            .order_by(Checkpoint.iteration.desc())
-            .offset(keep)
-        ).all()
-        old = [c for c in old if c.iteration not in spared]
+        old = _unneeded_rows(s, lease.job_id, keep)
         paths = [c.path for c in old]
         if old:
             s.execute(delete(Checkpoint).where(Checkpoint.id.in_([c.id for c in old])))
@@ -480,20 +473,24 @@ def drop_spared_checkpoints(db: Database, keep: int) -> list[str]:
             .group_by(Checkpoint.job_id)
             .having(func.count(Checkpoint.id) > keep)
         ).all()
-        old: list[Checkpoint] = []
-        for job_id in over:
-            spared = _named_iterations(s, job_id)
-            rows = s.scalars(
-                select(Checkpoint)
-                .where(Checkpoint.job_id == job_id)
-                .order_by(Checkpoint.iteration.desc())
-                .offset(keep)
-            ).all()
-            old += [c for c in rows if c.iteration not in spared]
+        old = [c for job_id in over for c in _unneeded_rows(s, job_id, keep)]
         paths = [c.path for c in old]
         if old:
             s.execute(delete(Checkpoint).where(Checkpoint.id.in_([c.id for c in old])))
     return paths
+
+
+def _unneeded_rows(s: Session, job_id: int, keep: int) -> list[Checkpoint]:
+    """The job's checkpoint rows past its newest `keep` that no unfinished job needing it
+    names by iteration."""
+    spared = _named_iterations(s, job_id)
+    rows = s.scalars(
+        select(Checkpoint)
+        .where(Checkpoint.job_id == job_id)
+        .order_by(Checkpoint.iteration.desc())
+        .offset(keep)
+    ).all()
+    return [c for c in rows if c.iteration not in spared]
 
 
 def _named_iterations(s: Session, job_id: int) -> set[int]:
