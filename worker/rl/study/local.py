@@ -603,55 +603,67 @@ def progress_of(sd: StudyDir, steps: list[Step]) -> dict[str, Any]:
     }
 
 
+@dataclass
+class StudyRecords:
+    """A study's finished non-train steps' results, sorted by what the report does with
+    them: evaluations (Table 1), cross-validations, herd-gap points, the points that could
+    not be measured, and the steps that used replacement trains."""
+
+    evals: list[dict[str, Any]] = field(default_factory=list)
+    crosses: list[dict[str, Any]] = field(default_factory=list)
+    gaps: list[dict[str, Any]] = field(default_factory=list)
+    not_measured: list[dict[str, Any]] = field(default_factory=list)
+    replacements: list[dict[str, Any]] = field(default_factory=list)
+
+
 def write_study_report(out: str | Path) -> dict[str, Any] | None:
     """Regenerate DIR/report/ from the finished evaluations (report.build_report: Table 1,
     comparisons, herd gap, herd diagnostics, figures) plus the cross-validation table and
     the study's progress; None (and only progress.json) before any evaluation finished."""
-    from worker.rl.report import load_results, run_dir_of
-
     sd = StudyDir(out)
     steps = sd.load_steps()
-    spec = sd.spec_dict()
-    interval = spec.get("report", {}).get("interval", "student-t")
-    evals: list[dict[str, Any]] = []
-    crosses: list[dict[str, Any]] = []
-    gaps: list[dict[str, Any]] = []
-    not_measured: list[dict[str, Any]] = []
-    replacements: list[dict[str, Any]] = []
+    records = _collect_records(sd, steps)
+    progress = progress_of(sd, steps)
+    sd.report_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(sd.report_dir / "progress.json", progress)
+    if not records.evals:
+        return None
+    command = f"rolah study report {sd.root}"
+    staging = sd.root / f"report.{os.getpid()}.tmp"  # beside report/: the same relative paths
+    _drop_dead_staging(sd.root)
+    try:
+        rep = _build_study_report(staging, sd.spec_dict(), steps, progress, records, command)
+        _publish(staging, sd.report_dir)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return rep
+
+
+def _collect_records(sd: StudyDir, steps: list[Step]) -> StudyRecords:
+    """Every finished non-train step's results (each with its `_study_step`), sorted."""
+    from worker.rl.report import load_results, run_dir_of
+
+    records = StudyRecords()
     divergence: dict[str, int | None] = {}
     for s in steps:
         record = sd.record(s) if s.kind != "train" else None
         if record is None:
             continue
         if record.get("measured") is False:
-            not_measured.append(_not_measured(s, record))
+            records.not_measured.append(_not_measured(s, record))
             continue
         if record.get("replacement_trains"):
             for run in record["replacement_trains"]:  # one comparison per run, not per step
                 if run not in divergence:
                     divergence[run] = replacement_diverges(sd.root / run)
             runs = {run: divergence[run] for run in record["replacement_trains"]}
-            replacements.append({"step": s.id, "env_id": s.env_id, "runs": runs})
+            records.replacements.append({"step": s.id, "env_id": s.env_id, "runs": runs})
         r = load_results(sd.root / record["results"])
         if r["_run_dir"] is None and r.get("checkpoint") and not os.path.isabs(r["checkpoint"]):
             r["_run_dir"] = run_dir_of(sd.root / r["checkpoint"])  # an export's relative path
         r["_study_step"] = s.id
-        {"evaluate": evals, "gap": gaps}.get(s.kind, crosses).append(r)
-    progress = progress_of(sd, steps)
-    sd.report_dir.mkdir(parents=True, exist_ok=True)
-    _write_json(sd.report_dir / "progress.json", progress)
-    if not evals:
-        return None
-    records = (evals, crosses, gaps, not_measured, replacements)
-    command = f"rolah study report {sd.root}"
-    staging = sd.root / f"report.{os.getpid()}.tmp"  # beside report/: the same relative paths
-    _drop_dead_staging(sd.root)
-    try:
-        rep = _build_study_report(staging, steps, spec, command, interval, progress, records)
-        _publish(staging, sd.report_dir)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    return rep
+        {"evaluate": records.evals, "gap": records.gaps}.get(s.kind, records.crosses).append(r)
+    return records
 
 
 def _drop_dead_staging(root: Path) -> None:
@@ -686,12 +698,11 @@ def _publish(staging: Path, report_dir: Path) -> None:
 
 def _build_study_report(
     out_dir: Path,
-    steps: list[Step],
     spec: dict[str, Any],
-    command: str,
-    interval: str,
+    steps: list[Step],
     progress: dict[str, Any],
-    records: tuple[list[dict[str, Any]], ...],
+    records: StudyRecords,
+    command: str,
 ) -> dict[str, Any]:
     """The study's report.json, report.md and figures, written into `out_dir`."""
     from worker.rl.report import (
@@ -703,7 +714,8 @@ def _build_study_report(
     )
     from worker.rl.study.heldout import HELDOUT_NOTE, heldout_markdown, heldout_tests
 
-    evals, crosses, gaps, not_measured, replacements = records
+    evals, crosses, replacements = records.evals, records.crosses, records.replacements
+    interval = spec.get("report", {}).get("interval", "student-t")
     rep = build_report(evals, str(out_dir), command, interval)
     columns = list(rep["table"]["columns"])
     columns += [c for c in sorted({column_of(r) for r in crosses}) if c not in columns]
@@ -717,7 +729,7 @@ def _build_study_report(
         "heldout": heldout,
         "replacements": replacements,
     }
-    gap_lines = _gap_curve_section(rep, steps, gaps, evals, not_measured, out_dir)
+    gap_lines = _gap_curve_section(rep, steps, records.gaps, evals, records.not_measured, out_dir)
     _write_json(out_dir / "report.json", rep)
     md = (out_dir / "report.md").read_text()
     kinds = ", ".join(f"{k} {v['done']}/{v['total']}" for k, v in progress["by_kind"].items())
