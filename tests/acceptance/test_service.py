@@ -28,6 +28,9 @@ from worker.rl.checkpoint import load_checkpoint
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "service.md"
 LEASE_S, REAPER_S = 3.0, 1.0
+KILLED_ITERATIONS, FENCED_ITERATIONS = 30, 40
+"""Long enough that the job is still running when the test kills or stops its worker: a tiny
+iteration takes about 0.15 s, and an 8-iteration job once finished before the SIGSTOP in CI."""
 
 
 def _submit(c: httpx.Client, **overrides: Any) -> dict[str, Any]:
@@ -84,7 +87,7 @@ def test_a_killed_workers_job_is_requeued_and_resumes_from_its_checkpoint(
     service: Service,
 ) -> None:
     with service.client() as c:
-        job = _submit(c, iterations=10, checkpoint_interval=2)
+        job = _submit(c, iterations=KILLED_ITERATIONS, checkpoint_interval=2)
         job_id = job["id"]
 
         def has_checkpoint() -> bool:
@@ -96,6 +99,7 @@ def test_a_killed_workers_job_is_requeued_and_resumes_from_its_checkpoint(
         running = get_job(c, job_id)
         (victim,) = [w for w in service.workers(c) if w["id"] == running["worker_id"]]
         os.kill(victim["pid"], signal.SIGKILL)
+        _assert_still_running(c, job_id, KILLED_ITERATIONS)
         killed_at = time.monotonic()
         last_ckpt = c.get(f"/api/v1/jobs/{job_id}/checkpoints").json()[-1]["iteration"]
 
@@ -117,13 +121,20 @@ def test_a_killed_workers_job_is_requeued_and_resumes_from_its_checkpoint(
     assert done["attempt"] == 2 and done["crash_count"] == 1
     assert done["worker_id"] != victim["id"]
     assert done["result"]["resumed_from"] >= last_ckpt >= 2
-    assert [m["iteration"] for m in metrics] == list(range(1, 11))  # one row per iteration
+    assert [m["iteration"] for m in metrics] == list(range(1, KILLED_ITERATIONS + 1))  # one each
     assert any("lease expired" in (e["message"] or "") for e in events)
     for row in checkpoints:  # every committed checkpoint is complete and loads
         path = service.data_dir / "jobs" / str(job_id) / "checkpoints"
         (file,) = path.glob(f"iter-{row['iteration']:04d}-attempt-{row['attempt']}.pt")
         assert hashlib.sha256(file.read_bytes()).hexdigest() == row["sha256"]
         assert load_checkpoint(file)["iteration"] == row["iteration"]
+
+
+def _assert_still_running(c: httpx.Client, job_id: int, iterations: int) -> None:
+    """The job had iterations left when its worker was killed or stopped (else the test would
+    wait for a takeover that cannot come)."""
+    job = get_job(c, job_id)
+    assert job["status"] == "running" and job["progress"]["iteration"] < iterations, job
 
 
 def _stop_outside_a_write(pid: int, service: Service, tries: int = 20) -> None:
@@ -161,12 +172,13 @@ def _stop_outside_a_write(pid: int, service: Service, tries: int = 20) -> None:
 def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None:
     """SIGSTOP a worker past its lease, another claims the job, SIGCONT: its writes are refused."""
     with service.client() as c:
-        job_id = _submit(c, iterations=8, checkpoint_interval=2)["id"]
+        job_id = _submit(c, iterations=FENCED_ITERATIONS, checkpoint_interval=2)["id"]
         wait_for(lambda: c.get(f"/api/v1/jobs/{job_id}/metrics").json()["items"], 120, "a metric")
         running = get_job(c, job_id)
         (victim,) = [w for w in service.workers(c) if w["id"] == running["worker_id"]]
         _stop_outside_a_write(victim["pid"], service)
         try:
+            _assert_still_running(c, job_id, FENCED_ITERATIONS)
             wait_for(lambda: get_job(c, job_id)["attempt"] == 2, 30, "another worker's claim")
         finally:
             os.kill(victim["pid"], signal.SIGCONT)
@@ -182,7 +194,7 @@ def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None
         assert idle
     (takeover,) = [e for e in events if e["to_status"] == "running" and e["attempt"] == 2]
     assert done["attempt"] == 2 and done["worker_id"] != victim["id"]
-    assert [m["iteration"] for m in metrics] == list(range(1, 9))
+    assert [m["iteration"] for m in metrics] == list(range(1, FENCED_ITERATIONS + 1))
     assert all(m["created_at"] < takeover["at"] for m in metrics if m["attempt"] == 1)
     assert not [
         e for e in events if e["attempt"] == 1 and e["to_status"] in ("succeeded", "failed")
