@@ -249,3 +249,19 @@ def test_an_interrupted_collection_closes_its_processes_at_once() -> None:
         start = time.monotonic()
         engine.close()
     assert time.monotonic() - start < 2.0  # not the 5 s join per process of a polite stop
+
+
+def test_an_engine_left_by_an_exception_kills_its_processes_still_starting_up() -> None:
+    """A cancel right after the engine starts: its processes, still importing (seconds under
+    load), would read a polite stop only once started (or be killed after a 5 s join each),
+    so the `with` left by an exception kills them at once."""
+    import signal
+    import time
+
+    engine = ProcessEngine("HalfCheetah-v5", num_procs=2)
+    aborted = list(engine._procs)
+    with pytest.raises(TimeoutError), engine:
+        start = time.monotonic()
+        raise TimeoutError("cancel")
+    assert time.monotonic() - start < 2.0
+    assert [p.exitcode for p in aborted] == [-signal.SIGKILL, -signal.SIGKILL]

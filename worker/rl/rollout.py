@@ -100,14 +100,14 @@ class RolloutEngine:
         """Restore envs; with processes, `layout` (env ids per process) says where each lives."""
         raise NotImplementedError
 
-    def close(self) -> None:
-        """Stop the engine's processes, if any."""
+    def close(self, abort: bool = False) -> None:
+        """Stop the engine's processes, if any; `abort`: at once, not asked to."""
 
     def __enter__(self) -> RolloutEngine:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.close(abort=exc_type is not None)
 
 
 class LocalEngine(RolloutEngine):
@@ -270,10 +270,13 @@ class ProcessEngine(RolloutEngine):
             messages.append((p, ("load", part)))
         self._call(messages)
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         """Stop the processes: asked to, or killed at once when a call was cut short
-        (an interrupted collection runs on in them and would not read the request)."""
-        if self._in_flight:
+        (an interrupted collection runs on in them and would not read the request) or
+        when `abort` (a job unwinding from a cancel or an error: a process still starting
+        up would read the request only once its imports are done, seconds under load,
+        and the worker's cancel grace counts those seconds)."""
+        if self._in_flight or abort:
             for proc in self._procs:
                 proc.kill()
         for conn in self._conns:

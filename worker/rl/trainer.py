@@ -598,11 +598,11 @@ class HerdTrainer:
             self.alone_prior.load_state_dict(priors["alone"])
         self.engine.load_state_dict(archive["engine"], self._layout())
 
-    def close(self) -> None:
-        self.engine.close()
+    def close(self, abort: bool = False) -> None:
+        self.engine.close(abort)
 
     def __enter__(self) -> HerdTrainer:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.close(abort=exc_type is not None)  # a cancel or an error: stop the processes now
