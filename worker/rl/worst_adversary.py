@@ -130,21 +130,32 @@ class WorstAdversaryTrainer:
     """Trains `n_seeds` fresh adversaries against the evaluator's frozen agent."""
 
     def __init__(
-        self, ev: Evaluator, n_seeds: int, batch_size: int, rule: StopRule | None = None
+        self,
+        ev: Evaluator,
+        n_seeds: int,
+        batch_size: int,
+        rule: StopRule | None = None,
+        start: list[GaussianMLPPolicy] | None = None,
     ) -> None:
+        """`start`: warm-start seed s from a copy of start[s] (a trained adversary that
+        reads the agent's normalized observations); None: every seed fresh."""
         c = ev.config
         self.ev, self.config = ev, c
         # The attack is the same for every run it tests: the default TRPO with an MLP
         # critic, even against an agent trained with the rllab preset (docs/evaluation.md).
         attack = dataclasses.replace(c, trpo_preset="default")
         self.rule = rule or StopRule.from_spec(ev.spec)
+        if start is not None:
+            n_seeds = len(start)
         self.seeds = [ev.spec.seed + s for s in range(n_seeds)]
         self.herd: list[GaussianMLPPolicy] = []
         self.values: list[ValueMLP] = []
         self.opts: list[Any] = []
-        for seed in self.seeds:
+        for k, seed in enumerate(self.seeds):
             torch.manual_seed(seed)
             policy = build_policy(c, adversary=True)
+            if start is not None:
+                policy.load_state_dict(start[k].state_dict())
             value = ValueMLP(policy.obs_dim, c.hidden_sizes)
             self.herd.append(policy)
             self.values.append(value)
@@ -215,12 +226,14 @@ def run_worst_adversary(
     units: float,
     rule: StopRule,
     save_to: str | None = None,
+    start: list[GaussianMLPPolicy] | None = None,
 ) -> dict[str, Any]:
     """Train until each seed stops, then score; reports `units` of progress in all.
-    `save_to`: write the strongest seed's adversary there (worker/rl/adversary_archive.py)."""
+    `save_to`: write the strongest seed's adversary there (worker/rl/adversary_archive.py).
+    `start`: warm-start the seeds from these trained adversaries (WorstAdversaryTrainer)."""
     s = ev.spec
     batch = s.worst_adversary_batch_size or ev.config.adversary_batch_size
-    trainer = WorstAdversaryTrainer(ev, s.worst_adversary_seeds, batch, rule)
+    trainer = WorstAdversaryTrainer(ev, s.worst_adversary_seeds, batch, rule, start)
     n = rule.max_iterations
     step = units / (n + 1)
     done = 0.0

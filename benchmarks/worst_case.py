@@ -1,0 +1,235 @@
+"""The worst case of every agent of a study, and how strong the push must be.
+
+    python benchmarks/worst_case.py crosses [--envs E,...]   every agent x every herd
+    python benchmarks/worst_case.py warm [--envs E,...]      attackers warm-started from
+                                                             the strongest members
+    python benchmarks/worst_case.py sweep [--envs E,...]     fresh attackers on the
+                                                             baseline's agents, 5-80 N
+    python benchmarks/worst_case.py report                   the page, from the files
+
+The agents and herds are the study's final checkpoints restored from the history
+(benchmarks/restore_checkpoints.py; its restored.json says which are verified, which are
+retrained replacements and which are lost). Each unit of work (one agent's crosses, one
+agent's warm start, one agent at one force) writes one JSON file under
+docs/reproduction/NAME-worst-case/ and is skipped once its file exists, so a stopped run
+goes on where it was; two processes can share the work (a unit is claimed by a lock file).
+`report` reads only those files and the study's export (docs/reproduction/NAME/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+HERD_METHODS = ("rarl", "rap", "rolah", "rolah-all")
+FORCES = (5.0, 10.0, 20.0, 40.0, 80.0)
+WARM_STARTS = 3
+"""Attackers warm-started per agent: from its three strongest herd members (crosses)."""
+
+BASE_SPEC: dict[str, Any] = {
+    "episodes": 5,
+    "grid": None,
+    "noise": 0.0,
+    "random_adversary": False,
+    "own_herd": False,
+    "num_procs": 1,
+    "seed": 0,
+    "normalization": "reference",
+}
+WARM_SPEC: dict[str, Any] = {
+    **BASE_SPEC,
+    "worst_adversary_iterations": 200,
+    "worst_adversary_min_iterations": 20,
+    "worst_adversary_patience": 20,
+    "worst_adversary_batch_size": 4000,
+}
+SWEEP_SPEC: dict[str, Any] = {
+    **BASE_SPEC,
+    "random_adversary": True,
+    "worst_adversary_seeds": 3,
+    "worst_adversary_iterations": 100,
+    "worst_adversary_min_iterations": 30,
+    "worst_adversary_patience": 20,
+    "worst_adversary_batch_size": 4000,
+}
+
+
+class Runs:
+    """The restored checkpoints of one study (restored.json) and the labels of their runs."""
+
+    def __init__(self, store: Path) -> None:
+        self.store = store
+        self.records = json.loads((store / "restored.json").read_text())
+
+    def path(self, rec: dict[str, Any]) -> str:
+        return str(self.store / rec["checkpoint"])
+
+    def usable(self, env: str) -> list[dict[str, Any]]:
+        return [
+            r
+            for r in self.records
+            if r["env_id"] == env and r["status"] in ("verified", "replacement")
+        ]
+
+    def agents(self, env: str) -> list[dict[str, Any]]:
+        """Table 1's agents: each run's verified original, else its replacement if any."""
+        usable = {r["run"]: r for r in self.usable(env)}
+        out = []
+        for run in sorted(
+            {r["run"].removesuffix(".replacement") for r in self.records if r["env_id"] == env}
+        ):
+            if run in usable:
+                out.append(usable[run])
+            elif f"{run}.replacement" in usable:
+                out.append(usable[f"{run}.replacement"])
+        return out
+
+    def herds(self, env: str) -> list[dict[str, Any]]:
+        """Every usable run with a herd, replacements included (each is a herd tried)."""
+        return [r for r in self.usable(env) if r["run"].rsplit("-seed", 1)[0] in HERD_METHODS]
+
+    def labels(self) -> dict[str, str]:
+        return {self.path(r): f"{r['env_id']}/{r['run']}" for r in self.usable_all()}
+
+    def usable_all(self) -> list[dict[str, Any]]:
+        return [r for r in self.records if r["status"] in ("verified", "replacement")]
+
+
+def _claim(file: Path) -> bool:
+    """True if this process may compute `file` (absent and not locked by another)."""
+    if file.is_file():
+        return False
+    file.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.close(os.open(f"{file}.lock", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
+
+
+def _write(file: Path, data: dict[str, Any], labels: dict[str, str]) -> None:
+    from worker.rl.jsonsafe import json_safe
+
+    text = json.dumps(json_safe(data), indent=1)
+    for path, label in sorted(labels.items(), key=lambda kv: -len(kv[0])):
+        text = text.replace(json.dumps(path), json.dumps(label))
+    tmp = file.with_suffix(".tmp")
+    tmp.write_text(text + "\n")
+    os.replace(tmp, file)
+    Path(f"{file}.lock").unlink(missing_ok=True)
+
+
+def _units(
+    runs: Runs, envs: list[str], out: Path, kind: str
+) -> Iterator[tuple[dict[str, Any], Path]]:
+    for env in envs:
+        for agent in runs.agents(env):
+            yield agent, out / kind / env / f"{agent['run']}.json"
+
+
+def do_crosses(runs: Runs, envs: list[str], out: Path) -> None:
+    from worker.rl.worst_case import cross_herds
+
+    labels = runs.labels()
+    for agent, file in _units(runs, envs, out, "crosses"):
+        if not _claim(file):
+            continue
+        herds = [runs.path(h) for h in runs.herds(agent["env_id"])]
+        t = time.perf_counter()
+        data = cross_herds(runs.path(agent), herds, BASE_SPEC)
+        data["wall_time_s"] = time.perf_counter() - t
+        data["agent_status"] = agent["status"]
+        _write(file, data, labels)
+        print(f"crosses {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s", flush=True)
+
+
+def strongest_members(crosses: dict[str, Any], n: int) -> list[tuple[str, int]]:
+    """The n (herd, member) pairs that pushed the agent lowest in its crosses."""
+    scored = [(r, h["source"], i) for h in crosses["herds"] for i, r in enumerate(h["members"])]
+    return [(src, i) for _, src, i in sorted(scored)[:n]]
+
+
+def do_warm(runs: Runs, envs: list[str], out: Path) -> None:
+    from worker.rl.worst_case import warm_attack
+
+    labels = runs.labels()
+    paths = {v: k for k, v in labels.items()}
+    for agent, file in _units(runs, envs, out, "warm"):
+        cross_file = out / "crosses" / agent["env_id"] / f"{agent['run']}.json"
+        if not cross_file.is_file() or not _claim(file):
+            continue
+        crosses = json.loads(cross_file.read_text())
+        starts = [(paths[s], m) for s, m in strongest_members(crosses, WARM_STARTS)]
+        t = time.perf_counter()
+        data = warm_attack(runs.path(agent), starts, WARM_SPEC)
+        data["wall_time_s"] = time.perf_counter() - t
+        data["agent_status"] = agent["status"]
+        _write(file, data, labels)
+        print(f"warm {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s", flush=True)
+
+
+def do_sweep(runs: Runs, envs: list[str], out: Path) -> None:
+    from worker.rl.evaluation import evaluate_checkpoint
+
+    labels = runs.labels()
+    for env in envs:
+        for agent in [a for a in runs.agents(env) if a["run"].startswith("none-")]:
+            for force in FORCES:
+                file = out / "sweep" / env / f"{agent['run']}-{force:g}N.json"
+                if not _claim(file):
+                    continue
+                tmp = runs.store / "sweep-outputs" / f"{env}-{agent['run']}-{force:g}N"
+                t = time.perf_counter()
+                spec = {**SWEEP_SPEC, "force_bound": force}
+                data = evaluate_checkpoint(runs.path(agent), spec, str(tmp))
+                for name in ("config", "files"):
+                    data.pop(name, None)
+                data["wall_time_s"] = time.perf_counter() - t
+                data["agent_status"] = agent["status"]
+                _write(file, data, labels)
+                print(
+                    f"sweep {env} {agent['run']} {force:g} N: {time.perf_counter() - t:.0f} s",
+                    flush=True,
+                )
+
+
+COMMANDS: dict[str, Callable[[Runs, list[str], Path], None]] = {
+    "crosses": do_crosses,
+    "warm": do_warm,
+    "sweep": do_sweep,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("command", choices=[*COMMANDS, "report"])
+    p.add_argument("--study", default="paper-table1")
+    p.add_argument(
+        "--store",
+        default=str(ROOT.parent / "rolah-checkpoints"),
+        help="where benchmarks/restore_checkpoints.py put the checkpoints",
+    )
+    p.add_argument("--envs", default="Hopper-v5,Walker2d-v5,HalfCheetah-v5", metavar="E,...")
+    p.add_argument("--results", default=None, help="default docs/reproduction/STUDY-worst-case")
+    args = p.parse_args(argv)
+    out = Path(args.results or ROOT / "docs" / "reproduction" / f"{args.study}-worst-case")
+    if args.command == "report":
+        from benchmarks.worst_case_page import write_page
+
+        write_page(ROOT / "docs" / "reproduction" / args.study, out)
+        return 0
+    runs = Runs(Path(args.store) / args.study)
+    COMMANDS[args.command](runs, args.envs.split(","), out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""An agent's worst case: the minimum over every adversary tried against it.
+
+Entry points: `cross_herds` (the agent against every member of many runs' herds),
+`warm_attack` (attackers warm-started from trained adversaries, trained on against the
+frozen agent) and `worst_case` (the minimum over fresh attackers, warm-started ones and
+every herd member, with the adversary that reached it). See docs/evaluation.md, "The
+worst case".
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from worker.rl.checkpoint import Agent, load_agent, load_checkpoint, load_herd
+from worker.rl.config import TrainConfig
+from worker.rl.eval_spec import EvalSpec
+from worker.rl.evaluation import herd_test, renormalized
+from worker.rl.evaluator import (
+    Evaluator,
+    Normalization,
+    Progress,
+    make_normalization,
+    score_adversaries,
+    summarize,
+)
+from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
+from worker.rl.trajectories import NO_ADVERSARY
+from worker.rl.worst_adversary import StopRule, run_worst_adversary
+
+
+def foreign_herd(path: str, agent: Agent) -> tuple[list[GaussianMLPPolicy], TrainConfig]:
+    """The herd of the run at `path`, re-expressed to read `agent`'s normalized inputs."""
+    archive = load_checkpoint(path)
+    other: TrainConfig = archive["config"]
+    if other.env_id != agent.config.env_id:
+        raise ValueError(f"{path}: herd of {other.env_id}, agent of {agent.config.env_id}")
+    herd = load_herd(path)
+    src = RunningNormalizer(agent.policy.obs_dim)
+    src.load_state_dict(archive["normalizer"])
+    return [renormalized(p, src, agent.normalizer) for p in herd], other
+
+
+def _open(agent_path: str, spec: dict[str, Any]) -> tuple[Evaluator, Normalization, dict]:
+    """An evaluator of the agent and its undisturbed result (the retention's denominator)."""
+    ev = Evaluator(load_agent(agent_path), EvalSpec.from_dict(spec))
+    none = ev.episodes(np.full(ev.spec.episodes, NO_ADVERSARY))
+    norm = make_normalization(ev.spec.normalization, ev.config.env_id, float(none.mean()))
+    return ev, norm, summarize(none, norm)
+
+
+def cross_herds(agent_path: str, herd_paths: list[str], spec: dict[str, Any]) -> dict[str, Any]:
+    """The agent against every member of each run's herd (the agent's own run included if
+    listed); per herd the `herd_test` record, with `retention` = worst member's return over
+    the agent's undisturbed return."""
+    ev, norm, none = _open(agent_path, spec)
+    try:
+        herds = []
+        for path in herd_paths:
+            t = time.perf_counter()
+            if path == agent_path:
+                herd, source = load_herd(path), ev.config
+            else:
+                herd, source = foreign_herd(path, ev.agent)
+            rec = herd_test(ev, herd, source, norm)
+            rec["retention"] = rec["worst_return"] / none["mean"]
+            herds.append({**rec, "source": path, "wall_time_s": time.perf_counter() - t})
+    finally:
+        ev.close()
+    return {"checkpoint": agent_path, "none": none, "herds": herds, "spec": ev.spec.to_dict()}
+
+
+def warm_attack(
+    agent_path: str, starts: list[tuple[str, int]], spec: dict[str, Any]
+) -> dict[str, Any]:
+    """Attackers warm-started from herd members (`starts`: (checkpoint, member) pairs),
+    trained on -r against the frozen agent under the spec's stop rule (a plateau of the
+    smoothed curve, or the budget), then scored as the worst adversary is. `start_returns`
+    are the same members scored before any training."""
+    ev, norm, none = _open(agent_path, {**spec, "worst_adversary_seeds": len(starts)})
+    try:
+        policies = []
+        for path, member in starts:
+            herd = load_herd(path) if path == agent_path else foreign_herd(path, ev.agent)[0]
+            policies.append(herd[member])
+        before = score_adversaries(
+            ev, ev.pack(policies), len(policies), mode=ev.spec.adversary_action
+        )
+        t = time.perf_counter()
+        rule = StopRule.from_spec(ev.spec)
+        result = run_worst_adversary(ev, norm, Progress(1.0, None), 1.0, rule, start=policies)
+        result["wall_time_s"] = time.perf_counter() - t
+    finally:
+        ev.close()
+    result["starts"] = [{"source": p, "member": m} for p, m in starts]
+    result["start_returns"] = before["returns"]
+    result["retention"] = result["worst_return"] / none["mean"]
+    return {"checkpoint": agent_path, "none": none, "warm": result, "spec": ev.spec.to_dict()}
+
+
+def worst_case(
+    undisturbed: float,
+    fresh: dict[str, Any] | None,
+    crosses: dict[str, Any] | None,
+    warm: dict[str, Any] | None,
+    labels: dict[str, str] | None = None,
+) -> dict[str, Any]:
+    """The lowest return any adversary tried reached, and which: every fresh attacker seed
+    (an evaluation's worst_adversary), every herd member (`cross_herds`), every warm-started
+    attacker before and after its training (`warm_attack`). `labels` names checkpoints."""
+    labels = labels or {}
+    tried: list[tuple[float, str]] = []
+    if fresh is not None:
+        tried += [
+            (float(r), f"fresh attacker seed {s}")
+            for s, r in zip(fresh["seeds"], fresh["seed_returns"], strict=True)
+        ]
+    for herd in (crosses or {}).get("herds", []):
+        name = labels.get(herd["source"], herd["source"])
+        tried += [(float(r), f"{name} member {i}") for i, r in enumerate(herd["members"])]
+    if warm is not None:
+        w = warm["warm"]
+        for k, start in enumerate(w["starts"]):
+            name = f"{labels.get(start['source'], start['source'])} member {start['member']}"
+            tried.append((float(w["start_returns"][k]), name))
+            tried.append((float(w["seed_returns"][k]), f"warm-started from {name}"))
+    if not tried:
+        raise ValueError("nothing tried")
+    value, by = min(tried)
+    return {
+        "return": value,
+        "by": by,
+        "retention": value / undisturbed,
+        "undisturbed": undisturbed,
+        "n_tried": len(tried),
+    }
