@@ -8,7 +8,7 @@
       "evaluate": {EvalSpec fields},
       "cross_validation": {"methods": [...], "self": true, "evaluate": {EvalSpec fields}},
       "herd_gap_curve": {"iterations": [100, 200], "evaluate": {EvalSpec fields}},
-      "report": {"interval": "student-t"}
+      "report": {"interval": "student-t", "primary": {PrimaryEndpoints fields}}
     }
 
 `train` and `method_overrides` take the fields of `TrainConfig` (worker/rl/config.py)
@@ -22,8 +22,11 @@ path of the value at fault (`train.batch_size`, `method_overrides.rap.herd_size`
 at earlier checkpoints of every run with a herd: at each listed iteration (a multiple of
 the runs' checkpoint_interval, before their last), the agent against its own herd and a
 freshly trained worst adversary, nothing else (`herd_gap_curve.evaluate` over `evaluate`
-and GAP_DEFAULTS). Standard library and the option
-declarations only: the API process can validate a study without torch or MuJoCo.
+and GAP_DEFAULTS). `report.primary` declares the study's primary endpoints (the tests its
+verdict rests on, Holm-corrected over their family; every other test of the report is
+exploratory): it shapes the report only, never a step's config or digest. Standard
+library and the option declarations only: the API process can validate a study without
+torch or MuJoCo.
 """
 
 from __future__ import annotations
@@ -77,7 +80,15 @@ TOP_KEYS = (
 )
 CROSS_KEYS = ("methods", "self", "evaluate")
 GAP_KEYS = ("iterations", "evaluate")
-REPORT_KEYS = ("interval",)
+REPORT_KEYS = ("interval", "primary")
+PRIMARY_KEYS = ("measure", "against", "reference", "methods", "envs", "correction", "alpha")
+MEASURES = ("retention",)
+"""retention: a run's mean return under the disturbance over its own undisturbed mean."""
+AGAINST = ("worst_case", "worst_adversary", "own_herd", "random_adversary", "action_noise")
+"""worst_case: the lowest return of every adversary tried against the agent (fresh, warm-
+started and every herd member of the study); the others: that row of Table 1."""
+CORRECTIONS = ("holm-study", "holm-env")
+"""Holm over every primary endpoint of the study at once, or over each env's apart."""
 
 
 class StudyError(ValueError):
@@ -115,6 +126,37 @@ class HerdGapCurve:
 
 
 @dataclass(frozen=True)
+class PrimaryEndpoints:
+    """The study's declared primary endpoints: per env, `reference` against each of
+    `methods` on `measure` `against` a disturbance, Welch's test, Holm over the family
+    `correction` names at `alpha`. Declared before the runs it judges; the report marks
+    every other test exploratory."""
+
+    measure: str
+    against: str
+    reference: str
+    methods: tuple[str, ...]
+    envs: tuple[str, ...]
+    correction: str = "holm-study"
+    alpha: float = 0.05
+
+    def family(self) -> list[tuple[str, str]]:
+        """Every (env, method) endpoint, env by env: the order the report lists them in."""
+        return [(env, m) for env in self.envs for m in self.methods]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "measure": self.measure,
+            "against": self.against,
+            "reference": self.reference,
+            "methods": list(self.methods),
+            "envs": list(self.envs),
+            "correction": self.correction,
+            "alpha": self.alpha,
+        }
+
+
+@dataclass(frozen=True)
 class StudySpec:
     name: str
     envs: tuple[str, ...]
@@ -127,6 +169,8 @@ class StudySpec:
     interval: str = "student-t"
     description: str = ""
     herd_gap_curve: HerdGapCurve = field(default_factory=HerdGapCurve)
+    primary: PrimaryEndpoints | None = None
+    """The declared primary endpoints (report.primary); None: every test is exploratory."""
 
     # -- what the steps run -------------------------------------------------------
 
@@ -184,8 +228,14 @@ class StudySpec:
                 "iterations": list(self.herd_gap_curve.iterations),
                 "evaluate": dict(self.herd_gap_curve.evaluate),
             },
-            "report": {"interval": self.interval},
+            "report": self._report_dict(),
         }
+
+    def _report_dict(self) -> dict[str, Any]:
+        report: dict[str, Any] = {"interval": self.interval}
+        if self.primary is not None:
+            report["primary"] = self.primary.to_dict()
+        return report
 
     # -- parsing ---------------------------------------------------------------------
 
@@ -228,6 +278,7 @@ class StudySpec:
         interval = report.get("interval", "student-t")
         if interval not in INTERVALS:
             raise StudyError("report.interval", f"one of {list(INTERVALS)}, got {interval!r}")
+        primary = _primary(report, envs, methods)
         spec = cls(
             name=name,
             envs=envs,
@@ -240,6 +291,7 @@ class StudySpec:
             interval=interval,
             description=description,
             herd_gap_curve=gap_curve,
+            primary=primary,
         )
         spec.validate()
         return spec
@@ -409,3 +461,50 @@ def _gap_curve(data: dict[str, Any]) -> HerdGapCurve:
         raise StudyError("herd_gap_curve.evaluate", "must be an object")
     _fields(evaluate, "herd_gap_curve.evaluate", EvalSpec, own_herd="herd_gap_curve (always)")
     return HerdGapCurve(tuple(points), dict(evaluate))
+
+
+def _primary(
+    report: dict[str, Any], envs: tuple[str, ...], methods: tuple[str, ...]
+) -> PrimaryEndpoints | None:
+    """report.primary, validated against the study's envs and methods (None: not declared)."""
+    if "primary" not in report:
+        return None
+    section = report["primary"]
+    if not isinstance(section, dict):
+        raise StudyError("report.primary", f"must be an object, got {section!r}")
+    _known(section, PRIMARY_KEYS, "report.primary.")
+    choices = {"measure": MEASURES, "against": AGAINST, "correction": CORRECTIONS}
+    for key, allowed in choices.items():
+        if key in section and section[key] not in allowed:
+            raise StudyError(
+                f"report.primary.{key}", f"one of {list(allowed)}, got {section[key]!r}"
+            )
+    reference = section.get("reference", "rolah")
+    if reference not in methods:
+        raise StudyError("report.primary.reference", f"{reference!r} is not a study method")
+    others = section.get("methods", [m for m in methods if m != reference])
+    _subset(others, [m for m in methods if m != reference], "report.primary.methods")
+    chosen_envs = section.get("envs", list(envs))
+    _subset(chosen_envs, list(envs), "report.primary.envs")
+    alpha = section.get("alpha", 0.05)
+    if isinstance(alpha, bool) or not isinstance(alpha, int | float) or not 0.0 < alpha < 1.0:
+        raise StudyError("report.primary.alpha", f"a number in (0, 1), got {alpha!r}")
+    return PrimaryEndpoints(
+        measure=section.get("measure", "retention"),
+        against=section.get("against", "worst_case"),
+        reference=reference,
+        methods=tuple(others),
+        envs=tuple(chosen_envs),
+        correction=section.get("correction", "holm-study"),
+        alpha=float(alpha),
+    )
+
+
+def _subset(value: Any, allowed: list[str], path: str) -> None:
+    if not isinstance(value, list) or not value:
+        raise StudyError(path, f"must be a non-empty list, got {value!r}")
+    for i, item in enumerate(value):
+        if item not in allowed:
+            raise StudyError(f"{path}[{i}]", f"{item!r} is not one of {allowed}")
+        if item in value[:i]:
+            raise StudyError(f"{path}[{i}]", f"{item!r} given twice")
