@@ -3,12 +3,14 @@
 Entry points: `cross_herds` (the agent against every member of many runs' herds),
 `warm_attack` (attackers warm-started from trained adversaries, trained on against the
 frozen agent) and `worst_case` (the minimum over fresh attackers, warm-started ones and
-every herd member, with the adversary that reached it). See docs/evaluation.md, "The
+every herd member, with the adversary that reached it); `chosen_force`: where a
+retention(F) curve reaches a share. See docs/evaluation.md, "The
 worst case".
 """
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -27,6 +29,7 @@ from worker.rl.evaluator import (
     summarize,
 )
 from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
+from worker.rl.stats import Interval
 from worker.rl.trajectories import NO_ADVERSARY
 from worker.rl.worst_adversary import StopRule, run_worst_adversary
 
@@ -43,19 +46,22 @@ def foreign_herd(path: str, agent: Agent) -> tuple[list[GaussianMLPPolicy], Trai
     return [renormalized(p, src, agent.normalizer) for p in herd], other
 
 
-def _open(agent_path: str, spec: dict[str, Any]) -> tuple[Evaluator, Normalization, dict]:
+def _open(
+    agent_path: str, spec: dict[str, Any]
+) -> tuple[Evaluator, Agent, Normalization, dict[str, Any]]:
     """An evaluator of the agent and its undisturbed result (the retention's denominator)."""
-    ev = Evaluator(load_agent(agent_path), EvalSpec.from_dict(spec))
+    agent = load_agent(agent_path)
+    ev = Evaluator(agent, EvalSpec.from_dict(spec))
     none = ev.episodes(np.full(ev.spec.episodes, NO_ADVERSARY))
     norm = make_normalization(ev.spec.normalization, ev.config.env_id, float(none.mean()))
-    return ev, norm, summarize(none, norm)
+    return ev, agent, norm, summarize(none, norm)
 
 
 def cross_herds(agent_path: str, herd_paths: list[str], spec: dict[str, Any]) -> dict[str, Any]:
     """The agent against every member of each run's herd (the agent's own run included if
     listed); per herd the `herd_test` record, with `retention` = worst member's return over
     the agent's undisturbed return."""
-    ev, norm, none = _open(agent_path, spec)
+    ev, agent, norm, none = _open(agent_path, spec)
     try:
         herds = []
         for path in herd_paths:
@@ -63,7 +69,7 @@ def cross_herds(agent_path: str, herd_paths: list[str], spec: dict[str, Any]) ->
             if path == agent_path:
                 herd, source = load_herd(path), ev.config
             else:
-                herd, source = foreign_herd(path, ev.agent)
+                herd, source = foreign_herd(path, agent)
             rec = herd_test(ev, herd, source, norm)
             rec["retention"] = rec["worst_return"] / none["mean"]
             herds.append({**rec, "source": path, "wall_time_s": time.perf_counter() - t})
@@ -79,11 +85,11 @@ def warm_attack(
     trained on -r against the frozen agent under the spec's stop rule (a plateau of the
     smoothed curve, or the budget), then scored as the worst adversary is. `start_returns`
     are the same members scored before any training."""
-    ev, norm, none = _open(agent_path, {**spec, "worst_adversary_seeds": len(starts)})
+    ev, agent, norm, none = _open(agent_path, {**spec, "worst_adversary_seeds": len(starts)})
     try:
         policies = []
         for path, member in starts:
-            herd = load_herd(path) if path == agent_path else foreign_herd(path, ev.agent)[0]
+            herd = load_herd(path) if path == agent_path else foreign_herd(path, agent)[0]
             policies.append(herd[member])
         before = score_adversaries(
             ev, ev.pack(policies), len(policies), mode=ev.spec.adversary_action
@@ -135,4 +141,34 @@ def worst_case(
         "retention": value / undisturbed,
         "undisturbed": undisturbed,
         "n_tried": len(tried),
+    }
+
+
+def crossing(forces: list[float], values: list[float], target: float) -> float | None:
+    """The force (log-linear interpolation) where `values` first falls to `target`; None if
+    it never does within the sweep, 0.0 if it is already below at the first force."""
+    if values[0] <= target:
+        return 0.0
+    for (f0, v0), (f1, v1) in zip(
+        zip(forces, values, strict=True), zip(forces[1:], values[1:], strict=True), strict=False
+    ):
+        if v1 <= target < v0:
+            x = (v0 - target) / (v0 - v1)
+            return float(math.exp(math.log(f0) + x * (math.log(f1) - math.log(f0))))
+    return None
+
+
+def chosen_force(forces: list[float], intervals: list[Interval], target: float) -> dict[str, Any]:
+    """The force where the mean retention over seeds falls to `target`, and where the
+    interval's bands do: the lower band reaches it first (the force's low end), the upper
+    last (its high end). None: not within the forces tried; 0.0: already at the first."""
+    out = {"force": crossing(forces, [i.mean for i in intervals], target)}
+    if any(i.lower is None or i.upper is None for i in intervals):
+        return {**out, "lower": None, "upper": None}
+    lower = [float(i.lower) for i in intervals if i.lower is not None]
+    upper = [float(i.upper) for i in intervals if i.upper is not None]
+    return {
+        **out,
+        "lower": crossing(forces, lower, target),
+        "upper": crossing(forces, upper, target),
     }

@@ -1,0 +1,349 @@
+"""docs/reproduction/worst-case.md and worst-case.json from benchmarks/worst_case.py's files.
+
+`write_page(export, results)` reads the study's export (its Table 1 evaluations: the fresh
+attackers) and results/{restored.json, crosses/, warm/, sweep/}, and writes
+results/worst-case.json (each agent's worst case, for the reproduction page's primary
+endpoints), results/*.png and docs/reproduction/worst-case.md. Deterministic: the same
+files give the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worker.rl.stats import mean_interval
+from worker.rl.worst_case import chosen_force
+
+ROOT = Path(__file__).resolve().parent.parent
+PAGE = ROOT / "docs" / "reproduction" / "worst-case.md"
+ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
+METHODS = ("none", "rarl", "rap", "rolah", "rolah-all")
+NAMES = {
+    "none": "baseline",
+    "rarl": "RARL",
+    "rap": "RAP",
+    "rolah": "ROLAH",
+    "rolah-all": "ROLAH-all",
+}
+PAPER_BASELINE_RETENTION = {"Hopper-v5": 0.54, "Walker2d-v5": 0.42, "HalfCheetah-v5": 0.21}
+"""The paper's Table 1: the baseline's worst-adversary return over its undisturbed one."""
+
+
+def _load(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _run_key(run: str) -> tuple[int, int, str]:
+    base = run.removesuffix(".replacement")
+    method, seed = base.rsplit("-seed", 1)
+    return METHODS.index(method), int(seed), run
+
+
+def _label(run: str) -> str:
+    base = run.removesuffix(".replacement")
+    method, seed = base.rsplit("-seed", 1)
+    mark = " (retrained)" if run.endswith(".replacement") else ""
+    return f"{NAMES[method]} {seed}{mark}"
+
+
+def _short(source: str) -> str:
+    return _label(source.split("/", 1)[1])
+
+
+class Data:
+    """Every file the page reads, per env and run."""
+
+    def __init__(self, export: Path, results: Path) -> None:
+        self.export, self.results = export, results
+        self.restored = json.loads((results / "restored.json").read_text())
+        self.crosses = self._kind("crosses")
+        self.warm = self._kind("warm")
+        self.sweep: dict[str, dict[str, dict[float, dict[str, Any]]]] = {}
+        for file in sorted((results / "sweep").glob("*/*N.json")):
+            run, force = file.stem.rsplit("-", 1)
+            env = file.parent.name
+            self.sweep.setdefault(env, {}).setdefault(run, {})[float(force[:-1])] = json.loads(
+                file.read_text()
+            )
+
+    def _kind(self, kind: str) -> dict[str, dict[str, dict[str, Any]]]:
+        out: dict[str, dict[str, dict[str, Any]]] = {}
+        for file in sorted((self.results / kind).glob("*/*.json")):
+            out.setdefault(file.parent.name, {})[file.stem] = json.loads(file.read_text())
+        return out
+
+    def fresh(self, env: str, run: str) -> dict[str, Any] | None:
+        """Table 1's fresh attackers against this agent (none for a retrained agent)."""
+        res = _load(self.export / "evaluations" / env / run / "results.json")
+        return None if res is None else res["disturbances"].get("worst_adversary")
+
+    def agents(self, env: str) -> list[str]:
+        return sorted(self.crosses.get(env, {}), key=_run_key)
+
+
+def agent_worst_case(data: Data, env: str, run: str) -> dict[str, Any]:
+    """The lowest return any adversary tried reached against the agent, and which."""
+    from worker.rl.worst_case import worst_case
+
+    crosses = data.crosses[env][run]
+    warm = data.warm.get(env, {}).get(run)
+    undisturbed = float(crosses["none"]["mean"])
+    labels = {h["source"]: _short(h["source"]) for h in crosses["herds"]}
+    w = worst_case(undisturbed, data.fresh(env, run), crosses, warm, labels)
+    method, seed = run.removesuffix(".replacement").rsplit("-seed", 1)
+    herd_min = min(min(h["members"]) for h in crosses["herds"])
+    return {
+        "env_id": env,
+        "method": method,
+        "seed": int(seed),
+        "run": run,
+        "agent_status": crosses["agent_status"],
+        "undisturbed": undisturbed,
+        "worst_return": w["return"],
+        "retention": w["retention"],
+        "by": w["by"],
+        "n_tried": w["n_tried"],
+        "lowest_herd_return": herd_min,
+        "complete": warm is not None,
+    }
+
+
+def _fmt(x: float | None, digits: int = 2) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def cross_matrix(data: Data, env: str) -> list[str]:
+    """Rows: agents; columns: herds; cells: retention against the herd's worst member."""
+    agents = data.agents(env)
+    if not agents:
+        return ["No crosses yet.", ""]
+    herds = [h["source"] for h in data.crosses[env][agents[0]]["herds"]]
+    head = ["agent \\ herd", *[_short(h) for h in herds]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for run in agents:
+        by = {h["source"]: h for h in data.crosses[env][run]["herds"]}
+        cells = []
+        for h in herds:
+            cell = _fmt(by[h]["retention"]) if h in by else "-"
+            cells.append(f"**{cell}**" if h.endswith("/" + run) else cell)
+        lines.append(f"| {_label(run)} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def _flatness(warm: dict[str, Any]) -> tuple[float, list[str]]:
+    """The largest relative fall of a warm attacker's smoothed curve over its last
+    `patience` iterations (0: flat at its stop), and each attacker's stop reason."""
+    w = warm["warm"]
+    patience = int(w["stop_rule"]["patience"])
+    falls = []
+    for curve in w["smoothed_curves"]:
+        c = np.asarray(curve)
+        if c.size > patience:
+            falls.append(float((c[-1 - patience] - c[-1]) / max(abs(c[0]), 1e-9)))
+    return (max(falls) if falls else float("nan")), list(w["stopped"])
+
+
+def worst_case_table(data: Data, env: str, cases: list[dict[str, Any]]) -> list[str]:
+    head = [
+        "agent",
+        "undisturbed (normalized)",
+        "fresh attackers (Table 1)",
+        "lowest herd member",
+        "warm-started attackers",
+        "worst case",
+        "reached by",
+        "warm: iterations, stop, fall over the last patience",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for case in cases:
+        run = case["run"]
+        crosses = data.crosses[env][run]
+        u = case["undisturbed"]
+        fresh = data.fresh(env, run)
+        fresh_r = None if fresh is None else fresh["worst_return"] / u
+        warm = data.warm.get(env, {}).get(run)
+        warm_r, note = None, "pending"
+        if warm is not None:
+            warm_r = warm["warm"]["worst_return"] / u
+            fall, stops = _flatness(warm)
+            its = "/".join(str(i) for i in warm["warm"]["iterations"])
+            note = f"{its}, {'/'.join(stops)}, {fall * 100:.1f} %"
+        lines.append(
+            f"| {_label(run)} | {_fmt(crosses['none']['normalized_mean'])} | "
+            f"{_fmt(fresh_r, 3)} | {_fmt(case['lowest_herd_return'] / u, 3)} | "
+            f"{_fmt(warm_r, 3)} | **{_fmt(case['retention'], 3)}** | {case['by']} | {note} |"
+        )
+    return [*lines, ""]
+
+
+def sweep_curve(data: Data, env: str) -> dict[float, dict[str, Any]]:
+    """Per force: the baseline's retention against its strongest fresh attacker (and the
+    random adversary), per seed, with the mean and Student t interval over seeds."""
+    out: dict[float, dict[str, Any]] = {}
+    for run, by_force in sorted(data.sweep.get(env, {}).items(), key=lambda kv: _run_key(kv[0])):
+        for force, res in by_force.items():
+            d = res["disturbances"]
+            u = d["none"]["mean"]
+            row = out.setdefault(force, {"worst": [], "random": [], "runs": []})
+            row["worst"].append(d["worst_adversary"]["worst_return"] / u)
+            row["random"].append(d["random_adversary"]["mean"] / u)
+            row["runs"].append(run)
+    for row in out.values():
+        row["interval"] = mean_interval(row["worst"])
+        row["random_interval"] = mean_interval(row["random"])
+    return dict(sorted(out.items()))
+
+
+def _force_text(f: float | None, forces: list[float]) -> str:
+    if f is None:
+        return f"> {forces[-1]:g} N"
+    if f == 0.0:
+        return f"<= {forces[0]:g} N"
+    return f"{f:.1f} N"
+
+
+def sweep_table(data: Data, env: str) -> list[str]:
+    curve = sweep_curve(data, env)
+    if not curve:
+        return ["No sweep yet.", ""]
+    head = [
+        "force per axis",
+        "n",
+        "worst fresh attacker: retention [95 % CI]",
+        "per seed",
+        "random adversary: retention",
+        "attacker iterations (stop)",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for force, row in curve.items():
+        iv = row["interval"]
+        ci = "" if iv.lower is None else f" [{iv.lower:.3f}, {iv.upper:.3f}]"
+        its = []
+        for run in row["runs"]:
+            w = data.sweep[env][run][force]["disturbances"]["worst_adversary"]
+            its.append(
+                "/".join(f"{i}{s[0]}" for i, s in zip(w["iterations"], w["stopped"], strict=True))
+            )
+        lines.append(
+            f"| {force:g} N | {iv.n} | {iv.mean:.3f}{ci} | "
+            + ", ".join(f"{v:.3f}" for v in row["worst"])
+            + f" | {row['random_interval'].mean:.3f} | {'; '.join(its)} |"
+        )
+    target = PAPER_BASELINE_RETENTION[env]
+    forces = list(curve)
+    pick = chosen_force(forces, [curve[f]["interval"] for f in forces], target)
+    if pick["lower"] is None:
+        band = "no interval (one seed)"
+    else:
+        lo, hi = _force_text(pick["lower"], forces), _force_text(pick["upper"], forces)
+        band = f"95 % band {lo} to {hi}"
+    lines += [
+        "",
+        f"The paper's baseline keeps {target:.2f} of its return against its worst adversary; "
+        f"ours keeps that share at **{_force_text(pick['force'], forces)}** per axis "
+        f"(mean over seeds, log-linear between the forces tried; {band}).",
+        "",
+    ]
+    return lines
+
+
+def figures(data: Data, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
+    for ax, env in zip(axes, ENVS, strict=True):
+        curve = sweep_curve(data, env)
+        if curve:
+            f = list(curve)
+            iv = [curve[x]["interval"] for x in f]
+            ax.plot(f, [i.mean for i in iv], "o-", label="worst fresh attacker")
+            if all(i.lower is not None for i in iv):
+                ax.fill_between(f, [i.lower for i in iv], [i.upper for i in iv], alpha=0.2)
+            ax.plot(f, [curve[x]["random_interval"].mean for x in f], "s--", label="random")
+        ax.axhline(
+            PAPER_BASELINE_RETENTION[env], color="k", lw=0.8, ls=":", label="paper's baseline share"
+        )
+        ax.set_xscale("log")
+        ax.set_title(env)
+        ax.set_xlabel("force bound per axis (N)")
+        ax.set_ylim(0, 1.15)
+    axes[0].set_ylabel("retention (baseline)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "force-sweep.png", dpi=90, metadata={"Software": None})
+    plt.close(fig)
+    files.append("force-sweep.png")
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
+    for ax, env in zip(axes, ENVS, strict=True):
+        for run in sorted(data.warm.get(env, {}), key=_run_key):
+            w = data.warm[env][run]
+            u = w["none"]["mean"]
+            for curve in w["warm"]["smoothed_curves"]:
+                ax.plot(np.asarray(curve) / u, lw=0.7, color=f"C{_run_key(run)[0]}")
+        ax.set_title(env)
+        ax.set_xlabel("attacker iteration")
+    axes[0].set_ylabel("agent's return / undisturbed (smoothed R-hat)")
+    fig.tight_layout()
+    fig.savefig(out / "warm-attackers.png", dpi=90, metadata={"Software": None})
+    plt.close(fig)
+    return [*files, "warm-attackers.png"]
+
+
+def restored_table(data: Data) -> list[str]:
+    lines = ["| env | run | status | in the history |", "|---|---|---|---|"]
+    for r in sorted(data.restored, key=lambda r: (ENVS.index(r["env_id"]), _run_key(r["run"]))):
+        where = r["commit"][:10] if "commit" in r else "-"
+        lines.append(f"| {r['env_id']} | {r['run']} | {r['status']} | {where} |")
+    return [*lines, ""]
+
+
+INTRO = (Path(__file__).parent / "worst_case_intro.md").read_text()
+
+
+def write_page(export: Path, results: Path, page: Path = PAGE) -> list[dict[str, Any]]:
+    data = Data(export, results)
+    out = [INTRO, "## Restored checkpoints", "", *restored_table(data)]
+    cases: list[dict[str, Any]] = []
+    for env in ENVS:
+        env_cases = [agent_worst_case(data, env, run) for run in data.agents(env)]
+        cases += env_cases
+        out += [
+            f"## {env}",
+            "",
+            "### Every agent against every herd",
+            "",
+            "Retention against each herd's strongest member (its own run's herd in bold). "
+            "Rows: agents; columns: herds.",
+            "",
+            *cross_matrix(data, env),
+            "### The worst case of each agent",
+            "",
+            *worst_case_table(data, env, env_cases),
+        ]
+        held = sum(c["worst_return"] <= c["lowest_herd_return"] for c in env_cases)
+        out += [
+            f"The worst case is at most the lowest return any herd reached for {held} of "
+            f"{len(env_cases)} agents (by construction: the herds are among what is tried).",
+            "",
+        ]
+        out += [
+            "### How strong the push must be: the baseline's retention(F)",
+            "",
+            *sweep_table(data, env),
+        ]
+    files = figures(data, results) if data.sweep or data.warm else []
+    for f in files:
+        out += [f"![{f}](paper-table1-worst-case/{f})", ""]
+    page.write_text("\n".join(out).rstrip() + "\n")
+    doc = {"format": "rolah-worst-case", "version": 1, "agents": cases}
+    (results / "worst-case.json").write_text(json.dumps(doc, indent=1) + "\n")
+    return cases
