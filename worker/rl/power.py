@@ -18,16 +18,23 @@ t over n pairs (`paired`: the held-out herds test, worker/rl/study/heldout.py) i
 one-sample test of the per-seed differences, whose spread sd_d gives df = n - 1 and
 lam = delta / (sd_d / sqrt(n)) in the same integral. Tests:
 tests/unit/test_power.py (the level at delta = 0, a textbook value, Monte Carlo).
+
+`simulated_power` sizes the rule a report actually decides by instead: Welch's test per
+comparison and Holm over the declared family (a study's primary endpoints), simulated
+with normal per-seed values at each side's own spread, the reference method's draw
+shared by the comparisons of one env (tests/unit/test_power_simulation.py).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
-from worker.rl.stats import ALPHA, t_quantile
+from worker.rl.stats import ALPHA, t_quantile, t_two_sided_p_many
 
 POWER = 0.8
 """The conventional power a planned comparison is sized for."""
@@ -114,3 +121,112 @@ def detectable_difference(
         else:
             hi = mid
     return hi
+
+
+# -- the decision rule, simulated ------------------------------------------------------
+
+SIM_SEED = 0
+SIM_RUNS = 4000
+"""Simulated studies per seed count: a power near 0.8 to about +-0.012 (two standard
+errors, sqrt(0.8 * 0.2 / 4000)), in a few seconds for a family of twelve."""
+SIM_SEEDS = tuple(range(2, 21))
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """One comparison of a family: `reference` minus `method` in `group` (an env: its
+    endpoints share the reference method's seeds), a true difference `effect` (0: none
+    given, the comparison is a null one in the family) and each side's spread over seeds."""
+
+    group: str
+    method: str
+    effect: float
+    sd_reference: float
+    sd_method: float
+
+
+def _welch_p(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Welch's two-sided p and the difference of the means, per row of (runs, n) samples."""
+    n_a, n_b = a.shape[1], b.shape[1]
+    va, vb = a.var(axis=1, ddof=1) / n_a, b.var(axis=1, ddof=1) / n_b
+    diff = a.mean(axis=1) - b.mean(axis=1)
+    df = (va + vb) ** 2 / (va * va / (n_a - 1) + vb * vb / (n_b - 1))
+    return t_two_sided_p_many(diff / np.sqrt(va + vb), df), diff
+
+
+def holm_rejects(p: np.ndarray, alpha: float = ALPHA) -> np.ndarray:
+    """Holm's step-down over each row of a (runs, K) array of p-values: which tests it
+    rejects at family-wise level alpha (stats.holm's p_adj <= alpha, row by row)."""
+    k = p.shape[1]
+    order = np.argsort(p, axis=1, kind="stable")
+    ranked = np.take_along_axis(p, order, axis=1) <= alpha / (k - np.arange(k))
+    out = np.empty_like(ranked)
+    np.put_along_axis(out, order, np.cumprod(ranked, axis=1).astype(bool), axis=1)
+    return out
+
+
+def _families(endpoints: Sequence[Endpoint], correction: str) -> list[list[int]]:
+    if correction == "holm-study":
+        return [list(range(len(endpoints)))]
+    if correction != "holm-env":
+        raise ValueError(f"correction must be 'holm-study' or 'holm-env', got {correction!r}")
+    groups = dict.fromkeys(e.group for e in endpoints)
+    return [[i for i, e in enumerate(endpoints) if e.group == g] for g in groups]
+
+
+def simulate_rule(
+    endpoints: Sequence[Endpoint],
+    n: int,
+    alpha: float = ALPHA,
+    correction: str = "holm-study",
+    runs: int = SIM_RUNS,
+    seed: int = SIM_SEED,
+) -> list[float]:
+    """The chance of each endpoint being found with n seeds a side: normal per-seed values
+    at the endpoints' spreads and true differences, one draw of the reference method per
+    group shared by its endpoints (as in the study), Welch's test per endpoint, Holm over
+    each family (`correction`), found = rejected with the true difference's sign (a null
+    endpoint: rejected either way). Deterministic: numpy's default_rng([seed, n])."""
+    if n < 2:
+        raise ValueError(f"simulate_rule needs n >= 2 seeds a side, got {n}")
+    rng = np.random.default_rng([seed, n])
+    reference = {
+        g: rng.standard_normal((runs, n)) for g in dict.fromkeys(e.group for e in endpoints)
+    }
+    p = np.empty((runs, len(endpoints)))
+    sign = np.empty_like(p)
+    for i, e in enumerate(endpoints):
+        a = reference[e.group] * e.sd_reference
+        b = rng.standard_normal((runs, n)) * e.sd_method - e.effect
+        p[:, i], diff = _welch_p(a, b)
+        sign[:, i] = np.sign(diff) == np.sign(e.effect) if e.effect else 1.0
+    found = np.zeros_like(p, dtype=bool)
+    for family in _families(endpoints, correction):
+        found[:, family] = holm_rejects(p[:, family], alpha)
+    return [float(v) for v in (found & (sign > 0)).mean(axis=0)]
+
+
+@dataclass(frozen=True)
+class SimulatedPower:
+    seeds: tuple[int, ...]
+    power: list[list[float]]
+    """power[i][j]: endpoint i found with seeds[j] seeds a side."""
+    needed: list[int | None]
+    """Per endpoint, the fewest of `seeds` whose power reaches POWER (None: none does)."""
+
+
+def simulated_power(
+    endpoints: Sequence[Endpoint],
+    alpha: float = ALPHA,
+    correction: str = "holm-study",
+    seeds: Sequence[int] = SIM_SEEDS,
+    runs: int = SIM_RUNS,
+    seed: int = SIM_SEED,
+) -> SimulatedPower:
+    """simulate_rule at every seed count of `seeds`, and the fewest that reach POWER."""
+    by_n = [simulate_rule(endpoints, n, alpha, correction, runs, seed) for n in seeds]
+    power = [[by_n[j][i] for j in range(len(seeds))] for i in range(len(endpoints))]
+    needed = [
+        next((n for n, p in zip(seeds, row, strict=True) if p >= POWER), None) for row in power
+    ]
+    return SimulatedPower(tuple(seeds), power, needed)

@@ -10,6 +10,7 @@ Lentz), so non-integer degrees of freedom (Welch-Satterthwaite) work too:
 - `mean_interval`: mean and a confidence interval over seeds, by Student's t
   (default) or, for n >= 5, a percentile bootstrap with a fixed seed; the
   result says which was used.
+- `t_two_sided_p_many`: Student's two-sided p elementwise over arrays (simulations).
 - `welch_test`: Welch's two-sample t test (unequal variances), two-sided, with
   the matching confidence interval of the difference of the means.
 - `stratified_welch`: the mean over strata (envs) of each stratum's difference of
@@ -115,6 +116,58 @@ def t_two_sided_p(t: float, df: float) -> float:
         return 0.0
     t2 = t * t
     return _betainc(df / 2.0, 0.5, df / (df + t2), t2 / (df + t2))
+
+
+def _beta_cf_many(a: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """_beta_cf elementwise over arrays: every element iterates until all have converged
+    (a converged element's factor stays 1 to within _EPS, so iterating on changes nothing)."""
+    qab, qap, qam = a + b, a + 1.0, a - 1.0
+
+    def guard(v: np.ndarray) -> np.ndarray:
+        return np.where(np.abs(v) > _TINY, v, _TINY)
+
+    c = np.ones_like(x)
+    d = 1.0 / guard(1.0 - qab * x / qap)
+    h = d.copy()
+    for m in range(1, _MAX_ITER + 1):
+        m2 = 2 * m
+        for aa in (
+            m * (b - m) * x / ((qam + m2) * (a + m2)),
+            -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2)),
+        ):
+            d = 1.0 / guard(1.0 + aa * d)
+            c = guard(1.0 + aa / c)
+            h *= d * c
+        if np.all(np.abs(d * c - 1.0) < _EPS):
+            return h
+    raise ArithmeticError("incomplete beta: no convergence for some elements")
+
+
+_lgamma = np.frompyfunc(math.lgamma, 1, 1)
+
+
+def t_two_sided_p_many(t: np.ndarray, df: np.ndarray) -> np.ndarray:
+    """t_two_sided_p elementwise over arrays of t and df (finite t, df > 0): the same
+    incomplete beta I_{df / (df + t^2)}(df / 2, 1 / 2), for simulations of many tests."""
+    t2 = np.square(np.asarray(t, dtype=np.float64))
+    df = np.broadcast_to(np.asarray(df, dtype=np.float64), t2.shape)
+    if not np.all(df > 0) or not np.all(np.isfinite(t2)):
+        raise ValueError("t_two_sided_p_many needs finite t and positive df")
+    x, y = df / (df + t2), t2 / (df + t2)
+    a, b = df / 2.0, np.full_like(df, 0.5)
+    with np.errstate(divide="ignore"):
+        log_front = (
+            _lgamma(a + b).astype(np.float64)
+            - _lgamma(a).astype(np.float64)
+            - math.lgamma(0.5)
+            + a * np.log(x)
+            + b * np.log(y)
+        )
+    front = np.exp(log_front)
+    direct = x < (a + 1.0) / (a + b + 2.0)
+    cf = _beta_cf_many(np.where(direct, a, b), np.where(direct, b, a), np.where(direct, x, y))
+    p = np.where(direct, front * cf / a, 1.0 - front * cf / b)
+    return np.asarray(np.clip(p, 0.0, 1.0))
 
 
 def t_cdf(t: float, df: float) -> float:
