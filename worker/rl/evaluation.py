@@ -309,6 +309,7 @@ def run_all(
         grid = run_grid(ev, s.grid, norm)
         timing["grid"] = time.perf_counter() - t
         progress.report("grid done", units["grid"])
+    add_retention(disturbances)
     gap = herd_gap(disturbances.get("own_herd"), disturbances.get("worst_adversary"), norm)
     return {
         "normalization": norm.to_dict(),
@@ -317,6 +318,21 @@ def run_all(
         "grid": grid,
         "timing_s": timing,
     }
+
+
+def add_retention(disturbances: dict[str, Any]) -> None:
+    """Each disturbance record's `retention`: its mean return over the same evaluation's
+    undisturbed mean (scale-free, so any normalization's results compare); a herd test's is
+    its worst member's, the worst adversary's that of its mean over adversary seeds (and
+    `worst_retention`, of its lowest seed). None where the undisturbed mean is not positive."""
+    undisturbed = float(disturbances["none"]["mean"])
+    for name, record in disturbances.items():
+        if name == "none":
+            continue
+        record["retention"] = record["mean"] / undisturbed if undisturbed > 0 else None
+        if name == "worst_adversary" and record.get("worst_return") is not None:
+            worst = record["worst_return"] / undisturbed if undisturbed > 0 else None
+            record["worst_retention"] = worst
 
 
 def _identity(path: str, agent: Agent | OutsideAgent) -> dict[str, Any]:

@@ -65,6 +65,10 @@ GRID_ROWS = {
 """A run's grid summarized as one value per run (of its normalized cells; of its raw cells
 beside where the grid has them), so a grid row is a Table 1 row like a disturbance's."""
 ROW_ORDER = (*ROW_LABELS, *GRID_ROWS)
+RETENTION_DEFINITION = (
+    "retention = the run's mean return under the disturbance / the same evaluation's "
+    "undisturbed mean return (scale-free: no reference score enters)"
+)
 DIAGNOSTICS = ("spread", "near_min", "rank_correlation", "same_worst_k")
 """The herd diagnostics the report reads from metrics.jsonl (worker/rl/herd.py,
 herd_diagnostics); the figure plots the first three over training."""
@@ -250,12 +254,38 @@ def seed_cell(
     return cell
 
 
+def retention_of(r: dict[str, Any], row: str) -> float | None:
+    """A run's retention on a row: the row's mean return over the same evaluation's
+    undisturbed mean (its record's `retention` where the evaluation stored one; a grid row:
+    the summary of its raw cells); None for the undisturbed row itself, without a raw
+    return, or without a positive undisturbed mean."""
+    if row == "none":
+        return None
+    entry = _entry(r, row)
+    if entry.get("retention") is not None:
+        return float(entry["retention"])
+    undisturbed = (r["disturbances"].get("none") or {}).get("mean")
+    if entry.get("mean") is None or undisturbed is None or not undisturbed > 0:
+        return None
+    return float(entry["mean"]) / float(undisturbed)
+
+
+def _retention_cell(runs: list[dict[str, Any]], row: str, interval: str) -> dict[str, Any] | None:
+    values = [retention_of(r, row) for r in runs]
+    if not values or any(v is None for v in values):
+        return None
+    cell = seed_cell([float(v) for v in values if v is not None], interval=interval)
+    cell["definition"] = RETENTION_DEFINITION
+    return cell
+
+
 def table_cell(
     runs: list[dict[str, Any]], row: str, interval: str = "student-t"
 ) -> dict[str, Any] | None:
-    """One cell over runs (seeds): see seed_cell; None where no run has a normalized value."""
-    entries = [_entry(r, row) for r in runs if row in row_keys(r)]
-    entries = [e for e in entries if e["normalized_mean"] is not None]
+    """One cell over runs (seeds): see seed_cell; None where no run has a normalized value.
+    Its `retention` (where every run has one): seed_cell of the runs' retentions."""
+    runs = [r for r in runs if row in row_keys(r) and _entry(r, row)["normalized_mean"] is not None]
+    entries = [_entry(r, row) for r in runs]
     if not entries:
         return None
     raw = [e["mean"] for e in entries]
@@ -270,6 +300,9 @@ def table_cell(
         if spread is not None:  # a grid row has no spread within its one run
             cell["within_run_std"] = float(spread)
         cell["std_over"] = entries[0].get("std_over", "episodes")
+    retention = _retention_cell(runs, row, interval)
+    if retention is not None:
+        cell["retention"] = retention
     return cell
 
 
@@ -306,14 +339,42 @@ def _fmt(cell: dict[str, Any] | None) -> str:
     return f"{cell['mean']:.3f} [{cell['lower']:.3f}, {cell['upper']:.3f}] (n={cell['n']}){raw}"
 
 
+def _fmt_retention(cell: dict[str, Any] | None) -> str:
+    kept = (cell or {}).get("retention")
+    if kept is None:
+        return "-"
+    if kept["lower"] is None:
+        return f"{kept['mean']:.3f} (n={kept['n']}) †"
+    return f"{kept['mean']:.3f} [{kept['lower']:.3f}, {kept['upper']:.3f}] (n={kept['n']})"
+
+
 def table_markdown(table: dict[str, Any]) -> str:
+    """The table, each row with a retention row after it where a cell has a retention."""
     head = "| Env (disturbance) | " + " | ".join(table["labels"]) + " |"
     lines = [head, "|" + "---|" * (len(table["columns"]) + 1)]
     for row in table["rows"]:
         env = row["env_id"].removesuffix("-v5")
         cells = " | ".join(_fmt(row["cells"][c]) for c in table["columns"])
         lines.append(f"| {env} ({row['label']}) | {cells} |")
+        if any((c or {}).get("retention") for c in row["cells"].values()):
+            kept = " | ".join(_fmt_retention(row["cells"][c]) for c in table["columns"])
+            lines.append(f"| {env} ({row['label']}: retention) | {kept} |")
     return "\n".join(lines)
+
+
+def build_retention_comparisons(
+    table: dict[str, Any], reference: str = REFERENCE_METHOD
+) -> dict[str, Any]:
+    """ROLAH against every other column on each row's retention (build_comparisons on the
+    cells' `retention`), Holm over every retention test of one env: a family of its own."""
+    rows = [
+        {**r, "cells": {c: (cell or {}).get("retention") for c, cell in r["cells"].items()}}
+        for r in table["rows"]
+    ]
+    out = build_comparisons({**table, "rows": rows}, reference)
+    out["difference"] = f"{reference} minus the other method (retention)"
+    out["correction"] = "Holm-Bonferroni over every retention test of one env (exploratory)"
+    return out
 
 
 def build_comparisons(table: dict[str, Any], reference: str = REFERENCE_METHOD) -> dict[str, Any]:
@@ -358,6 +419,20 @@ def comparisons_markdown(comparisons: dict[str, Any]) -> list[str]:
             diff += f" [{c['diff_lower']:+.3f}, {c['diff_upper']:+.3f}]"
         lines.append(f"- {env}, {c['row_label']}: {ref} minus {other} {diff} ({test}{c['label']})")
     return lines
+
+
+def retention_markdown(retention: dict[str, Any]) -> str:
+    """report.md's section on the retention tests (build_retention_comparisons)."""
+    lines = [
+        "## Comparisons on retention (exploratory)",
+        "",
+        f"{RETENTION_DEFINITION.capitalize()}. ROLAH minus the other method's mean "
+        "retention, Welch's test per env and disturbance, Holm over the env's retention "
+        "tests; the study's primary endpoints, where it declares them, are reported apart.",
+        "",
+        *comparisons_markdown(retention),
+    ]
+    return "\n".join(lines) + "\n\n"
 
 
 def across_envs_markdown(across: dict[str, Any]) -> str:
@@ -715,6 +790,7 @@ def build_report(
     os.makedirs(out_dir, exist_ok=True)
     table = build_table(results, interval)
     comparisons = build_comparisons(table)
+    retention = build_retention_comparisons(table)
     across = build_across_envs(table, REFERENCE_METHOD)
     gap = build_herd_gap(results, interval)
     diagnostics = build_herd_diagnostics(results, interval)
@@ -735,6 +811,7 @@ def build_report(
         learning_curves_figure(curves, os.path.join(out_dir, "learning_curves.png"))
         figures.append("learning_curves.png")
     md = _markdown(results, table, comparisons, gap, diagnostics, figures, out_dir, command)
+    md = md.replace("\n## Herd gap", "\n" + retention_markdown(retention) + "## Herd gap", 1)
     if across is not None:
         md = md.replace("\n## Herd gap", "\n" + across_envs_markdown(across) + "## Herd gap", 1)
     md = md.replace("\n## Runs\n", "\n" + "\n".join(_curves_markdown(curves)) + "## Runs\n", 1)
@@ -746,6 +823,7 @@ def build_report(
         "normalization": normalization_heading(results),
         "table": table,
         "comparisons": comparisons,
+        "retention_comparisons": retention,
         **({"across_envs": across} if across is not None else {}),
         "herd_gap": gap,
         "herd_diagnostics": [
