@@ -18,7 +18,9 @@ half-trained runs; worker/rl/study/carry.py), and `run` starts from the committe
 (`rolah study run --from`). `report` regenerates, from those committed
 files alone, the report of each exported paper study (docs/reproduction/paper-table1/ and
 docs/reproduction/paper-table1-torso/: report/report.md, report.json, the figures, as
-`rolah study report DIR`), then docs/reproduction.md, the paper-settings page
+`rolah study report DIR`), each study's worst case where benchmarks/worst_case.py measured
+it (docs/reproduction/NAME-worst-case/worst-case.json and docs/reproduction/worst-case.md),
+then docs/reproduction.md, the paper-settings page
 (benchmarks/paper_page.py). `report --spec SPEC` regenerates that one study's report only.
 `report --earlier` regenerates docs/reproduction-earlier.md from the earlier, smaller
 protocol's committed results (benchmarks/reproduction_report.py).
@@ -45,6 +47,7 @@ def _name(spec: Path) -> str:
 def paper_report(results: Path, page: Path) -> int:
     """Each exported paper study's report (from ROOT, so report.md names the directory
     relative to it), then the paper-settings page."""
+    from benchmarks import worst_case_page
     from benchmarks.paper_page import write_page
     from benchmarks.paper_study import STUDIES
     from worker.rl.cli_study import main as study
@@ -54,6 +57,9 @@ def paper_report(results: Path, page: Path) -> int:
         for name in STUDIES:
             if (results / name / "steps.json").is_file():
                 study(["report", os.path.relpath(results / name)])
+            worst = results / f"{name}-worst-case"
+            if (worst / "restored.json").is_file():  # the page reads its worst-case.json
+                print(f"wrote {worst_case_page.write_page(results / name, worst)}")
     write_page(results, page, {name: ROOT / "studies" / f"{name}.json" for name in STUDIES})
     print(f"wrote {page}")
     return 0

@@ -223,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "report":
         from benchmarks.worst_case_page import write_page
 
-        write_page(ROOT / "docs" / "reproduction" / args.study, out)
+        print(f"wrote {write_page(ROOT / 'docs' / 'reproduction' / args.study, out)}")
         return 0
     runs = Runs(Path(args.store) / args.study)
     COMMANDS[args.command](runs, args.envs.split(","), out)

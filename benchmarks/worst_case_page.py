@@ -20,7 +20,6 @@ from worker.rl.stats import mean_interval
 from worker.rl.worst_case import chosen_force
 
 ROOT = Path(__file__).resolve().parent.parent
-PAGE = ROOT / "docs" / "reproduction" / "worst-case.md"
 ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 METHODS = ("none", "rarl", "rap", "rolah", "rolah-all")
 NAMES = {
@@ -122,7 +121,10 @@ def cross_matrix(data: Data, env: str) -> list[str]:
     agents = data.agents(env)
     if not agents:
         return ["No crosses yet.", ""]
-    herds = [h["source"] for h in data.crosses[env][agents[0]]["herds"]]
+    herds = sorted(
+        (h["source"] for h in data.crosses[env][agents[0]]["herds"]),
+        key=lambda source: _run_key(source.split("/", 1)[1]),
+    )
     head = ["agent \\ herd", *[_short(h) for h in herds]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for run in agents:
@@ -252,13 +254,15 @@ def sweep_table(data: Data, env: str) -> list[str]:
     return lines
 
 
-def figures(data: Data, out: Path) -> list[str]:
+FIGURES = ("force-sweep.png", "warm-attackers.png")
+
+
+def figures(data: Data, out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    files = []
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
     for ax, env in zip(axes, ENVS, strict=True):
         curve = sweep_curve(data, env)
@@ -279,9 +283,8 @@ def figures(data: Data, out: Path) -> list[str]:
     axes[0].set_ylabel("retention (baseline)")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "force-sweep.png", dpi=90, metadata={"Software": None})
+    fig.savefig(out / FIGURES[0], dpi=90, metadata={"Software": None})
     plt.close(fig)
-    files.append("force-sweep.png")
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
     for ax, env in zip(axes, ENVS, strict=True):
         for run in sorted(data.warm.get(env, {}), key=_run_key):
@@ -293,9 +296,8 @@ def figures(data: Data, out: Path) -> list[str]:
         ax.set_xlabel("attacker iteration")
     axes[0].set_ylabel("agent's return / undisturbed (smoothed R-hat)")
     fig.tight_layout()
-    fig.savefig(out / "warm-attackers.png", dpi=90, metadata={"Software": None})
+    fig.savefig(out / FIGURES[1], dpi=90, metadata={"Software": None})
     plt.close(fig)
-    return [*files, "warm-attackers.png"]
 
 
 def restored_table(data: Data) -> list[str]:
@@ -309,7 +311,8 @@ def restored_table(data: Data) -> list[str]:
 INTRO = (Path(__file__).parent / "worst_case_intro.md").read_text()
 
 
-def write_page(export: Path, results: Path, page: Path = PAGE) -> list[dict[str, Any]]:
+def build_page(export: Path, results: Path) -> tuple[str, dict[str, Any]]:
+    """The page's Markdown and worst-case.json's content, from the files alone."""
     data = Data(export, results)
     out = [INTRO, "## Restored checkpoints", "", *restored_table(data)]
     cases: list[dict[str, Any]] = []
@@ -340,10 +343,17 @@ def write_page(export: Path, results: Path, page: Path = PAGE) -> list[dict[str,
             "",
             *sweep_table(data, env),
         ]
-    files = figures(data, results) if data.sweep or data.warm else []
-    for f in files:
-        out += [f"![{f}](paper-table1-worst-case/{f})", ""]
-    page.write_text("\n".join(out).rstrip() + "\n")
+    for f in FIGURES:
+        out += [f"![{f}]({results.name}/{f})", ""]
     doc = {"format": "rolah-worst-case", "version": 1, "agents": cases}
+    return "\n".join(out).rstrip() + "\n", doc
+
+
+def write_page(export: Path, results: Path) -> Path:
+    """docs/reproduction/worst-case.md (beside `results`), worst-case.json and the figures."""
+    text, doc = build_page(export, results)
+    page = results.parent / "worst-case.md"
+    page.write_text(text)
     (results / "worst-case.json").write_text(json.dumps(doc, indent=1) + "\n")
-    return cases
+    figures(Data(export, results), results)
+    return page
