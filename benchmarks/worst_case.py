@@ -5,6 +5,8 @@
                                                              the strongest members
     python benchmarks/worst_case.py sweep [--envs E,...]     fresh attackers on the
                                                              baseline's agents, 5-80 N
+    python benchmarks/worst_case.py herd-sweep [--envs ...]  the baseline's ten strongest
+                                                             herd members at 1.25-80 N
     python benchmarks/worst_case.py report                   the page, from the files
 
 The agents and herds are the study's final checkpoints restored from the history
@@ -30,6 +32,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 HERD_METHODS = ("rarl", "rap", "rolah", "rolah-all")
 FORCES = (5.0, 10.0, 20.0, 40.0, 80.0)
+"""The fresh attackers' forces (a sitting may skip some: a unit's lock file claims it)."""
+HERD_FORCES = (1.25, 2.5, 5.0, 10.0, 20.0, 40.0, 80.0)
+HERD_MEMBERS = 10
+"""Per baseline agent, its ten strongest herd members at 5 N (crosses) face it at each force."""
 WARM_STARTS = 3
 """Attackers warm-started per agent: from its three strongest herd members (crosses)."""
 
@@ -200,8 +206,30 @@ def do_sweep(runs: Runs, envs: list[str], out: Path) -> None:
                 )
 
 
+def do_herd_sweep(runs: Runs, envs: list[str], out: Path) -> None:
+    from worker.rl.worst_case import herd_sweep
+
+    labels = runs.labels()
+    paths = {v: k for k, v in labels.items()}
+    for agent, file in _units(runs, envs, out, "herd-sweep"):
+        cross_file = out / "crosses" / agent["env_id"] / f"{agent['run']}.json"
+        if not agent["run"].startswith("none-") or not cross_file.is_file():
+            continue
+        if not _claim(file):
+            continue
+        crosses = json.loads(cross_file.read_text())
+        starts = [(paths[s], m) for s, m in strongest_members(crosses, HERD_MEMBERS)]
+        t = time.perf_counter()
+        data = herd_sweep(runs.path(agent), starts, list(HERD_FORCES), BASE_SPEC)
+        data["wall_time_s"] = time.perf_counter() - t
+        data["agent_status"] = agent["status"]
+        _write(file, data, labels)
+        print(f"herd-sweep {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s")
+
+
 COMMANDS: dict[str, Callable[[Runs, list[str], Path], None]] = {
     "crosses": do_crosses,
+    "herd-sweep": do_herd_sweep,
     "warm": do_warm,
     "sweep": do_sweep,
 }

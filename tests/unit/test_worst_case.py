@@ -24,6 +24,7 @@ from worker.rl.worst_case import (
     cross_herds,
     crossing,
     foreign_herd,
+    herd_sweep,
     warm_attack,
     worst_case,
 )
@@ -155,3 +156,15 @@ def test_the_force_where_retention_reaches_a_share() -> None:
     assert pick["lower"] <= pick["force"] <= pick["upper"]
     one_seed = chosen_force(forces, [mean_interval([s[0]]) for s in seeds], 0.6)
     assert one_seed["lower"] is None and one_seed["force"] is not None
+
+
+def test_a_herd_sweep_at_the_herds_own_bound_is_the_cross(runs: tuple[str, str]) -> None:
+    agent, other = runs
+    members = cross_herds(agent, [other], SPEC)["herds"][0]["members"]
+    sweep = herd_sweep(agent, [(other, 2), (other, 0)], [30.0, 300.0], SPEC)  # tiny: 30 N
+    at_own, stronger = sweep["points"]
+    assert at_own["force_bound"] == 30.0
+    assert at_own["members"] == pytest.approx([members[2], members[0]])
+    assert at_own["worst_return"] == min(at_own["members"])
+    assert stronger["members"] != pytest.approx(at_own["members"])  # the bound is applied
+    assert len(stronger["random_returns"]) == SPEC["episodes"]

@@ -2,10 +2,9 @@
 
 Entry points: `cross_herds` (the agent against every member of many runs' herds),
 `warm_attack` (attackers warm-started from trained adversaries, trained on against the
-frozen agent) and `worst_case` (the minimum over fresh attackers, warm-started ones and
-every herd member, with the adversary that reached it); `chosen_force`: where a
-retention(F) curve reaches a share. See docs/evaluation.md, "The
-worst case".
+frozen agent), `herd_sweep` (herd members at other force bounds), `worst_case` (the
+minimum over everything tried, with the adversary that reached it) and `chosen_force`
+(where a retention(F) curve reaches a share). See docs/evaluation.md, "The worst case".
 """
 
 from __future__ import annotations
@@ -30,7 +29,7 @@ from worker.rl.evaluator import (
 )
 from worker.rl.networks import GaussianMLPPolicy, RunningNormalizer
 from worker.rl.stats import Interval
-from worker.rl.trajectories import NO_ADVERSARY
+from worker.rl.trajectories import NO_ADVERSARY, RANDOM_ADVERSARY
 from worker.rl.worst_adversary import StopRule, run_worst_adversary
 
 
@@ -104,6 +103,47 @@ def warm_attack(
     result["start_returns"] = before["returns"]
     result["retention"] = result["worst_return"] / none["mean"]
     return {"checkpoint": agent_path, "none": none, "warm": result, "spec": ev.spec.to_dict()}
+
+
+def herd_sweep(
+    agent_path: str, starts: list[tuple[str, int]], forces: list[float], spec: dict[str, Any]
+) -> dict[str, Any]:
+    """The agent against the given herd members (`starts`: (checkpoint, member) pairs) and a
+    uniformly random adversary, with the force bound set to each of `forces`: a member's
+    policy is unchanged, its action in [-1, 1] scaled to +-F per axis on the same bodies."""
+    agent = load_agent(agent_path)
+    policies = []
+    for path, member in starts:
+        herd = load_herd(path) if path == agent_path else foreign_herd(path, agent)[0]
+        policies.append(herd[member])
+    points, none = [], None
+    for force in forces:
+        ev = Evaluator(agent, EvalSpec.from_dict({**spec, "force_bound": force}))
+        try:
+            if none is None:
+                returns = ev.episodes(np.full(ev.spec.episodes, NO_ADVERSARY))
+                norm = make_normalization("nominal", "", float(returns.mean()))
+                none = summarize(returns, norm)
+            scores = score_adversaries(
+                ev, ev.pack(policies), len(policies), mode=ev.spec.adversary_action
+            )
+            random = ev.episodes(np.full(ev.spec.episodes, RANDOM_ADVERSARY))
+        finally:
+            ev.close()
+        members = np.asarray(scores["returns"])
+        points.append(
+            {
+                "force_bound": force,
+                "members": members.tolist(),
+                "scored_with": scores["scored_with"],
+                "worst_member": int(np.argmin(members)),
+                "worst_return": float(members.min()),
+                "random_returns": random.tolist(),
+            }
+        )
+    assert none is not None
+    starts_out = [{"source": p, "member": m} for p, m in starts]
+    return {"checkpoint": agent_path, "none": none, "starts": starts_out, "points": points}
 
 
 def worst_case(
