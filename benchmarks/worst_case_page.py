@@ -16,8 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from worker.rl.stats import mean_interval
-from worker.rl.worst_case import chosen_force
+from benchmarks.force_sweep_page import figures, sweep_table
 
 ROOT = Path(__file__).resolve().parent.parent
 ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
@@ -29,8 +28,6 @@ NAMES = {
     "rolah": "ROLAH",
     "rolah-all": "ROLAH-all",
 }
-PAPER_BASELINE_RETENTION = {"Hopper-v5": 0.54, "Walker2d-v5": 0.42, "HalfCheetah-v5": 0.21}
-"""The paper's Table 1: the baseline's worst-adversary return over its undisturbed one."""
 
 
 def _load(path: Path) -> dict[str, Any] | None:
@@ -62,6 +59,7 @@ class Data:
         self.restored = json.loads((results / "restored.json").read_text())
         self.crosses = self._kind("crosses")
         self.warm = self._kind("warm")
+        self.herd_sweep = self._kind("herd-sweep")
         self.sweep: dict[str, dict[str, dict[float, dict[str, Any]]]] = {}
         for file in sorted((results / "sweep").glob("*/*N.json")):
             run, force = file.stem.rsplit("-", 1)
@@ -183,123 +181,6 @@ def worst_case_table(data: Data, env: str, cases: list[dict[str, Any]]) -> list[
     return [*lines, ""]
 
 
-def sweep_curve(data: Data, env: str) -> dict[float, dict[str, Any]]:
-    """Per force: the baseline's retention against its strongest fresh attacker (and the
-    random adversary), per seed, with the mean and Student t interval over seeds."""
-    out: dict[float, dict[str, Any]] = {}
-    for run, by_force in sorted(data.sweep.get(env, {}).items(), key=lambda kv: _run_key(kv[0])):
-        for force, res in by_force.items():
-            d = res["disturbances"]
-            u = d["none"]["mean"]
-            row = out.setdefault(force, {"worst": [], "random": [], "runs": []})
-            row["worst"].append(d["worst_adversary"]["worst_return"] / u)
-            row["random"].append(d["random_adversary"]["mean"] / u)
-            row["runs"].append(run)
-    for row in out.values():
-        row["interval"] = mean_interval(row["worst"])
-        row["random_interval"] = mean_interval(row["random"])
-    return dict(sorted(out.items()))
-
-
-def _force_text(f: float | None, forces: list[float]) -> str:
-    if f is None:
-        return f"> {forces[-1]:g} N"
-    if f == 0.0:
-        return f"<= {forces[0]:g} N"
-    return f"{f:.1f} N"
-
-
-def sweep_table(data: Data, env: str) -> list[str]:
-    curve = sweep_curve(data, env)
-    if not curve:
-        return ["No sweep yet.", ""]
-    head = [
-        "force per axis",
-        "n",
-        "worst fresh attacker: retention [95 % CI]",
-        "per seed",
-        "random adversary: retention",
-        "attacker iterations (stop)",
-    ]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for force, row in curve.items():
-        iv = row["interval"]
-        ci = "" if iv.lower is None else f" [{iv.lower:.3f}, {iv.upper:.3f}]"
-        its = []
-        for run in row["runs"]:
-            w = data.sweep[env][run][force]["disturbances"]["worst_adversary"]
-            its.append(
-                "/".join(f"{i}{s[0]}" for i, s in zip(w["iterations"], w["stopped"], strict=True))
-            )
-        lines.append(
-            f"| {force:g} N | {iv.n} | {iv.mean:.3f}{ci} | "
-            + ", ".join(f"{v:.3f}" for v in row["worst"])
-            + f" | {row['random_interval'].mean:.3f} | {'; '.join(its)} |"
-        )
-    target = PAPER_BASELINE_RETENTION[env]
-    forces = list(curve)
-    pick = chosen_force(forces, [curve[f]["interval"] for f in forces], target)
-    if pick["lower"] is None:
-        band = "no interval (one seed)"
-    else:
-        lo, hi = _force_text(pick["lower"], forces), _force_text(pick["upper"], forces)
-        band = f"95 % band {lo} to {hi}"
-    lines += [
-        "",
-        f"The paper's baseline keeps {target:.2f} of its return against its worst adversary; "
-        f"ours keeps that share at **{_force_text(pick['force'], forces)}** per axis "
-        f"(mean over seeds, log-linear between the forces tried; {band}).",
-        "",
-    ]
-    return lines
-
-
-FIGURES = ("force-sweep.png", "warm-attackers.png")
-
-
-def figures(data: Data, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
-    for ax, env in zip(axes, ENVS, strict=True):
-        curve = sweep_curve(data, env)
-        if curve:
-            f = list(curve)
-            iv = [curve[x]["interval"] for x in f]
-            ax.plot(f, [i.mean for i in iv], "o-", label="worst fresh attacker")
-            if all(i.lower is not None for i in iv):
-                ax.fill_between(f, [i.lower for i in iv], [i.upper for i in iv], alpha=0.2)
-            ax.plot(f, [curve[x]["random_interval"].mean for x in f], "s--", label="random")
-        ax.axhline(
-            PAPER_BASELINE_RETENTION[env], color="k", lw=0.8, ls=":", label="paper's baseline share"
-        )
-        ax.set_xscale("log")
-        ax.set_title(env)
-        ax.set_xlabel("force bound per axis (N)")
-        ax.set_ylim(0, 1.15)
-    axes[0].set_ylabel("retention (baseline)")
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / FIGURES[0], dpi=90, metadata={"Software": None})
-    plt.close(fig)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
-    for ax, env in zip(axes, ENVS, strict=True):
-        for run in sorted(data.warm.get(env, {}), key=_run_key):
-            w = data.warm[env][run]
-            u = w["none"]["mean"]
-            for curve in w["warm"]["smoothed_curves"]:
-                ax.plot(np.asarray(curve) / u, lw=0.7, color=f"C{_run_key(run)[0]}")
-        ax.set_title(env)
-        ax.set_xlabel("attacker iteration")
-    axes[0].set_ylabel("agent's return / undisturbed (smoothed R-hat)")
-    fig.tight_layout()
-    fig.savefig(out / FIGURES[1], dpi=90, metadata={"Software": None})
-    plt.close(fig)
-
-
 def restored_table(data: Data) -> list[str]:
     lines = ["| env | run | status | in the history |", "|---|---|---|---|"]
     for r in sorted(data.restored, key=lambda r: (ENVS.index(r["env_id"]), _run_key(r["run"]))):
@@ -341,9 +222,9 @@ def build_page(export: Path, results: Path) -> tuple[str, dict[str, Any]]:
         out += [
             "### How strong the push must be: the baseline's retention(F)",
             "",
-            *sweep_table(data, env),
+            *sweep_table(env, data.herd_sweep.get(env, {}), data.sweep.get(env, {})),
         ]
-    for f in FIGURES:
+    for f in ("force-sweep.png", "warm-attackers.png"):
         out += [f"![{f}]({results.name}/{f})", ""]
     doc = {"format": "rolah-worst-case", "version": 1, "agents": cases}
     return "\n".join(out).rstrip() + "\n", doc
@@ -355,5 +236,6 @@ def write_page(export: Path, results: Path) -> Path:
     page = results.parent / "worst-case.md"
     page.write_text(text)
     (results / "worst-case.json").write_text(json.dumps(doc, indent=1) + "\n")
-    figures(Data(export, results), results)
+    data = Data(export, results)
+    figures(data.herd_sweep, data.sweep, data.warm, results)
     return page
