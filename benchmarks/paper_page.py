@@ -22,20 +22,24 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.paper_across import across_section
+from benchmarks.paper_across import across_section, primary_section
 from benchmarks.paper_cost import cost, load_probe
 from benchmarks.paper_study import (
     ABLATION,
     EARLIER,
+    MAIN,
     NO_READING,
     READING,
+    STOPPED,
     STUDIES,
     TARGETS,
     Study,
     coverage_of,
     load_study,
+    load_worst_case,
     md_table,
     paper_cell,
+    paper_retention,
     rel_path,
     study_env_pairs,
 )
@@ -47,10 +51,10 @@ from benchmarks.reproduction_report import (
 )
 from worker.rl.config import TrainConfig
 from worker.rl.gap_curve import gap_curve_markdown
-from worker.rl.power import MAX_SEEDS, POWER, detectable_difference, seeds_needed
 from worker.rl.report import (
     DIAGNOSTICS_DEFINITION,
     METHOD_LABELS,
+    build_retention_comparisons,
     column_label,
     herd_diagnostics_markdown,
     herd_gap_markdown,
@@ -201,9 +205,11 @@ def normalization(studies: list[Study]) -> list[str]:
         "The paper never defines its normalized return. Ours is the one the report's "
         f"`normalization` field states ({ours}): the mean return over a test's episodes "
         "divided by D4RL's expert reference return of the env (docs/evaluation.md). So our "
-        "absolute numbers and the "
-        "paper's are not on a known common scale: compare orderings and differences, not "
-        "levels.",
+        "absolute numbers and the paper's are not on a known common scale, nor are "
+        "differences of them: this page compares no normalized return, and no difference of "
+        "two, with the paper's. It compares retention instead, a run's return under a "
+        "disturbance over its own undisturbed return, which no normalization enters: the "
+        "paper's is its Table 1's disturbed row over its undisturbed row.",
         "",
     ]
 
@@ -233,6 +239,7 @@ def coverage(studies: list[Study]) -> list[str]:
         c = coverage_of(study, env)
         target = TARGETS.get((study.name, env))
         status = "-" if target is None else ("met" if len(c.complete) >= target else "not yet")
+        status = "stopped (partial)" if study.name in STOPPED else status
         goal = "-" if target is None else f">= {target} complete seeds"
         if env not in study.spec.envs:
             goal += " (not in the study's plan)"
@@ -244,8 +251,8 @@ def coverage(studies: list[Study]) -> list[str]:
         lines += ["Nothing finished yet: no step of either study is in the exports.", ""]
     lines += [
         "A seed of an env is complete when every step of that env and seed has finished "
-        f"({_per_seed(studies[0])}), in progress when some have. The targets are issue 16's "
-        "(the torso row on Hopper held to Hopper's 3 seeds).",
+        f"({_per_seed(studies[0])}), in progress when some have. The targets are issue 16's. "
+        + " ".join(f"{name}: {why}." for name, why in STOPPED.items()),
         "",
         *md_table([*head, "status"], rows),
         "",
@@ -276,7 +283,29 @@ def result_table(
             if paper_env:
                 cells.append(fmt_paper(paper_env, r["row"], m))
         body.append(cells)
+        if any((r["cells"].get(m) or {}).get("retention") for m in methods):
+            body.append(_retention_row(r, methods, paper_env))
     return md_table(head, body)
+
+
+def fmt_retention(cell: dict[str, Any] | None) -> str:
+    kept = (cell or {}).get("retention")
+    if kept is None:
+        return "-"
+    if kept["lower"] is None:
+        return f"{kept['mean']:.3f} (n={kept['n']})"
+    return f"{kept['mean']:.3f} [{kept['lower']:.3f}, {kept['upper']:.3f}] (n={kept['n']})"
+
+
+def _retention_row(r: dict[str, Any], methods: tuple[str, ...], paper_env: str | None) -> list[str]:
+    """A row's retention (its return over the run's undisturbed one), the paper's beside."""
+    cells = [f"{r['label']}: retention"]
+    for m in methods:
+        cells.append(fmt_retention(r["cells"].get(m)))
+        if paper_env:
+            kept = paper_retention(paper_env, r["row"], m)
+            cells.append("-" if kept is None else f"{kept:.2f}")
+    return cells
 
 
 def verdict(test: dict[str, Any]) -> str:
@@ -285,21 +314,11 @@ def verdict(test: dict[str, Any]) -> str:
     return "significant" if test["p_adj"] < test["alpha"] else "not significant"
 
 
-def _paper_diff(env: str | None, test: dict[str, Any]) -> float | None:
-    """The paper's ROLAH minus the other method on this test's row (None: no such pair)."""
-    paper = PAPER.get(env or "", {}).get(test["row"], {})
-    ours, other = paper.get(test["reference"]), paper.get(test["method"])
-    return None if ours is None or other is None else ours[0] - other[0]
-
-
-def paper_difference(env: str | None, test: dict[str, Any]) -> str:
-    """The paper's ROLAH minus the other method on this row, and whether it lies inside our
-    interval of the difference ("-" where the paper has no pair, or we did not test)."""
-    return paper_cell(_paper_diff(env, test), test)
-
-
-def comparisons_table(tests: list[dict[str, Any]], paper_env: str | None = None) -> list[str]:
-    """The tests of one env; with `paper_env`, the paper's difference beside each."""
+def comparisons_table(
+    tests: list[dict[str, Any]], paper_env: str | None = None, measure: str = "normalized return"
+) -> list[str]:
+    """The exploratory tests of one env on `measure`; with `paper_env` (retention only),
+    the paper's retention difference beside each."""
     if not tests:
         return ["No test: ROLAH or every other method is missing here."]
     head = ["disturbance", "ROLAH minus", "difference", "95 % interval", "n (ROLAH, other)"]
@@ -311,7 +330,7 @@ def comparisons_table(tests: list[dict[str, Any]], paper_env: str | None = None)
             f"{t['diff']:+.3f}",
             "-" if t["p"] is None else f"[{t['diff_lower']:+.3f}, {t['diff_upper']:+.3f}]",
             f"{t['n_reference']}, {t['n_method']}",
-            *([paper_difference(paper_env, t)] if paper_env else []),
+            *([paper_cell(_paper_retention_diff(paper_env, t), t)] if paper_env else []),
             "-" if t["p"] is None else fmt_p(t["p"]),
             "-" if t["p_adj"] is None else fmt_p(t["p_adj"]),
             verdict(t),
@@ -320,90 +339,25 @@ def comparisons_table(tests: list[dict[str, Any]], paper_env: str | None = None)
     ]
     family = max(t["family"] for t in tests)
     note = (
-        "Welch's two-sided t test over seeds, p_adj Holm-corrected over the "
-        f"{family} tests of this env (family-wise error 0.05), from report.json; the "
-        "interval is the difference's 95 % Welch interval, per test (not adjusted), so a "
-        "difference outside it is one these seeds argue against at the 5 % level."
+        f"Exploratory, on {measure}: Welch's two-sided t test over seeds, p_adj "
+        f"Holm-corrected over the {family} {measure} tests of this env (family-wise error "
+        "0.05), from report.json; the interval is the difference's 95 % Welch interval, per "
+        "test (not adjusted), so a difference outside it is one these seeds argue against at "
+        "the 5 % level."
     )
     if paper_env:
         note += (
-            " The paper's difference is its Table 1's ROLAH minus the other method, in its "
-            "own normalization (see Normalization): a guide to the size of the effect it "
-            "reports, not a number on our scale."
+            " The paper's difference is its Table 1's retention on the row (that row over "
+            "its undisturbed row), ROLAH's minus the other's: scale-free, but of the "
+            "paper's adversaries, not ours."
         )
     return [note, "", *md_table(head, rows)]
 
 
-PAPER_SEEDS = 10
-"""The seeds per method of the paper's tables (its appendix)."""
-SEEDS_NOTE = (
-    "A planning calculation from the same cells (worker/rl/power.py): sd is the two "
-    "methods' pooled standard deviation over seeds, sqrt((sd_ROLAH^2 + sd_other^2) / 2); "
-    "the detectable difference is the true difference the two-sided t test at 5 % finds "
-    "{power} of the time with that many seeds a side (the pooled t test, which the "
-    "Welch test above equals at equal n and spread); the seeds for the paper's difference "
-    "are those a side that find it {power} of the time at 5 % for one test planned alone, "
-    "and at 5 % / {family}, the first step of Holm over this env's {family} tests (> "
-    "{most}: more than that). An sd from a few seeds is itself uncertain, so these are a "
-    "guide to the order of the cost, not a promise."
-)
-
-
-def _pooled_sd(cells: dict[str, Any], test: dict[str, Any]) -> float | None:
-    a, b = cells.get(test["reference"]), cells.get(test["method"])
-    if not a or not b or a.get("std") is None or b.get("std") is None:
-        return None
-    sd = float(np.sqrt((a["std"] ** 2 + b["std"] ** 2) / 2.0))
-    return sd if sd > 0.0 else None
-
-
-def _seeds_cell(diff: float | None, sd: float, alpha: float) -> str:
-    if diff is None:
-        return "-"
-    n = seeds_needed(diff, sd, alpha)
-    return f"> {MAX_SEEDS}" if n is None else str(n)
-
-
-def seeds_section(report: dict[str, Any], env: str) -> list[str]:
-    """Per test of this env with a spread on both sides: the difference these seeds and
-    the paper's would find, and the seeds the paper's difference would take."""
-    cells = {r["row"]: r["cells"] for r in _env_rows(report["table"], env)}
-    tests = _tests(report["comparisons"], env)
-    head = [
-        "disturbance",
-        "ROLAH minus",
-        "sd",
-        "n a side",
-        "detectable with n",
-        f"with {PAPER_SEEDS}",
-        "paper's difference",
-        "seeds for it",
-        "with Holm",
-    ]
-    body = []
-    for t in tests:
-        sd = _pooled_sd(cells.get(t["row"], {}), t)
-        if sd is None or t["p"] is None:
-            continue
-        n, diff = min(t["n_reference"], t["n_method"]), _paper_diff(env, t)
-        body.append(
-            [
-                t["row_label"],
-                column_label(t["method"]),
-                f"{sd:.3f}",
-                str(n),
-                f"{detectable_difference(sd, n):.3f}",
-                f"{detectable_difference(sd, PAPER_SEEDS):.3f}",
-                "-" if diff is None else f"{diff:+.2f}",
-                _seeds_cell(diff, sd, t["alpha"]),
-                _seeds_cell(diff, sd, t["alpha"] / t["family"]),
-            ]
-        )
-    if not body:
-        return []
-    family = max(t["family"] for t in tests)
-    note = SEEDS_NOTE.format(power=f"{POWER * 100:.0f} %", family=family, most=MAX_SEEDS)
-    return ["#### How many seeds would decide it", "", note, "", *md_table(head, body), ""]
+def _paper_retention_diff(env: str | None, test: dict[str, Any]) -> float | None:
+    a = paper_retention(env or "", test["row"], test["reference"])
+    b = paper_retention(env or "", test["row"], test["method"])
+    return None if a is None or b is None else a - b
 
 
 def _tests(comparisons: dict[str, Any], env: str) -> list[dict[str, Any]]:
@@ -464,23 +418,31 @@ def cross_section(report: dict[str, Any], env: str) -> list[str]:
     if not rows:
         return []
     head = ["herd faced (its worst member)", *map(column_label, table["columns"])]
-    body = [
-        [
-            r["label"].removeprefix("Cross-validation: worst of a "),
-            *(fmt(r["cells"].get(c)) for c in table["columns"]),
-        ]
-        for r in rows
-    ]
+    retrained = retrained_cells(cv.get("replacements", []), env)
+    body = []
+    for r in rows:
+        herd = r["label"].removeprefix("Cross-validation: worst of a ")
+        source = r["row"].removeprefix("cross_herd:")
+        cells = [fmt(r["cells"].get(c)) + retrained.get((source, c), "") for c in table["columns"]]
+        body.append([herd, *cells])
+        body.append(
+            [f"{herd}: retention", *(fmt_retention(r["cells"].get(c)) for c in table["columns"])]
+        )
+    kept = build_retention_comparisons(table)
     return [
         "#### Cross-validation: each agent against another method's herd",
         "",
-        "Same env and seed; a column per agent's method; cells as in Table 1. The "
+        "Same env and seed; a column per agent's method; cells as in Table 1, each row's "
+        "retention (return over the same evaluation's undisturbed return) below it. The "
         "diagonal, a method's agents against their own herds, is Table 1's "
-        "self-cross-validation row, so each herd's row compares every agent against it.",
+        "self-cross-validation row, so each herd's row compares every agent against it. "
+        f"{RETRAINED_NOTE}",
         "",
         *md_table(head, body),
         "",
         *comparisons_table(_tests(cv["comparisons"], env)),
+        "",
+        *comparisons_table(_tests(kept, env), measure="retention"),
         "",
         *heldout_section(cv.get("heldout") or {}, env),
         *replacements_markdown([r for r in cv.get("replacements", []) if r["env_id"] == env]),
@@ -506,13 +468,21 @@ def env_section(study: Study, env: str, title: str, doc: Path, paper: bool) -> l
     out = [f"### {title}", ""]
     if not paper:
         out += ["Ours only: this row has no paper numbers of its own, so no paper column.", ""]
+    if study.name in STOPPED:
+        out += [
+            f"**Stopped, partial.** {study.name} is {STOPPED[study.name]}. What follows is "
+            "what finished before it stopped, as it is: too few seeds for a test of "
+            "anything, no verdict.",
+            "",
+        ]
     out += ["#### Table 1: return under disturbances", "", _cells_note(paper), ""]
     out += [*result_table(rows, methods, paper_env), ""]
     out += ["#### The ablation: ROLAH against ROLAH-all", ""]
     out += [*result_table(rows, ABLATION, paper_env), ""]
-    out += ["#### ROLAH against each other method", ""]
-    out += [*comparisons_table(_tests(report["comparisons"], env), paper_env), ""]
-    out += seeds_section(report, env) if paper else []
+    out += ["#### ROLAH against each other method (exploratory)", ""]
+    out += [*comparisons_table(_tests(report["comparisons"], env)), ""]
+    kept = report.get("retention_comparisons") or build_retention_comparisons(report["table"])
+    out += [*comparisons_table(_tests(kept, env), paper_env, "retention"), ""]
     out += cross_section(report, env)
     gap = report["herd_gap"]
     gap_rows = [r for r in gap["rows"] if r["env_id"] == env]
@@ -591,7 +561,8 @@ def sections(main: Study, torso: Study, doc: Path) -> list[str]:
         order.append((main, env, f"{env}: {preset} bodies ({main.name})", env in PAPER))
         if env in torso.spec.envs:
             preset = _config(torso.spec, env).adversary
-            order.append((torso, env, f"{env}: the {preset} row ({torso.name})", False))
+            stopped = ", stopped: partial results" if torso.name in STOPPED else ""
+            order.append((torso, env, f"{env}: the {preset} row ({torso.name}{stopped})", False))
     out: list[str] = ["## Results per env", ""]
     skipped = [f"{s.name} {env}" for s, env, _, _ in order if not _has_results(s, env)]
     if skipped:
@@ -600,6 +571,30 @@ def sections(main: Study, torso: Study, doc: Path) -> list[str]:
         if _has_results(study, env):
             out += env_section(study, env, title, doc, paper)
     return out
+
+
+RETRAINED_NOTE = (
+    "‡ marks a cell whose seeds used a replacement train (`--retrain-lost`, its run's own "
+    "checkpoint not kept): which seeds, whose (the agent's or the herd's run), and whether "
+    "the replacement's training log is the lost run's (the same run again) or parts from it "
+    "at an iteration (another agent of the same config and seed)."
+)
+
+
+def retrained_cells(replacements: list[dict[str, Any]], env: str) -> dict[tuple[str, str], str]:
+    """Per (herd source, agent method) of a cross table, the ‡ note of its seeds that read
+    a replacement train (the steps' `cross/ENV/AGENT/seedS/SOURCE` ids)."""
+    notes: dict[tuple[str, str], list[str]] = {}
+    for r in replacements:
+        kind, step_env, agent, seed, source = r["step"].split("/")
+        if kind != "cross" or step_env != env:
+            continue
+        for run, first in r["runs"].items():
+            whose = "agent" if Path(run).name.startswith(f"{agent}-seed") else "herd"
+            same = "same log" if first is None else f"parts at iteration {first}"
+            label = seed.replace("seed", "seed ")
+            notes.setdefault((source, agent), []).append(f"{label} {whose} ({same})")
+    return {k: " ‡ " + "; ".join(v) for k, v in notes.items()}
 
 
 # -- 7. the reading and the page ---------------------------------------------------------
@@ -618,12 +613,16 @@ def build_page(results: Path, doc: Path, specs: Mapping[str, Path]) -> str:
     studies = [load_study(results / name, specs[name]) for name in STUDIES]
     base = doc.parent.parent
     main, torso = studies
+    declared = StudySpec.from_dict(json.loads(specs[MAIN].read_text())).primary
+    spec_name = f"studies/{specs[MAIN].name}"
+    agents = load_worst_case(results)
     builders: list[Callable[[], list[str]]] = [
         lambda: header(studies, base, doc),
         lambda: protocol(main, torso, base),
         lambda: normalization(studies),
         lambda: coverage(studies),
         lambda: cost(studies, load_probe(results)),
+        lambda: primary_section(main, declared, spec_name, agents),
         lambda: sections(main, torso, doc),
         lambda: across_section(main),
         lambda: reading(results),

@@ -28,10 +28,17 @@ TARGETS: dict[tuple[str, str], int] = {
     (MAIN, "Hopper-v5"): 3,
     (MAIN, "Walker2d-v5"): 2,
     (MAIN, "HalfCheetah-v5"): 2,
-    (TORSO, "Hopper-v5"): 3,
 }
-"""Issue 16's coverage targets: complete seeds per study and env (the torso row on Hopper
-is held to Hopper's 3 seeds)."""
+"""Issue 16's coverage targets: complete seeds per study and env."""
+STOPPED = {
+    TORSO: "stopped where it is: its finished results are a partial section, no target, no "
+    "test; what it would still need is not planned",
+}
+"""Studies that go no further, and why (the torso row's target of 3 Hopper seeds is
+withdrawn: at 5 N the protocol's worst-adversary test cannot see robustness)."""
+WORST_CASE = Path(f"{MAIN}-worst-case") / "worst-case.json"
+"""Each agent's worst case over every adversary tried against it (benchmarks/worst_case.py),
+relative to the results dir; absent until it is computed."""
 ABLATION = ("rolah-all", "rolah")
 JOBS = 2
 """Steps run at once by the sitting that produced the exports, one core each."""
@@ -171,3 +178,36 @@ def study_env_pairs(studies: list[Study]) -> list[tuple[Study, str]]:
         if name in by_name and env not in by_name[name].spec.envs:
             pairs.append((by_name[name], env))
     return pairs
+
+
+# -- the paper's retention and the worst case --------------------------------------------
+
+
+def paper_retention(env: str, row: str, method: str) -> float | None:
+    """The paper's retention on a row: its Table 1's normalized return there over its
+    undisturbed one (scale-free, so beside ours whatever its normalization); None where it
+    has not both."""
+    from benchmarks.reproduction_report import PAPER
+
+    rows = PAPER.get(env, {})
+    if row == "none" or method not in rows.get(row, {}) or method not in rows.get("none", {}):
+        return None
+    return rows[row][method][0] / rows["none"][method][0]
+
+
+WorstCase = dict[tuple[str, str, int], dict[str, Any]]
+"""worst-case.json's agents by (env, method, seed)."""
+
+
+def load_worst_case(results: Path) -> WorstCase | None:
+    """worst-case.json's agents by (env, method, seed); None where the file is absent."""
+    path = results / WORST_CASE
+    if not path.is_file():
+        return None
+    data = json.loads(path.read_text())
+    if data.get("format") != "rolah-worst-case" or data.get("version") != 1:
+        raise ValueError(f"{path}: not a rolah-worst-case file of version 1")
+    agents: WorstCase = {}
+    for a in data["agents"]:
+        agents[(str(a["env_id"]), str(a["method"]), int(a["seed"]))] = a
+    return agents

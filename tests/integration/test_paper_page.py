@@ -13,14 +13,21 @@ from typing import Any
 import numpy as np
 import pytest
 
-from benchmarks import paper_cost, paper_page
+from benchmarks import paper_cost
 from benchmarks.paper_page import build_page, write_page
-from benchmarks.paper_study import MAIN, NO_READING, PROBE, READING, TARGETS, TORSO
+from benchmarks.paper_study import (
+    MAIN,
+    NO_READING,
+    PROBE,
+    READING,
+    TARGETS,
+    TORSO,
+    WORST_CASE,
+)
 from benchmarks.reproduce import main as reproduce
 from tests.integration.test_study_run import FAST
-from worker.rl.power import t_power
 from worker.rl.report import column_label
-from worker.rl.stats import paired_test
+from worker.rl.stats import fmt_p, holm, paired_test, welch_test
 from worker.rl.study.export import export_study
 from worker.rl.study.local import run_study, write_study_report
 from worker.rl.study.spec import StudySpec
@@ -148,41 +155,119 @@ def test_table_1_cells_are_report_json_s_with_the_papers_beside(tree: Path) -> N
         for t in _report(tree)["comparisons"]["tests"]
         if t["row"] == "worst_adversary" and t["method"] == "none"
     )
-    line = _line(_between(hopper, "#### ROLAH against", "#### Cross"), "| Worst adversary | Base")
+    tests = _between(hopper, "#### ROLAH against", "#### Cross")
+    normalized, retention = tests.split("Exploratory, on retention")
+    line = _line(normalized, "| Worst adversary | Base")
     verdict = "significant" if test["p_adj"] < 0.05 else "not significant"
     interval = f"[{test['diff_lower']:+.3f}, {test['diff_upper']:+.3f}]"
-    paper = 0.84 - 0.42  # the paper's Table 1, Hopper, worst adversary: ROLAH minus baseline
-    where = "inside" if test["diff_lower"] <= paper <= test["diff_upper"] else "outside"
-    assert f"| {test['diff']:+.3f} | {interval} | 2, 2 | +0.42 ({where}) |" in line
-    assert line.endswith(f"| {verdict} |")
+    assert f"| {test['diff']:+.3f} | {interval} | 2, 2 | {fmt_p(test['p'])} |" in line
+    assert line.endswith(f"| {verdict} |") and "paper's difference" not in normalized
+    kept = next(
+        t
+        for t in _report(tree)["retention_comparisons"]["tests"]
+        if t["row"] == "worst_adversary" and t["method"] == "none"
+    )
+    paper = 0.84 / 0.95 - 0.42 / 0.78  # the paper's retention: worst adversary over undisturbed
+    where = "inside" if kept["diff_lower"] <= paper <= kept["diff_upper"] else "outside"
+    line = _line(retention, "| Worst adversary | Base")
+    assert f"| {kept['diff']:+.3f} | [{kept['diff_lower']:+.3f}, " in line
+    assert f"| 2, 2 | {paper:+.2f} ({where}) |" in line
+    kept_line = _line(table1, "| Worst adversary: retention |")
+    cell = worst["rolah"]["retention"]
+    assert f"| {cell['mean']:.3f} [{cell['lower']:.3f}, {cell['upper']:.3f}] (n=2) | 0.88 |" in (
+        kept_line
+    )
     cross = _between(hopper, "#### Cross", "#### Herd gap")
     assert "paper's difference" not in cross  # the paper has no cross-validation numbers
 
 
-def test_the_seeds_needed_are_the_power_of_report_json_s_spread(tree: Path) -> None:
-    page = _page(tree)
-    hopper = _between(page, f"### Hopper-v5: rarl-paper bodies ({MAIN})", "### Hopper-v5: the")
-    section = _between(hopper, "#### How many seeds", "#### Cross")
-    cells = next(
-        r["cells"]
-        for r in _report(tree)["table"]["rows"]
-        if r["env_id"] == "Hopper-v5" and r["row"] == "worst_adversary"
-    )
-    variances = [np.var(cells[m]["values"], ddof=1) for m in ("rolah", "none")]
-    sd = float(np.sqrt(np.mean(variances)))
-    cols = [c.strip() for c in _line(section, "| Worst adversary | Base").split("|")[1:-1]]
-    assert cols[2:4] == [f"{sd:.3f}", "2"]
-    for shown, n in ((cols[4], 2), (cols[5], paper_page.PAPER_SEEDS)):
-        d = float(shown)  # printed to 3 decimals: the 80 % point lies within its rounding
-        assert t_power(d - 5e-4, sd, n) <= 0.8 <= t_power(d + 5e-4, sd, n)
-    assert cols[6] == "+0.42"
-    family = _report(tree)["comparisons"]["tests"][0]["family"]
-    for shown, alpha in ((cols[7], 0.05), (cols[8], 0.05 / family)):
-        n = int(shown)  # the fewest seeds a side that find the paper's +0.42 80 % of the time
-        assert t_power(0.42, sd, n, alpha) >= 0.8
-        assert n == 2 or t_power(0.42, sd, n - 1, alpha) < 0.8
-    torso = page[page.index("### Hopper-v5: the") :]
-    assert "#### How many seeds" not in torso  # no paper numbers: no paper difference to size
+def _worst_case(results: Path, complete: bool = True, skip: int | None = None) -> None:
+    """A worst-case.json for the fixture's Hopper agents (seeds 0 and 1; `skip`: leave that
+    seed's ROLAH out): retention 0.9 + seed / 100 for ROLAH, 0.5 + seed / 10 for the rest."""
+    agents = []
+    for method in ("none", "rarl", "rolah", "rolah-all"):
+        for seed in (0, 1):
+            if method == "rolah" and seed == skip:
+                continue
+            kept = 0.9 + seed / 100 if method == "rolah" else 0.5 + seed / 10
+            agents.append(
+                {
+                    "env_id": "Hopper-v5",
+                    "method": method,
+                    "seed": seed,
+                    "run": f"{method}-seed{seed}",
+                    "agent_status": "replacement" if (method, seed) == ("none", 1) else "verified",
+                    "undisturbed": 1000.0,
+                    "worst_return": 1000.0 * kept,
+                    "retention": kept,
+                    "by": "a herd member",
+                    "complete": complete,
+                }
+            )
+    path = results / WORST_CASE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"format": "rolah-worst-case", "version": 1, "agents": agents}))
+
+
+def _primary(page: str) -> str:
+    return _between(page, "## Primary endpoints", "## Results per env")
+
+
+def test_the_primary_endpoints_are_pending_until_the_worst_case_lands(
+    tree: Path, tmp_path: Path
+) -> None:
+    section = _primary(_page(tree))
+    assert "worst-case.json, not there yet: every endpoint is pending" in section
+    for method in ("Baseline (0 adv)", "RARL (1 adv)", "ROLAH-all"):
+        assert _line(section, f"| Hopper-v5 | {method} |").endswith("| pending |")
+    copy = tmp_path / "docs" / "reproduction"
+    shutil.copytree(tree / "docs" / "reproduction", copy)
+    _worst_case(copy, complete=False)
+    section = _primary(build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS))
+    line = _line(section, "| Hopper-v5 | Baseline (0 adv) |")
+    assert "pending (seeds 0, 1 not complete)" in line and line.endswith("| pending |")
+    _worst_case(copy, skip=1)
+    section = _primary(build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS))
+    assert "| pending (seed 1 not complete) |" in _line(section, "| Hopper-v5 | RARL (1 adv) |")
+
+
+def test_the_primary_endpoints_are_welch_with_holm_over_the_declared_family(
+    tree: Path, tmp_path: Path
+) -> None:
+    copy = tmp_path / "docs" / "reproduction"
+    shutil.copytree(tree / "docs" / "reproduction", copy)
+    _worst_case(copy)
+    section = _primary(build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS))
+    assert "Holm over the study's 12 endpoints" in section
+    rolah = [0.9, 0.91]
+    tests = {m: welch_test(rolah, [0.5, 0.6]) for m in ("none", "rarl", "rolah-all")}
+    # the other 9 endpoints (RAP, Walker2d, HalfCheetah) are pending: p = 1 in the family
+    adjusted = holm([t.p for t in tests.values()] + [1.0] * 9)
+    for (method, t), q in zip(tests.items(), adjusted, strict=False):
+        line = _line(section, f"| Hopper-v5 | {column_label(method)} |")
+        assert f"| {t.diff:+.3f} [{t.lower:+.3f}, {t.upper:+.3f}] |" in line
+        assert f"| {fmt_p(t.p)} | {fmt_p(q)} |" in line
+        assert line.endswith("| significant |" if q <= 0.05 else "| not significant |")
+    assert "| 0.550 (n=2), 1 replacement agent(s) |" in _line(section, "| Hopper-v5 | Baseline")
+    assert "| +0.35 |" in _line(section, "| Hopper-v5 | Baseline")  # 0.84/0.95 - 0.42/0.78
+    assert _line(section, "| Hopper-v5 | RAP (population adv) |").endswith("| pending |")
+
+
+def test_the_power_is_the_simulated_rule_at_the_worst_case_spreads(
+    tree: Path, tmp_path: Path
+) -> None:
+    copy = tmp_path / "docs" / "reproduction"
+    shutil.copytree(tree / "docs" / "reproduction", copy)
+    _worst_case(copy)
+    page = build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS)
+    section = _between(page, "### How many seeds the primary rule needs", "## Results per env")
+    # RAP and the other envs have no worst case here: the stand-in spreads, said so
+    assert "stand-in spreads, the worst case being pending" in section
+    line = _line(section, "| Hopper-v5 | Baseline (0 adv) |")
+    cols = [c.strip() for c in line.split("|")[1:-1]]
+    assert cols[2] == "+0.35"
+    first = cols[-1]
+    assert first == "> 20" or 2 <= int(first) <= 20
 
 
 def test_the_herd_ranking_is_report_json_s_diagnostics(tree: Path) -> None:
@@ -256,7 +341,9 @@ def test_the_held_out_herds_table_is_the_cross_results_lowest_returns(tree: Path
 
 def test_the_torso_row_is_ours_only(tree: Path) -> None:
     page = _page(tree)
-    torso = _between(page, f"### Hopper-v5: the torso row ({TORSO})", "## The reading")
+    torso = _between(page, f"### Hopper-v5: the torso row ({TORSO}", "## The reading")
+    assert torso.startswith(f"### Hopper-v5: the torso row ({TORSO}, stopped: partial results)")
+    assert "**Stopped, partial.**" in torso
     assert "Ours only" in torso and "± " not in torso and "| paper |" not in torso
     assert "paper's difference" not in torso
     cell = next(r for r in _report(tree, TORSO)["table"]["rows"] if r["row"] == "none")
@@ -273,7 +360,7 @@ def test_coverage_counts_seeds_against_the_targets(
     hopper = f"| {MAIN} | Hopper-v5 | 0, 1 (2) | 2 (1) | {done}/{total} | >= 3 complete seeds |"
     assert _line(page, hopper).endswith("| not yet |")
     torso = _line(page, f"| {TORSO} | Hopper-v5 | 0 (1) | none |")
-    assert torso.endswith("| >= 3 complete seeds | not yet |")
+    assert torso.endswith("| - | stopped (partial) |")  # no target: it goes no further
     walker = _line(page, f"| {MAIN} | Walker2d-v5 | none | none | 0/0 |")
     assert walker.endswith("(not in the study's plan) | not yet |")
     monkeypatch.setitem(TARGETS, (MAIN, "Hopper-v5"), 2)
@@ -353,7 +440,7 @@ def test_what_the_target_still_needs_is_its_pending_steps_at_the_measured_means(
     assert listed in line
     assert f"about {_num(total / 3600)} core-hours, {_num(total / 7200)} h at --jobs 2." in line
     assert "Hopper-v5's means" not in line  # every kind is measured on Hopper itself
-    assert f"- {TORSO}, Hopper-v5, seeds 0: nothing left." in cost  # its one seed is done
+    assert f"- {TORSO}, Hopper-v5, seeds" not in cost  # stopped: nothing planned for it
 
 
 def test_a_part_trained_run_costs_the_share_of_iterations_past_its_newest_checkpoint(
