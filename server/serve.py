@@ -183,7 +183,11 @@ def run(settings: Settings, workers: int, grace: float, log_level: str) -> int:
         logging.getLogger("uvicorn.error").setLevel(logging.WARNING)
     sock = config.bind_socket()  # before the workers start: a port in use stops here
     url = url_of(settings, sock)
-    supervisor = Supervisor(settings, workers, log_level)
+    # a worker whose job does not stop in time gives it back itself, before the SIGKILL
+    stop_grace = min(settings.stop_grace_s, grace / 2)
+    supervisor = Supervisor(
+        settings.model_copy(update={"stop_grace_s": stop_grace}), workers, log_level
+    )
     supervisor.start()
     signals: list[int] = []
 

@@ -53,6 +53,9 @@ class Settings(BaseSettings):
     a checkpoint or artifact that would pass it fails its job, saying why. 0: no quota."""
     cancel_grace_s: float = Field(default=30.0, gt=0)
     """A running job that ignores its cancel flag this long is stopped by force."""
+    stop_grace_s: float = Field(default=5.0, ge=0)
+    """A stopped worker (SIGTERM) whose job reaches no safe point this long gives the job
+    back and exits; `rolah serve` gives its workers at most half its --grace."""
     busy_timeout_ms: int = Field(default=5000, ge=0)
     """SQLite: how long a write waits for the write lock before it is a 503."""
     pg_statement_timeout_ms: int = Field(default=PG_STATEMENT_TIMEOUT_MS, ge=0)
@@ -133,6 +136,11 @@ SETTING_FLAGS: dict[str, tuple[str, type, str]] = {
     "max_queued_jobs": ("--max-queued", int, "queued jobs before submissions get 429"),
     "poll_interval_s": ("--poll-interval", float, "idle workers' seconds between claims"),
     "cancel_grace_s": ("--cancel-grace", float, "seconds before a cancel is forced"),
+    "stop_grace_s": (
+        "--stop-grace",
+        float,
+        "seconds a stopped worker waits for its job to stop before giving it back and exiting",
+    ),
     "keep_checkpoints": ("--keep-checkpoints", int, "checkpoints kept per job (0: all)"),
     "data_quota_mb": ("--data-quota-mb", int, "MB of checkpoints + artifacts in all (0: none)"),
     "api_url": (

@@ -10,14 +10,13 @@ past the data-dir quota.
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import logging
 import mimetypes
 import shutil
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ParamSpec, TypeVar
@@ -82,24 +81,15 @@ class JobContext:
     cancel: threading.Event = field(default_factory=threading.Event)
     lost: threading.Event = field(default_factory=threading.Event)
     stop: threading.Event = field(default_factory=threading.Event)
-    interruptible: bool = False
 
     def check(self) -> None:
+        """A safe point: unwind here if the lease is lost, a cancel or a stop was asked."""
         if self.lost.is_set():
             raise jobqueue.LeaseLost(f"job {self.lease.job_id}: lease lost")
         if self.cancel.is_set():
             raise Cancelled()
         if self.stop.is_set():
             raise Stopping()
-
-    @contextlib.contextmanager
-    def interrupt_window(self) -> Iterator[None]:
-        """Mark a stretch (an iteration, an evaluation) that a signal may abort."""
-        self.interruptible = True
-        try:
-            yield
-        finally:
-            self.interruptible = False
 
     def job_dir(self, *parts: str) -> Path:
         path = self.root.joinpath("jobs", str(self.job.id), *parts)

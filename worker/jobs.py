@@ -54,13 +54,12 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
     remove_unregistered_checkpoints(ctx)
     latest = jobqueue.latest_checkpoint_row(ctx.db, ctx.job.id)
     path = None if latest is None else _verified_checkpoint(ctx, latest)
-    with ctx.interrupt_window():  # importing torch and building the herd take seconds
-        from worker.rl.trainer import HerdTrainer
+    from worker.rl.trainer import HerdTrainer
 
-        if path is None:
-            trainer = HerdTrainer(config)
-        else:
-            trainer = HerdTrainer.from_checkpoint(str(path), num_procs=cores)
+    if path is None:
+        trainer = HerdTrainer(config)
+    else:
+        trainer = HerdTrainer.from_checkpoint(str(path), num_procs=cores)
     from worker.live.job import live_view, save_artifacts
     from worker.metric_files import job_sinks, register_metric_files
 
@@ -68,9 +67,8 @@ def run_train(ctx: JobContext) -> dict[str, Any]:
     with trainer, live_view(ctx, trainer) as live, job_sinks(ctx, trainer.iteration) as sinks:
         resumed_from = trainer.iteration
         while trainer.iteration < config.iterations:
-            ctx.check()
-            with ctx.interrupt_window():
-                metrics = trainer.run_iteration()
+            ctx.check()  # the safe point of a stop or a cancel: between iterations
+            metrics = trainer.run_iteration()
             last = json_safe(metrics.to_dict())
             iteration = int(last["iteration"])
             retry_while_busy(jobqueue.record_metric, ctx.db, ctx.lease, iteration, last)
@@ -163,13 +161,13 @@ def run_evaluate(ctx: JobContext) -> dict[str, Any]:
     out_dir = ctx.job_dir("artifacts", f"attempt-{ctx.lease.attempt}")
 
     def progress(*_args: Any, **_kwargs: Any) -> None:
-        ctx.check()
+        ctx.check()  # the safe points: between the evaluation's stages
 
-    with ctx.interrupt_window():
-        if policy is None:
-            result = evaluate_checkpoint(str(path), tests, str(out_dir), progress)
-        else:
-            result = evaluate_policy(policy, str(path), tests, str(out_dir), progress)
+    if policy is None:
+        result = evaluate_checkpoint(str(path), tests, str(out_dir), progress)
+    else:
+        result = evaluate_policy(policy, str(path), tests, str(out_dir), progress)
+    ctx.check()  # and after the files are written, before they are registered
     register_artifacts(ctx, out_dir)
     return dict(json_safe(result))
 

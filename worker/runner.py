@@ -2,17 +2,28 @@
 
 Loop: claim (lease) -> run through the RL core with a heartbeat thread
 renewing the lease -> finish (succeeded / failed with the error / cancelled).
-A cancel is seen within one iteration; a job that ignores it past
-cancel_grace_s is marked cancelled and this process kills itself (`rolah
-serve` starts a new worker). SIGTERM or SIGINT aborts the running iteration,
-gives the job back to the queue (no crash counted) and exits.
+
+A cancel or a stop (SIGTERM, SIGINT) is a request, never an exception thrown into
+the job: it sets a flag the job checks at its safe points (`JobContext.check`:
+between iterations, between an evaluation's stages), where it unwinds, cancelled
+or given back to the queue (no crash counted). Raised into arbitrary code it
+would land anywhere: inside a C extension's initialisation it comes out as that
+extension's ImportError, a failure of the job, and leaves the interpreter broken.
+A job that reaches no safe point in time (a long native call) is ended from
+another thread: past cancel_grace_s it is marked cancelled, past stop_grace_s
+after a stop it is given back, and the process exits at once (`rolah serve`
+starts a new worker).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
+import importlib.abc
+import importlib.machinery
 import logging
+import multiprocessing
 import os
 import signal
 import socket
@@ -20,8 +31,10 @@ import sys
 import threading
 import time
 import traceback
-from types import FrameType
-from typing import Any
+from collections.abc import Mapping
+from pathlib import Path
+from types import FrameType, ModuleType
+from typing import Any, NoReturn
 
 from sqlalchemy.exc import OperationalError
 
@@ -35,10 +48,6 @@ from worker.jobs import run_job
 log = logging.getLogger("rolah.worker")
 
 
-class Interrupted(Exception):
-    """Raised in the main thread by a stop signal during an interruptible stretch."""
-
-
 class Runner:
     """One worker process: the claim loop plus its heartbeat thread."""
 
@@ -48,13 +57,18 @@ class Runner:
         self.db = Database(settings.resolved_database_url, settings.busy_timeout_ms)
         self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}"
         self.stopping = threading.Event()
+        """Set on a stop: no new claim; the running job sees it through its `stop` flag."""
+        self.done = threading.Event()
+        """Set when the claim loop has ended: the heartbeat and the stopper threads end."""
         self.current: JobContext | None = None
         self.jobs_done = 0
         self.last_reap = float("-inf")
         self.last_repair = float("-inf")
         self.last_drop = float("-inf")
         self.owns_signals = False
-        """True once this runner handles the process's signals (it may then signal itself)."""
+        """True once this runner handles the process's signals (it may then exit by force)."""
+        self._wake = -1
+        """The write end of the pipe through which the signal handler wakes the stopper."""
 
     # --- the main loop ------------------------------------------------------------------
 
@@ -82,6 +96,7 @@ class Runner:
                     break
         finally:
             self.stopping.set()
+            self.done.set()
             beat.join(timeout=5)
             self._seen(WorkerState.stopped)
             self.db.dispose()
@@ -133,19 +148,16 @@ class Runner:
         """Run one claimed job to a final state (or give it back when stopping)."""
         ctx = JobContext(self.db, self.settings, self.root, lease, job)
         self.current = ctx
+        if self.stopping.is_set():  # a stop that came during the claim
+            ctx.stop.set()
         self._seen(WorkerState.busy, job.id)
         log.info("job %s attempt %s: started", job.id, lease.attempt)
         try:
             self._finish(ctx, JobStatus.succeeded, result=run_job(ctx))
             if job.study_id is not None:
                 self._refresh_report(int(job.study_id))
-        except Cancelled:
-            self._finish(ctx, JobStatus.cancelled, error="cancelled by request")
-        except (Stopping, Interrupted):
-            if ctx.cancel.is_set():
-                self._finish(ctx, JobStatus.cancelled, error="cancelled by request")
-            else:
-                self._give_back(ctx)
+        except (Cancelled, Stopping):
+            self._unwind(ctx)
         except jobqueue.LeaseLost as e:
             log.warning("job %s: %s; stopping it without further writes", job.id, e)
         except Exception as e:
@@ -153,12 +165,25 @@ class Runner:
                 log.error("job %s: database unreachable (%s); giving the job back", job.id, e)
                 self._give_back_if_possible(ctx)
                 return
+            if ctx.cancel.is_set() or ctx.stop.is_set():
+                log.warning("job %s: %s raised once asked to stop: no failure", job.id, repr(e))
+                self._unwind(ctx)
+                return
             # the job failed: record why, never retry a deterministic error
             log.error("job %s failed:\n%s", job.id, traceback.format_exc())
             self._finish(ctx, JobStatus.failed, error=f"{type(e).__name__}: {e}")
         finally:
             self.current = None
             self._seen(WorkerState.idle)
+
+    def _unwind(self, ctx: JobContext) -> None:
+        """The job stopped at a safe point, or raised once asked to stop (whatever a stop
+        makes a job raise is the stop's doing): cancelled, or back to the queue."""
+        if ctx.cancel.is_set():
+            self._finish(ctx, JobStatus.cancelled, error="cancelled by request")
+        else:
+            self._give_back(ctx)
+            log.info("job %s: back to the queue (worker stopping)", ctx.job.id)
 
     def _refresh_report(self, study_id: int) -> None:
         """Regenerate a study's report (worker/study_report.py); a failure is logged, and an
@@ -209,19 +234,25 @@ class Runner:
     # --- heartbeat thread ---------------------------------------------------------------
 
     def _heartbeat_loop(self) -> None:
-        period = self.settings.lease_s / 3
-        cancel_seen: float | None = None
-        while not self.stopping.wait(period):
+        """Renew the lease every lease_s / 3 until the claim loop ends (through a stop's
+        grace too); a cancel the job ignores is forced at cancel_grace_s, to the beat."""
+        period, wait = self.settings.lease_s / 3, self.settings.lease_s / 3
+        cancel_seen: tuple[JobContext, float] | None = None
+        while not self.done.wait(wait):
             self._check_parent()
-            ctx = self.current
+            ctx, wait = self.current, period
             self._seen(WorkerState.busy if ctx else WorkerState.idle, ctx.job.id if ctx else None)
             if ctx is None:
-                cancel_seen = None
                 continue
             self._renew(ctx)
-            if ctx.cancel.is_set():
-                cancel_seen = cancel_seen or time.monotonic()
-                self._enforce_cancel(ctx, time.monotonic() - cancel_seen)
+            if not ctx.cancel.is_set():
+                continue
+            if cancel_seen is None or cancel_seen[0] is not ctx:
+                cancel_seen = (ctx, time.monotonic())
+            left = cancel_seen[1] + self.settings.cancel_grace_s - time.monotonic()
+            if left <= 0:
+                self._force_cancel(ctx)
+            wait = min(period, max(left, 0.05))
 
     def _check_parent(self) -> None:
         """Under `rolah serve` (ROLAH_PARENT_PID): stop when the parent is gone."""
@@ -239,16 +270,15 @@ class Runner:
         except OperationalError as e:
             log.warning("heartbeat: %s", e)
 
-    def _enforce_cancel(self, ctx: JobContext, waited: float) -> None:
-        """The job ignores its cancel flag: interrupt it, then kill this process."""
-        if waited >= self.settings.cancel_grace_s:
-            log.error("job %s ignored its cancel for %.0f s: stopping it", ctx.job.id, waited)
-            self._finish(ctx, JobStatus.cancelled, error="cancelled by request (forced stop)")
-            ctx.lost.set()  # any later write of the job is refused anyway
-            if self.owns_signals:
-                os.kill(os.getpid(), signal.SIGKILL)
-        elif waited >= self.settings.cancel_grace_s / 2 and ctx.interruptible and self.owns_signals:
-            os.kill(os.getpid(), signal.SIGUSR1)
+    def _force_cancel(self, ctx: JobContext) -> None:
+        """The job reached no safe point within cancel_grace_s: mark it cancelled and, in a
+        worker process, exit (an in-process runner's job is fenced out instead)."""
+        grace = self.settings.cancel_grace_s
+        log.error("job %s ignored its cancel for %.0f s: stopping it", ctx.job.id, grace)
+        self._finish(ctx, JobStatus.cancelled, error="cancelled by request (forced stop)")
+        ctx.lost.set()  # any later write of the job is refused anyway
+        if self.owns_signals:
+            self._exit_now()
 
     def _seen(self, state: WorkerState, job_id: int | None = None) -> None:
         try:
@@ -266,26 +296,106 @@ class Runner:
     # --- signals ------------------------------------------------------------------------
 
     def install_signal_handlers(self) -> None:
+        """SIGTERM and SIGINT ask for a stop. The handler only writes to a pipe (it runs
+        between two bytecodes of the main thread, anywhere: it takes no lock and raises
+        nothing); the stopper thread reads it and does the rest."""
         self.owns_signals = True
+        wake_read, self._wake = os.pipe()
+        threading.Thread(
+            target=self._stopper, args=(wake_read,), name="stopper", daemon=True
+        ).start()
         signal.signal(signal.SIGTERM, self._on_stop_signal)
         signal.signal(signal.SIGINT, self._on_stop_signal)
-        signal.signal(signal.SIGUSR1, self._on_interrupt_signal)
 
     def _on_stop_signal(self, signum: int, _frame: FrameType | None) -> None:
+        os.write(self._wake, bytes([signum]))
+
+    def _stopper(self, wake_read: int) -> None:
+        """On the first stop signal: set the flags the claim loop and the job check; if the
+        loop has not ended stop_grace_s later, give the job back and exit."""
+        signum = os.read(wake_read, 1)[0]
         log.info("worker %s: signal %s, stopping", self.id, signum)
         self.stopping.set()
         ctx = self.current
         if ctx is not None:
             ctx.stop.set()
-            if ctx.interruptible:
-                ctx.interruptible = False
-                raise Interrupted()
-
-    def _on_interrupt_signal(self, _signum: int, _frame: FrameType | None) -> None:
+        if self.done.wait(self.settings.stop_grace_s):
+            return
         ctx = self.current
-        if ctx is not None and ctx.interruptible:
-            ctx.interruptible = False
-            raise Interrupted()
+        if ctx is not None:
+            grace = self.settings.stop_grace_s
+            log.warning("job %s reached no safe point %.0f s after the stop", ctx.job.id, grace)
+            ctx.lost.set()
+            try:  # once: the lease runs out if the database is busy past busy_timeout
+                jobqueue.release(self.db, ctx.lease, f"worker {self.id} stopping (forced)")
+                log.info("job %s: given back", ctx.job.id)
+            except jobqueue.LeaseLost:
+                pass  # it ended meanwhile
+            except Exception as e:
+                log.warning("job %s: not given back (%s); its lease will expire", ctx.job.id, e)
+        self._exit_now()
+
+    def _exit_now(self) -> NoReturn:
+        """Exit from a thread other than the main one, which is stuck in the job: the job's
+        child processes (rollouts, live view) killed, no interpreter finalisation (it would
+        wait for the main thread)."""
+        for child in multiprocessing.active_children():
+            with contextlib.suppress(Exception):
+                child.kill()
+        self._seen(WorkerState.stopped)
+        log.info("worker %s: exiting", self.id)
+        with contextlib.suppress(Exception):
+            sys.stderr.flush()
+            sys.stdout.flush()
+        os._exit(0)
+
+
+# --- a test hook: pause inside an import --------------------------------------------------
+
+PAUSE_AT, PAUSE_FILE = "ROLAH_TEST_PAUSE_AT", "ROLAH_TEST_PAUSE_FILE"
+
+
+def install_test_pause(environ: Mapping[str, str] = os.environ) -> None:
+    """Tests only, and off unless ROLAH_TEST_PAUSE_AT names a module (matplotlib.ft2font):
+    pause inside that module's initialisation, at the first Python call it makes (for a C
+    extension, from inside its C code), having written ROLAH_TEST_PAUSE_FILE; go on once
+    the test removes that file. A test can signal the worker exactly there."""
+    name, marker = environ.get(PAUSE_AT), environ.get(PAUSE_FILE)
+    if name and marker:
+        sys.meta_path.insert(0, _PauseFinder(name, Path(marker)))
+
+
+class _PauseFinder(importlib.abc.MetaPathFinder):
+    def __init__(self, name: str, marker: Path) -> None:
+        self.name, self.marker = name, marker
+
+    def find_spec(self, fullname: str, path: Any = None, target: Any = None) -> Any:
+        if fullname != self.name:
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+        if spec is None or spec.loader is None:
+            return spec
+        run, pause = spec.loader.exec_module, functools.partial(_pause_at_a_call, self.marker)
+
+        def exec_module(module: ModuleType) -> None:
+            sys.setprofile(pause)
+            try:
+                run(module)
+            finally:
+                sys.setprofile(None)
+
+        spec.loader.exec_module = exec_module  # type: ignore[method-assign]
+        return spec
+
+
+def _pause_at_a_call(marker: Path, frame: FrameType, event: str, _arg: Any) -> None:
+    if event != "call" or frame.f_code.co_filename.startswith("<frozen"):
+        return  # the import machinery's own frames
+    sys.setprofile(None)
+    marker.write_text(f"{os.getpid()}\n")
+    while marker.exists():
+        time.sleep(0.05)
 
 
 # --- command line -----------------------------------------------------------------------
@@ -298,6 +408,7 @@ def parser() -> argparse.ArgumentParser:
         prog="rolah worker", description="Claim and run queued jobs, one at a time."
     )
     fields = ["data_dir", "database_url", "lease_s", "poll_interval_s", "cancel_grace_s"]
+    fields.append("stop_grace_s")
     more = ["keep_checkpoints", "data_quota_mb", "worker_cores", "api_url"]
     FLAGS.update(add_setting_flags(p, [*fields, *more]))
     p.add_argument("--worker-id", help="name of this worker (default HOST-PID)")
@@ -319,6 +430,7 @@ def main(argv: list[str]) -> int:
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(levelname)s [worker %(process)d] %(message)s"
     )
+    install_test_pause()
     runner = Runner(settings, args.worker_id)
     runner.install_signal_handlers()
     return runner.run(once=args.once, max_jobs=args.max_jobs)
