@@ -51,10 +51,10 @@ BASE_SPEC: dict[str, Any] = {
 }
 WARM_SPEC: dict[str, Any] = {
     **BASE_SPEC,
-    "worst_adversary_iterations": 200,
+    "worst_adversary_iterations": 100,
     "worst_adversary_min_iterations": 20,
-    "worst_adversary_patience": 20,
-    "worst_adversary_batch_size": 4000,
+    "worst_adversary_patience": 15,
+    "worst_adversary_batch_size": 2000,
 }
 SWEEP_SPEC: dict[str, Any] = {
     **BASE_SPEC,
