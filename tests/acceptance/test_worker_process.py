@@ -1,7 +1,7 @@
 """A real `rolah worker` process on its own data dir: a job that ignores its cancel flag.
 
-The iteration below takes far longer than the cancel grace: the worker must
-interrupt it (half the grace) and end the job cancelled, never retried
+The iteration below takes far longer than the cancel grace and checks no flag inside:
+at the grace the worker must end the job cancelled, never retried, and exit
 (docs/promises.md, promise 6).
 """
 
@@ -44,8 +44,8 @@ def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(
     job_id = jobqueue.enqueue(db, "train", spec)[0].id
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROLAH_")}
     env |= {"ROLAH_DATABASE_URL": database_url} if database_url else {}
-    # no live view: its start (a viser child, seconds under load) is not an interruptible
-    # stretch, so a cancel landing there would wait the whole grace; the iteration is
+    # no live view: its start (a viser child) takes seconds under load; the test's cancel
+    # must land in the iteration
     env |= {"ROLAH_LIVE_VIEW": "false"}
     cmd = [
         sys.executable,
@@ -70,8 +70,8 @@ def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(
         jobqueue.request_cancel(db, job_id)
         asked = time.monotonic()
         wait_for(lambda: _job(db, job_id).status == "cancelled", 20, "the forced cancel")
-        assert time.monotonic() - asked < 4 + 3  # grace / 2, plus a heartbeat and slack
-        assert proc.wait(timeout=30) == 0  # --once: the queue is empty, the worker exits
+        assert time.monotonic() - asked < 4 + 3  # the grace, plus a heartbeat and slack
+        assert proc.wait(timeout=30) == 0  # the worker exits once it has marked the job
     finally:
         if proc.poll() is None:
             proc.kill()
