@@ -53,6 +53,12 @@ def cores_per_worker(settings: Settings, workers: int) -> int:
     return settings.worker_cores or max(1, usable_cores() // max(1, workers))
 
 
+def worker_settings(settings: Settings, grace: float) -> Settings:
+    """The workers' settings: stop_grace_s at most half of --grace, so that a worker whose job
+    does not stop in time gives the job back itself, before the SIGKILL (no crash counted)."""
+    return settings.model_copy(update={"stop_grace_s": min(settings.stop_grace_s, grace / 2)})
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rolah serve", description="Run the API and worker processes.")
     p.add_argument(
@@ -183,11 +189,7 @@ def run(settings: Settings, workers: int, grace: float, log_level: str) -> int:
         logging.getLogger("uvicorn.error").setLevel(logging.WARNING)
     sock = config.bind_socket()  # before the workers start: a port in use stops here
     url = url_of(settings, sock)
-    # a worker whose job does not stop in time gives it back itself, before the SIGKILL
-    stop_grace = min(settings.stop_grace_s, grace / 2)
-    supervisor = Supervisor(
-        settings.model_copy(update={"stop_grace_s": stop_grace}), workers, log_level
-    )
+    supervisor = Supervisor(worker_settings(settings, grace), workers, log_level)
     supervisor.start()
     signals: list[int] = []
 
