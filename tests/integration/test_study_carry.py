@@ -1,6 +1,6 @@
-"""A study carried from one machine to the next through its committed results: slimmed
-final checkpoints for pending evaluations, whole ones for half-trained runs
-(worker/rl/study/carry.py), real runs throughout."""
+"""A study carried from one machine to the next through its committed results: the newest
+checkpoint of each half-trained run, none of a finished one (worker/rl/study/carry.py),
+real runs throughout."""
 
 from __future__ import annotations
 
@@ -10,12 +10,9 @@ from typing import Any
 
 import pytest
 
-from worker.rl.checkpoint import CheckpointError, load_agent, load_herd
 from worker.rl.cli_study import main as study_main
-from worker.rl.study.export import relative_paths
 from worker.rl.study.local import StudyDir, replacement_diverges, run_study
 from worker.rl.study.spec import StudySpec
-from worker.rl.trainer import HerdTrainer
 
 ROOT = Path(__file__).resolve().parents[2]
 SMOKE = json.loads((ROOT / "studies" / "smoke.json").read_text())
@@ -56,43 +53,35 @@ def _carry(first: StudyDir, results: Path, capsys: pytest.CaptureFixture[str]) -
 def test_a_study_goes_on_on_a_new_machine_from_its_carried_results(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """Only the half-trained run's newest checkpoint is carried, whole; the finished train's
+    pending evaluations then need a replacement train on the new machine."""
     first, results = _interrupted_first_machine(tmp_path), tmp_path / "results"
-    assert "exported 1 steps, carried 2 checkpoints" in _carry(first, results, capsys)
-    rarl_final = "runs/Hopper-v5/rarl-seed0/checkpoints/iter-000002.pt"
+    assert "exported 1 steps, carried 1 checkpoints" in _carry(first, results, capsys)
     rolah_latest = "runs/Hopper-v5/rolah-seed0/checkpoints/iter-000001.pt"
     carried = sorted(p.relative_to(results).as_posix() for p in results.rglob("*.pt"))
-    assert carried == [rarl_final, rolah_latest]
-    whole = (first.root / rarl_final).stat().st_size
-    assert (results / rarl_final).stat().st_size < 0.6 * whole  # no value nets, no Adam
-    # the slimmed checkpoint acts as the whole one, and cannot resume training
-    a, b = load_agent(first.root / rarl_final), load_agent(results / rarl_final)
-    obs = a.normalizer.mean + 0.5
-    assert (a.act(obs) == b.act(obs)).all()
-    herd_a, herd_b = load_herd(first.root / rarl_final), load_herd(results / rarl_final)
-    for p, q in zip(herd_a, herd_b, strict=True):
-        for x, y in zip(p.state_dict().values(), q.state_dict().values(), strict=True):
-            assert (x == y).all()
-    with pytest.raises(CheckpointError, match="slimmed"):
-        HerdTrainer.from_checkpoint(str(results / rarl_final))
+    assert carried == [rolah_latest]  # rarl finished: its evaluations were left pending
+    assert (results / rolah_latest).read_bytes() == (first.root / rolah_latest).read_bytes()
+    for name in ("config.json", "metrics.jsonl"):
+        assert (results / "runs/Hopper-v5/rolah-seed0" / name).is_file()
     # a new machine: nothing but the results
     second = tmp_path / "second"
     spec_path = tmp_path / "carry.json"
     spec_path.write_text(json.dumps(SPEC))
-    args = ["run", str(spec_path), "--out", str(second), "--from", str(results)]
-    assert study_main([*args, "--no-progress"]) == 0
-    out = capsys.readouterr().out
-    assert "6/6 steps done (5 run now, 1 already done); all done" in out
+    args = ["run", str(spec_path), "--out", str(second), "--from", str(results), "--no-progress"]
+    assert study_main(args) == 1
+    assert "3 failed" in capsys.readouterr().out  # rarl's evaluation and its two crosses
     sd = StudyDir(second)
     steps = {s.id: s for s in sd.load_steps()}
+    assert "--retrain-lost" in sd.log_path(steps["evaluate/Hopper-v5/rarl/seed0"]).read_text()
     rolah = sd.record(steps[ROLAH])
     assert rolah is not None and rolah["resumed_from_iteration"] == 1
-    # the same evaluation of rarl from the whole checkpoint on the first machine (paths aside)
-    run_study(StudySpec.from_dict(SPEC), first.root, progress=False)
-    rarl_eval = "evaluations/Hopper-v5/rarl-seed0/results.json"
-    here = json.loads((sd.root / rarl_eval).read_text())["disturbances"]
-    there = json.loads((first.root / rarl_eval).read_text())["disturbances"]
-    assert relative_paths(here, sd.root.resolve()) == relative_paths(there, first.root.resolve())
-    # every evaluation done: carrying again removes the carried checkpoints
+    assert sd.record(steps["evaluate/Hopper-v5/rarl/seed0"]) is None
+    assert study_main([*args, "--retrain-lost"]) == 0
+    assert "all done" in capsys.readouterr().out
+    rarl_eval = sd.record(steps["evaluate/Hopper-v5/rarl/seed0"])
+    assert rarl_eval is not None
+    assert rarl_eval["replacement_trains"] == ["runs/Hopper-v5/rarl-seed0.replacement"]
+    # every evaluation done: carrying again removes the carried checkpoint
     _carry(sd, results, capsys)
     assert not list(results.rglob("*.pt"))
     assert len(list((results / "steps").glob("*.json"))) == 6
@@ -114,7 +103,8 @@ def test_reproduce_py_carries_and_a_new_machine_goes_on(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """`reproduce.py carry` after a sitting, then `run` with another --runs (a machine that
-    kept only the committed results) starts from them: the finished train is not redone."""
+    kept only the committed results) starts from them: the finished train is not redone as
+    a step; its evaluations read a replacement train (--retrain-lost)."""
     from benchmarks.reproduce import main as reproduce
 
     spec = tmp_path / "carry.json"
@@ -124,8 +114,9 @@ def test_reproduce_py_carries_and_a_new_machine_goes_on(
     first = ["--runs", str(tmp_path / "first"), "--jobs", "1"]
     assert reproduce(["run", *common, *first, "--max-steps", "1"]) == 0
     assert reproduce(["carry", *common, "--runs", str(tmp_path / "first")]) == 0
-    assert "carried 1 checkpoints" in capsys.readouterr().out
-    assert reproduce(["run", *common, "--runs", str(tmp_path / "second"), "--jobs", "1"]) == 0
+    assert "carried 0 checkpoints" in capsys.readouterr().out  # a finished train: none
+    second = ["--runs", str(tmp_path / "second"), "--jobs", "1", "--retrain-lost"]
+    assert reproduce(["run", *common, *second]) == 0
     out = capsys.readouterr().out
     assert "copied" in out and "6/6 steps done (5 run now, 1 already done)" in out
     assert not (
@@ -140,16 +131,30 @@ def test_reproduce_py_carries_and_a_new_machine_goes_on(
     ).exists()
 
 
-def test_a_needed_checkpoint_that_is_gone_is_skipped_and_the_rest_carried(
+def test_a_half_trained_replacement_is_carried_and_a_finished_one_is_not(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """A finished train whose final checkpoint an earlier carry let go (its evaluations were
-    done then) but a step needs again (its results were withdrawn): nothing to carry for
-    it, and the half-trained run's checkpoint still goes."""
+    """A finished train whose checkpoint is gone and whose replacement train stopped half
+    way: the replacement resumes from its newest checkpoint, so it is carried; once the
+    replacement has finished, it is not."""
     first, results = _interrupted_first_machine(tmp_path), tmp_path / "results"
     steps = {s.id: s for s in first.load_steps()}
-    first.final_checkpoint(steps[RARL]).unlink()
-    assert "exported 1 steps, carried 1 checkpoints" in _carry(first, results, capsys)
+    rarl_ckpts = first.run_dir("Hopper-v5", "rarl", 0) / "checkpoints"
+    replacement = first.replacement_dir("Hopper-v5", "rarl", 0)
+    (replacement / "checkpoints").mkdir(parents=True)
+    for name in ("config.json", "metrics.jsonl"):
+        (replacement / name).write_bytes((rarl_ckpts.parent / name).read_bytes())
+    (rarl_ckpts / "iter-000001.pt").rename(replacement / "checkpoints" / "iter-000001.pt")
+    for ckpt in rarl_ckpts.glob("*.pt"):
+        ckpt.unlink()
+    _carry(first, results, capsys)
+    carried = sorted(p.relative_to(results).as_posix() for p in results.rglob("*.pt"))
+    half = "runs/Hopper-v5/rarl-seed0.replacement/checkpoints/iter-000001.pt"
+    assert carried == [half, "runs/Hopper-v5/rolah-seed0/checkpoints/iter-000001.pt"]
+    assert (results / half).parents[1].joinpath("metrics.jsonl").is_file()
+    final = first.final_checkpoint(steps[RARL], replacement=True)
+    final.write_bytes((replacement / "checkpoints" / "iter-000001.pt").read_bytes())
+    _carry(first, results, capsys)
     carried = sorted(p.relative_to(results).as_posix() for p in results.rglob("*.pt"))
     assert carried == ["runs/Hopper-v5/rolah-seed0/checkpoints/iter-000001.pt"]
 
@@ -209,14 +214,14 @@ def test_a_lost_checkpoint_is_trained_again_once_for_the_steps_that_need_it(
     records[1]["env_steps"] += 1  # as a machine that computes otherwise would log
     log.write_text("".join(json.dumps(r) + "\n" for r in records))
     assert replacement_diverges(replacement) == records[1]["iteration"] == 2
-    # one step pending again: carry takes the replacement's checkpoint, slimmed, and its files
+    # one step pending again: the replacement has finished, so carry keeps its training
+    # record (the export's) and no checkpoint
     sd.record_path(steps["cross/Hopper-v5/rarl/seed0/rolah"]).unlink()
     results = tmp_path / "results"
     _carry(sd, results, capsys)
     kept = results / "runs/Hopper-v5/rarl-seed0.replacement"
     assert sorted(p.name for p in kept.rglob("*") if p.is_file()) == [
         "config.json",
-        "iter-000002.pt",
         "metrics.jsonl",
     ]
-    assert not list((results / "runs/Hopper-v5/rarl-seed0").glob("checkpoints/*.pt"))
+    assert not list(results.rglob("*.pt"))

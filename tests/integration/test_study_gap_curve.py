@@ -49,14 +49,11 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"out": out, "sd": sd, "trains": trains, "needed": needed, "rest": rest}
 
 
-def test_a_carry_keeps_each_pending_points_checkpoint_slim(study: dict[str, Any]) -> None:
+def test_a_carry_keeps_no_checkpoint_of_a_finished_train(study: dict[str, Any]) -> None:
+    """Every train finished, its evaluations and herd-gap points pending: a carry then would
+    keep none of their checkpoints (they run in this sitting, or not from these)."""
     assert len(study["trains"].ran) == 4
-    for method in ("rarl", "rolah"):
-        for seed in (0, 1):
-            run = Path("runs") / "Hopper-v5" / f"{method}-seed{seed}"
-            assert study["needed"][checkpoint_path(run, 2)] is True  # the gap point's, slim
-            assert study["needed"][checkpoint_path(run, 3)] is True  # the final, for its eval
-            assert checkpoint_path(run, 1) not in study["needed"]
+    assert study["needed"] == set()
 
 
 def test_gap_points_measure_the_earlier_checkpoint_or_say_it_was_not_kept(

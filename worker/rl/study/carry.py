@@ -4,22 +4,22 @@
     rolah study run SPEC --out DIR --from RESULTS   before one: start from it
 
 An export (worker/rl/study/export.py) holds finished steps' results but no checkpoints, so
-a sitting on a machine that keeps nothing but the repository could not evaluate a run
-trained by the sitting before, nor go on with a half-trained one. `carry_checkpoints`
-adds to RESULTS, at the run's own path (runs/ENV/RUN/checkpoints/iter-N.pt):
+a sitting on a machine that keeps nothing but the repository could not go on with a
+half-trained run. `carry_checkpoints` adds to RESULTS, at the run's own path
+(runs/ENV/RUN/checkpoints/iter-N.pt), only what a train that has not finished needs to
+resume:
 
-- for a finished train step whose evaluations are not all finished, its final checkpoint
-  slimmed to what an evaluation reads (`slim_checkpoint`: the agent, its normalizer, the
-  herd; about a quarter of the whole);
-- for an unfinished train step, its newest checkpoint whole (resumable), with the run's
-  config.json and metrics.jsonl;
-- for a pending herd-gap point (a `gap` step), the run's checkpoint of its iteration,
-  slimmed, where this machine still has it (a half-trained run's newest stays whole);
-- for a finished train step whose final checkpoint is gone but whose replacement train
-  (`rolah study run --retrain-lost`, worker/rl/study/local.py) a step still needs, the
-  replacement's checkpoint instead, as above, with its config.json and metrics.jsonl;
+- for an unfinished train step, its newest checkpoint whole, with the run's config.json and
+  metrics.jsonl;
+- for a finished train step whose final checkpoint is gone and whose replacement train
+  (`rolah study run --retrain-lost`, worker/rl/study/local.py) a step still needs and is
+  half-trained, the replacement's newest, the same way;
 
-and removes a carried checkpoint no step needs any more. `seed_study` copies into DIR what
+and removes every carried checkpoint that is not one of these: a finished train's
+checkpoints are never carried. Its pending evaluations, cross-validations and herd-gap
+points must run in the sitting the train finished in; a later sitting runs them only from
+a replacement train (`--retrain-lost`; a herd-gap point is then not measured). What a
+carried checkpoint costs the repository: docs/studies.md. `seed_study` copies into DIR what
 RESULTS holds and DIR lacks (records, run files, evaluations, carried checkpoints): the
 runner then skips the finished steps and resumes the rest from those checkpoints.
 """
@@ -30,73 +30,41 @@ import os
 import shutil
 from pathlib import Path
 
-from worker.rl.checkpoint import atomic_save
-from worker.rl.run_dir import checkpoint_path, latest_checkpoint_file
+from worker.rl.run_dir import latest_checkpoint_file
 from worker.rl.study.export import RUN_FILES
-from worker.rl.study.local import REPLACEMENT_SUFFIX, StudyDir
+from worker.rl.study.local import StudyDir
 from worker.rl.study.steps import Step
 
-EVALUATION_KEYS = (
-    "format",
-    "version",
-    "system",
-    "config",
-    "iteration",
-    "env_steps",
-    "agent_steps",
-    "elapsed_s",
-    "agent",
-    "normalizer",
-    "herd",
-    "hazard_priors",
-)
-"""A checkpoint's entries an evaluation reads (worker/rl/checkpoint.py load_agent,
-load_herd); a slimmed checkpoint has these only and cannot resume training."""
 
-
-def slim_checkpoint(src: Path, dst: Path) -> None:
-    """Write `src` with only EVALUATION_KEYS (and `slim`: True) to `dst`, atomically."""
-    import torch
-
-    archive = torch.load(src, map_location="cpu", weights_only=True)
-    atomic_save(dst, {**{k: archive[k] for k in EVALUATION_KEYS if k in archive}, "slim": True})
-
-
-def needed_checkpoints(sd: StudyDir, steps: list[Step]) -> dict[Path, bool]:
-    """Relative path -> slim? of each checkpoint a later sitting needs from `sd`."""
+def needed_checkpoints(sd: StudyDir, steps: list[Step]) -> set[Path]:
+    """Relative path of each checkpoint a later sitting needs from `sd`: the newest of each
+    unfinished train, and of each half-trained replacement a pending step waits for."""
     finished = {s.id for s in steps if sd.finished(s)}
     waiting = {n for s in steps if s.id not in finished for n in s.needs}
-    out: dict[Path, bool] = {}
+    out: set[Path] = set()
     for s in steps:
         if s.kind != "train":
             continue
-        run = sd.run_dir(s.env_id, s.method, s.seed)
-        if s.id in finished:
-            if s.id in waiting:
-                out.update(_final_or_replacement(sd, s))
+        if s.id not in finished:
+            latest = latest_checkpoint_file(sd.run_dir(s.env_id, s.method, s.seed))
+        elif s.id in waiting:
+            latest = _half_trained_replacement(sd, s)
+        else:
             continue
-        latest = latest_checkpoint_file(run)
         if latest is not None:
-            out[latest.relative_to(sd.root)] = False
-    for s in steps:
-        if s.kind == "gap" and s.id not in finished and s.iteration is not None:
-            path = checkpoint_path(sd.run_dir(s.env_id, s.method, s.seed), s.iteration)
-            if path.is_file():
-                rel = path.relative_to(sd.root)
-                out[rel] = out.get(rel, True)  # whole where it is also a resume point
+            out.add(latest.relative_to(sd.root))
     return out
 
 
-def _final_or_replacement(sd: StudyDir, train: Step) -> dict[Path, bool]:
-    """A finished train's final checkpoint; where it is gone, its replacement train's
-    (worker/rl/study/local.py, --retrain-lost): slimmed if finished, whole if half-trained."""
-    final = sd.final_checkpoint(train)
+def _half_trained_replacement(sd: StudyDir, train: Step) -> Path | None:
+    """The newest checkpoint of a finished train's replacement (worker/rl/study/local.py,
+    --retrain-lost) while the replacement has not finished; None otherwise."""
     replacement = sd.replacement_dir(train.env_id, train.method, train.seed)
-    if final.is_file() or not replacement.is_dir():
-        return {final.relative_to(sd.root): True}
-    done = sd.final_checkpoint(train, replacement=True)
-    latest = done if done.is_file() else latest_checkpoint_file(replacement)
-    return {} if latest is None else {latest.relative_to(sd.root): latest == done}
+    if sd.final_checkpoint(train).is_file() or not replacement.is_dir():
+        return None
+    if sd.final_checkpoint(train, replacement=True).is_file():
+        return None
+    return latest_checkpoint_file(replacement)
 
 
 def carry_checkpoints(src: str | Path, dst: str | Path) -> list[str]:
@@ -105,19 +73,14 @@ def carry_checkpoints(src: str | Path, dst: str | Path) -> list[str]:
     steps = source.load_steps()
     needed = needed_checkpoints(source, steps)
     written = []
-    for rel, slim in sorted(needed.items()):
+    for rel in sorted(needed):
         out = target.root / rel
-        if out.is_file() or not (source.root / rel).is_file():
-            continue  # carried already, or gone here (an earlier carry let it go): no step
-            # that needs it can run until its train runs again
+        if out.is_file():
+            continue  # carried already
         out.parent.mkdir(parents=True, exist_ok=True)
-        if slim:
-            slim_checkpoint(source.root / rel, out)
-        else:
-            shutil.copyfile(source.root / rel, out)
-        if not slim or rel.parents[1].name.endswith(REPLACEMENT_SUFFIX):
-            for name in RUN_FILES:  # a replacement's own record of its training, too
-                shutil.copyfile(source.root / rel.parents[1] / name, out.parents[1] / name)
+        shutil.copyfile(source.root / rel, out)
+        for name in RUN_FILES:  # the run's record of its training so far
+            shutil.copyfile(source.root / rel.parents[1] / name, out.parents[1] / name)
         written.append(rel.as_posix())
     for old in sorted(target.root.glob("runs/*/*/checkpoints/*.pt")):
         if old.relative_to(target.root) not in needed:
