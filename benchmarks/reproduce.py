@@ -13,15 +13,16 @@
 results are exported, path-free and without checkpoints, to docs/reproduction/NAME/ (to
 commit as they land; worker/rl/study/export.py). A machine keeps only the repository
 between sittings, so before one ends, `carry` (`rolah study carry`) adds the checkpoints
-the next sitting needs (slimmed final ones for pending evaluations, whole ones of
-half-trained runs; worker/rl/study/carry.py), and `run` starts from the committed export
-(`rolah study run --from`). `report` regenerates, from those committed
-files alone, the report of each exported paper study (docs/reproduction/paper-table1/ and
-docs/reproduction/paper-table1-torso/: report/report.md, report.json, the figures, as
-`rolah study report DIR`), each study's worst case where benchmarks/worst_case.py measured
-it (docs/reproduction/NAME-worst-case/worst-case.json and docs/reproduction/worst-case.md),
-then docs/reproduction.md, the paper-settings page
-(benchmarks/paper_page.py). `report --spec SPEC` regenerates that one study's report only.
+the next sitting needs (the newest of each half-trained run, none of a finished one:
+worker/rl/study/carry.py; a finished train's pending steps need `--retrain-lost` then),
+and `run` starts from the committed export (`rolah study run --from`). `report`
+regenerates, from those committed files alone, the report of each exported paper study
+(docs/reproduction/paper-table1/ and docs/reproduction/paper-table1-torso/:
+report/report.md, report.json, the figures, as `rolah study report DIR`), each study's
+worst case where benchmarks/worst_case.py measured it
+(docs/reproduction/NAME-worst-case/worst-case.json and docs/reproduction/worst-case.md),
+then docs/reproduction.md, the paper-settings page (benchmarks/paper_page.py). `report
+--spec SPEC` regenerates that one study's report only.
 `report --earlier` regenerates docs/reproduction-earlier.md from the earlier, smaller
 protocol's committed results (benchmarks/reproduction_report.py).
 """
