@@ -319,21 +319,34 @@ class Runner:
         ctx = self.current
         if ctx is not None:
             ctx.stop.set()
-        if self.done.wait(self.settings.stop_grace_s):
-            return
+        if not self.done.wait(self.settings.stop_grace_s):
+            self._force_stop()
+
+    def _force_stop(self) -> NoReturn:
+        """The claim loop has not ended within stop_grace_s of a stop (a job in a long native
+        call): end the job's attempt from this thread, then exit."""
         ctx = self.current
         if ctx is not None:
             grace = self.settings.stop_grace_s
             log.warning("job %s reached no safe point %.0f s after the stop", ctx.job.id, grace)
-            ctx.lost.set()
-            try:  # once: the lease runs out if the database is busy past busy_timeout
-                jobqueue.release(self.db, ctx.lease, f"worker {self.id} stopping (forced)")
-                log.info("job %s: given back", ctx.job.id)
-            except jobqueue.LeaseLost:
-                pass  # it ended meanwhile
-            except Exception as e:
-                log.warning("job %s: not given back (%s); its lease will expire", ctx.job.id, e)
+            ctx.lost.set()  # should the main thread reach a safe point, it writes nothing
+            self._end_attempt_once(ctx)
         self._exit_now()
+
+    def _end_attempt_once(self, ctx: JobContext) -> None:
+        """Cancelled if asked, else back to the queue (no crash counted); one try: if the
+        database is busy past busy_timeout, the lease runs out and the reaper re-queues it."""
+        try:
+            if ctx.cancel.is_set():
+                error = "cancelled by request (forced stop)"
+                jobqueue.finish(self.db, ctx.lease, JobStatus.cancelled, error=error)
+            else:
+                jobqueue.release(self.db, ctx.lease, f"worker {self.id} stopping (forced)")
+            log.info("job %s: %s", ctx.job.id, "cancelled" if ctx.cancel.is_set() else "given back")
+        except jobqueue.LeaseLost:
+            pass  # it ended meanwhile
+        except Exception as e:
+            log.warning("job %s: not given back (%s); its lease will expire", ctx.job.id, e)
 
     def _exit_now(self) -> NoReturn:
         """Exit from a thread other than the main one, which is stuck in the job: the job's
