@@ -36,8 +36,9 @@ FORCES = (5.0, 10.0, 20.0, 40.0, 80.0)
 HERD_FORCES = (1.25, 2.5, 5.0, 10.0, 20.0, 40.0, 80.0)
 HERD_MEMBERS = 10
 """Per baseline agent, its ten strongest herd members at 5 N (crosses) face it at each force."""
-WARM_STARTS = 3
-"""Attackers warm-started per agent: from its three strongest herd members (crosses)."""
+WARM_STARTS = 1
+"""Attackers warm-started per agent: from its strongest herd member (crosses); the first
+sitting started three on Hopper's baseline seed 0 (its file says so)."""
 
 BASE_SPEC: dict[str, Any] = {
     "episodes": 5,
