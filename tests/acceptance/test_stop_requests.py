@@ -112,10 +112,14 @@ def _stop(proc: subprocess.Popen[bytes], log: Path) -> None:
     wait_for(lambda: "signal 15, stopping" in log.read_text(), 60, "the worker to see the stop")
 
 
-def _exited_cleanly(proc: subprocess.Popen[bytes], log: Path) -> None:
+def _exited_cleanly(setup: Setup, proc: subprocess.Popen[bytes], log: Path) -> None:
+    """Exit status 0, the job never failed, no fatal error at the interpreter's exit."""
     assert proc.wait(timeout=120) == 0, log.read_text()
     text = log.read_text()
-    assert "Fatal Python error" not in text and "failed" not in text, text
+    assert "Fatal Python error" not in text, text
+    assert "ImportError" not in text, text
+    for failure in (f"job {setup.job_id} failed", f"job {setup.job_id}: failed"):
+        assert failure not in text, text
 
 
 def _runs_to_success(setup: Setup) -> None:
@@ -147,7 +151,8 @@ def test_a_stop_inside_a_c_extensions_import_is_honoured_at_the_next_safe_point(
     try:
         _stop(proc, log)
         marker.unlink()  # the import goes on, the plots are written, then the job unwinds
-        _exited_cleanly(proc, log)
+        _exited_cleanly(setup, proc, log)
+        assert f"job {setup.job_id}: back to the queue (worker stopping)" in log.read_text()
     finally:
         _end(proc, marker)
     job = setup.job()
@@ -162,7 +167,8 @@ def test_a_job_that_reaches_no_safe_point_is_given_back_after_the_stop_grace(
     log = setup.tmp / "worker.log"
     try:
         _stop(proc, log)  # the import stays paused: the worker gives up waiting
-        _exited_cleanly(proc, log)
+        _exited_cleanly(setup, proc, log)
+        assert f"job {setup.job_id} reached no safe point 2 s after the stop" in log.read_text()
     finally:
         _end(proc, marker)
     job = setup.job()
@@ -176,7 +182,7 @@ def test_a_cancel_inside_a_c_extensions_import_ends_the_job_cancelled(setup: Set
     try:
         jobqueue.request_cancel(setup.db, setup.job_id)
         wait_for(lambda: setup.job().status == JobStatus.cancelled, 60, "the forced cancel")
-        _exited_cleanly(proc, log)
+        _exited_cleanly(setup, proc, log)
     finally:
         _end(proc, marker)
     job = setup.job()
