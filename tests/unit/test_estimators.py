@@ -13,8 +13,10 @@ import pytest
 
 from benchmarks.bench_estimator import LAWS, H, RenewalEnvs, herd_ratios, summary, true_return
 from worker.rl.estimators import (
+    AgeRewardPrior,
     HazardPrior,
     bin_width,
+    discounted_weights,
     estimate_return,
     expected_length,
     jackknife_error,
@@ -123,3 +125,86 @@ def test_jackknife_error_matches_the_spread_of_identical_members() -> None:
     # the jackknife of 4 envs is rough, so a wide band: far from 0 (no noise seen)
     # and from the 3+ of an estimator whose spread exceeds its own noise
     assert 0.5 < float(np.std(z)) < 2.0
+
+
+GAMMA = 0.995
+
+
+def discounted_truth(law: str, rng: np.random.Generator, episodes: int = 20_000) -> float:
+    """Monte Carlo over whole episodes of the law: the mean of sum_a gamma^a r(a), with
+    bench_estimator's step rewards (1 for the first 50 steps, then 3; the noise has mean 0)."""
+    lengths = np.minimum([LAWS[law](rng) for _ in range(episodes)], H)
+    reward = np.where(np.arange(H) < 50, 1.0, 3.0)
+    cumulative = np.concatenate([[0.0], np.cumsum(GAMMA ** np.arange(H) * reward)])
+    return float(cumulative[lengths].mean())
+
+
+def test_discounted_weights_of_known_hazards() -> None:
+    bins = -(-H // bin_width(H))
+    assert discounted_weights(np.zeros(bins), H, GAMMA).sum() == pytest.approx(
+        (1 - GAMMA**H) / (1 - GAMMA), rel=1e-9
+    )
+    assert discounted_weights(np.ones(bins), H, GAMMA).sum() == pytest.approx(1.0)
+    h = 1 / 300
+    q = GAMMA * (1 - h)
+    assert discounted_weights(np.full(bins, h), H, GAMMA).sum() == pytest.approx(
+        (1 - q**H) / (1 - q), rel=1e-9
+    )
+    # no discount: the weights add up to E[min(L, H)]
+    assert discounted_weights(np.full(bins, h), H, 1.0).sum() == pytest.approx(
+        expected_length(np.full(bins, h), H), rel=1e-9
+    )
+
+
+@pytest.mark.parametrize("window", [250, 1000])
+@pytest.mark.parametrize(
+    "law", ["never falls", "falls near 60", "falls near 300", "mix: 30% fall near 60, else H"]
+)
+def test_discounted_r_hat_against_monte_carlo_of_whole_episodes(law: str, window: int) -> None:
+    """The discounted estimate of a persistent herd's windows, as the trainer runs them,
+    against the discounted return of whole episodes; the undiscounted R-hat is off by
+    the discount (its ratio to the discounted truth is far from 1)."""
+    rng = np.random.default_rng([window, 7])
+    truth = discounted_truth(law, rng)
+    envs = RenewalEnvs(LAWS[law], 40, rng)
+    prior, profile = HazardPrior(H), AgeRewardPrior(H)
+    ratios, plain = list[float](), list[float]()
+    groups = [np.arange(4 * g, 4 * g + 4) for g in range(10)]
+    for w in range(23):
+        rollout = envs.window(window)
+        ages = step_ages(rollout)
+        assert rollout.terminated is not None and rollout.rewards is not None
+        prior.observe(ages, rollout.terminated)
+        profile.observe(ages, rollout.rewards)
+        if w < 3:
+            continue
+        for c in groups:
+            a = ages[:, c]
+            ratios.append(estimate_return(rollout, c, H, prior, a, GAMMA, profile) / truth)
+            plain.append(estimate_return(rollout, c, H, prior, a) / truth)
+    assert 0.95 <= float(np.mean(ratios)) <= 1.05, np.mean(ratios)
+    assert float(np.mean(plain)) > 1.1  # what it estimates is not the discounted return
+
+
+def test_discounted_r_hat_of_members_at_different_reward_levels() -> None:
+    """Half the herd earns half the reward per step: each member's discounted estimate
+    keeps its own level where its window leaves age bins empty (the herd's age profile is
+    scaled to the member, not copied), windows of 250 steps that never fall."""
+    rng = np.random.default_rng(23)
+    truth = discounted_truth("never falls", rng)
+    envs = RenewalEnvs(LAWS["never falls"], 40, rng)
+    prior, profile = HazardPrior(H), AgeRewardPrior(H)
+    ratios: dict[float, list[float]] = {0.5: [], 1.0: []}
+    for w in range(23):
+        rollout = envs.window(250)
+        assert rollout.terminated is not None and rollout.rewards is not None
+        rollout.rewards[:, :20] *= 0.5
+        ages = step_ages(rollout)
+        prior.observe(ages, rollout.terminated)
+        profile.observe(ages, rollout.rewards)
+        for g in range(10) if w >= 3 else ():
+            c, level = np.arange(4 * g, 4 * g + 4), 0.5 if g < 5 else 1.0
+            est = estimate_return(rollout, c, H, prior, ages[:, c], GAMMA, profile)
+            ratios[level].append(est / (level * truth))
+    for level, r in ratios.items():
+        assert 0.97 <= float(np.mean(r)) <= 1.03, (level, np.mean(r))

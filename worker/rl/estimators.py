@@ -158,17 +158,25 @@ def estimate_return(
     horizon: int,
     prior: HazardPrior | None = None,
     ages: np.ndarray | None = None,
+    discount: float = 1.0,
+    reward_prior: AgeRewardPrior | None = None,
 ) -> float:
     """R-hat of the policies behind `envs`: reward per step x Kaplan-Meier E[L].
 
     `prior` (the herd's hazard) fills the age bins the window barely covers;
     None: the window's own pooled hazard does. `ages` may be passed when
-    already computed (`step_ages(rollout, envs)`).
+    already computed (`step_ages(rollout, envs)`). `discount` below 1: the
+    discounted return instead (`discounted_estimate`, the reward's age profile
+    from `reward_prior`, None: these envs' own window); the trainer ranks by 1.
     """
     assert rollout.rewards is not None and rollout.terminated is not None
     envs = np.asarray(envs)
     ages = step_ages(rollout, envs) if ages is None else ages
     rewards, terminated = rollout.rewards[:, envs], rollout.terminated[:, envs]
+    if discount < 1.0:
+        hazard = _member_hazard(ages, terminated, horizon, prior)
+        profile = reward_prior or AgeRewardPrior(horizon, decay=0.0).observed(ages, rewards)
+        return discounted_estimate(rewards, ages, hazard, profile, discount)
     return _masked_estimate(rewards, ages, terminated, horizon, prior)
 
 
@@ -280,10 +288,107 @@ def _masked_estimate(
     horizon: int,
     prior: HazardPrior | None,
 ) -> float:
+    hazard = _member_hazard(ages, terminated, horizon, prior)
+    return float(rewards.mean() * expected_length(hazard, horizon))
+
+
+def _member_hazard(
+    ages: np.ndarray, terminated: np.ndarray, horizon: int, prior: HazardPrior | None
+) -> np.ndarray:
+    """The member's hazard per age bin, shrunk toward the prior's (None: its own pooled)."""
     at_risk, events = hazard_counts(ages, terminated, horizon)
     if prior is None:
         prior = HazardPrior(horizon, decay=0.0)
         prior.observe(ages, terminated)
     kappa = float(bin_width(horizon))
-    hazard = (events + kappa * prior.hazard()) / (at_risk + kappa)
-    return float(rewards.mean() * expected_length(hazard, horizon))
+    return (events + kappa * prior.hazard()) / (at_risk + kappa)
+
+
+@dataclass
+class AgeRewardPrior:
+    """The herd's mean reward per step by age bin, pooled and decayed as `HazardPrior`:
+    the age profile of the reward that the discounted estimate shrinks each member to."""
+
+    horizon: int
+    decay: float = PRIOR_DECAY
+    steps: np.ndarray = field(init=False)
+    reward: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        bins = -(-self.horizon // bin_width(self.horizon))
+        self.steps, self.reward = np.zeros(bins), np.zeros(bins)
+
+    def observe(self, ages: np.ndarray, rewards: np.ndarray) -> None:
+        b = _age_bins(ages, self.horizon)
+        bins = len(self.steps)
+        self.steps = self.decay * self.steps + np.bincount(b, minlength=bins)
+        self.reward = self.decay * self.reward + np.bincount(
+            b, weights=rewards.ravel(), minlength=bins
+        )
+
+    def observed(self, ages: np.ndarray, rewards: np.ndarray) -> AgeRewardPrior:
+        self.observe(ages, rewards)
+        return self
+
+    def rate(self) -> np.ndarray:
+        """Mean reward per step in each bin; the pooled mean in bins with no steps."""
+        total = self.steps.sum()
+        pooled = self.reward.sum() / total if total > 0 else 0.0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rate = self.reward / self.steps
+        return np.where(self.steps > 0, rate, pooled)
+
+
+def _age_bins(ages: np.ndarray, horizon: int) -> np.ndarray:
+    width = bin_width(horizon)
+    return np.minimum(ages.ravel() // width, -(-horizon // width) - 1)
+
+
+def discounted_estimate(
+    rewards: np.ndarray,
+    ages: np.ndarray,
+    hazard: np.ndarray,
+    profile: AgeRewardPrior,
+    discount: float,
+) -> float:
+    """The discounted return E[sum_t gamma^t r_t] of a whole episode of at most H steps.
+
+    Discounting weighs an episode's early steps more, so the reward rate is no longer one
+    number: it is taken per age bin, the member's mean reward of its steps there shrunk
+    (one bin width of pseudo-steps, as the hazard) toward the herd's age profile scaled
+    to the member's level (its reward over what the profile gives its steps), and each
+    bin counts sum over its ages a of gamma^a P(step a is taken) (`discounted_weights`).
+    """
+    horizon = profile.horizon
+    b = _age_bins(ages, horizon)
+    bins = len(hazard)
+    n = np.bincount(b, minlength=bins).astype(np.float64)
+    total = np.bincount(b, weights=rewards.ravel(), minlength=bins)
+    herd = profile.rate()
+    expected = float(n @ herd)
+    level = total.sum() / expected if expected != 0.0 else 1.0
+    kappa = float(bin_width(horizon))
+    rate = (total + kappa * level * herd) / (n + kappa)
+    return float(rate @ discounted_weights(hazard, horizon, discount))
+
+
+def discounted_weights(hazard: np.ndarray, horizon: int, discount: float) -> np.ndarray:
+    """Per age bin, sum over its ages a of discount^a P(the step at age a is taken), for a
+    hazard constant within each bin: alive x discount^start x the geometric sum of
+    q = discount (1 - h) over the bin's steps, (1 - q^s) / (1 - q), in expm1 form."""
+    width = bin_width(horizon)
+    out = np.zeros(len(hazard))
+    alive, log_g = 1.0, float(np.log(discount))
+    for b, h in enumerate(hazard):
+        steps, start = min(width, horizon - b * width), b * width
+        if steps <= 0 or alive == 0.0:
+            break
+        h = min(max(float(h), 0.0), 1.0)
+        if h >= 1.0:
+            out[b] = alive * np.exp(start * log_g)
+            break
+        log_q = log_g + float(np.log1p(-h))
+        geometric = steps if log_q == 0.0 else float(np.expm1(steps * log_q) / np.expm1(log_q))
+        out[b] = alive * np.exp(start * log_g) * geometric
+        alive *= float(np.exp(steps * np.log1p(-h)))
+    return out
