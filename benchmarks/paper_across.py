@@ -115,6 +115,8 @@ class Arm:
     values: list[float] | None
     why: str = ""
     replacements: int = 0
+    lost: tuple[int, ...] = ()
+    """Seeds whose agent has no checkpoint left (worst-case.json: "lost"), left out."""
 
 
 def worst_case_arm(study: Study, agents: WorstCase | None, env: str, method: str) -> Arm:
@@ -129,6 +131,8 @@ def worst_case_arm(study: Study, agents: WorstCase | None, env: str, method: str
     if agents is None:
         return Arm(None, "worst-case.json not computed yet")
     found = {s: agents.get((env, method, s)) for s in seeds}
+    lost = tuple(s for s, a in found.items() if a is not None and a["agent_status"] == "lost")
+    found = {s: a for s, a in found.items() if s not in lost}
     missing = [s for s, a in found.items() if a is None or not a.get("complete")]
     if missing:
         return Arm(
@@ -137,7 +141,7 @@ def worst_case_arm(study: Study, agents: WorstCase | None, env: str, method: str
         )
     complete = [a for a in found.values() if a is not None]
     replaced = sum(a["agent_status"] == "replacement" for a in complete)
-    return Arm([float(a["retention"]) for a in complete], "", replaced)
+    return Arm([float(a["retention"]) for a in complete], "", replaced, lost)
 
 
 @dataclass
@@ -189,8 +193,11 @@ def _arm_cell(arm: Arm) -> str:
     if arm.values is None:
         return f"pending ({arm.why})"
     v = arm.values
-    text = f"{sum(v) / len(v):.3f} (n={len(v)})"
-    return text + (f", {arm.replacements} replacement agent(s)" if arm.replacements else "")
+    text = f"{sum(v) / len(v):.3f} (n={len(v)})" if v else "none"
+    text += f", {arm.replacements} replacement agent(s)" if arm.replacements else ""
+    if arm.lost:
+        text += f"; seed{'s' if len(arm.lost) > 1 else ''} {', '.join(map(str, arm.lost))} lost"
+    return text
 
 
 def paper_gap(env: str, reference: str, method: str) -> float | None:

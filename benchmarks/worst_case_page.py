@@ -192,6 +192,35 @@ def restored_table(data: Data) -> list[str]:
 INTRO = (Path(__file__).parent / "worst_case_intro.md").read_text()
 
 
+def lost_agents(data: Data) -> list[dict[str, Any]]:
+    """Table 1's agents with no checkpoint in the history and no retrained replacement: in
+    worst-case.json as "lost", so a test leaves them out and says so."""
+    usable = {
+        (r["env_id"], r["run"]) for r in data.restored if r["status"] in ("verified", "replacement")
+    }
+    out = []
+    for r in data.restored:
+        run = r["run"]
+        if run.endswith(".replacement") or r["status"] in ("verified", "replacement"):
+            continue
+        if (r["env_id"], f"{run}.replacement") in usable:
+            continue
+        method, seed = run.rsplit("-seed", 1)
+        out.append(
+            {
+                "env_id": r["env_id"],
+                "method": method,
+                "seed": int(seed),
+                "run": run,
+                "agent_status": "lost",
+                "retention": None,
+                "complete": False,
+                "why": f"no verified checkpoint in the history ({r['status']})",
+            }
+        )
+    return out
+
+
 def build_page(export: Path, results: Path) -> tuple[str, dict[str, Any]]:
     """The page's Markdown and worst-case.json's content, from the files alone."""
     data = Data(export, results)
@@ -226,7 +255,7 @@ def build_page(export: Path, results: Path) -> tuple[str, dict[str, Any]]:
         ]
     for f in ("force-sweep.png", "warm-attackers.png"):
         out += [f"![{f}]({results.name}/{f})", ""]
-    doc = {"format": "rolah-worst-case", "version": 1, "agents": cases}
+    doc = {"format": "rolah-worst-case", "version": 1, "agents": cases + lost_agents(data)}
     return "\n".join(out).rstrip() + "\n", doc
 
 

@@ -181,9 +181,12 @@ def test_table_1_cells_are_report_json_s_with_the_papers_beside(tree: Path) -> N
     assert "paper's difference" not in cross  # the paper has no cross-validation numbers
 
 
-def _worst_case(results: Path, complete: bool = True, skip: int | None = None) -> None:
+def _worst_case(
+    results: Path, complete: bool = True, skip: int | None = None, lost: int | None = None
+) -> None:
     """A worst-case.json for the fixture's Hopper agents (seeds 0 and 1; `skip`: leave that
-    seed's ROLAH out): retention 0.9 + seed / 100 for ROLAH, 0.5 + seed / 10 for the rest."""
+    seed's ROLAH out; `lost`: that seed's ROLAH-all agent is lost): retention 0.9 + seed / 100
+    for ROLAH, 0.5 + seed / 10 for the rest."""
     agents = []
     for method in ("none", "rarl", "rolah", "rolah-all"):
         for seed in (0, 1):
@@ -196,7 +199,11 @@ def _worst_case(results: Path, complete: bool = True, skip: int | None = None) -
                     "method": method,
                     "seed": seed,
                     "run": f"{method}-seed{seed}",
-                    "agent_status": "replacement" if (method, seed) == ("none", 1) else "verified",
+                    "agent_status": "lost"
+                    if (method, seed) == ("rolah-all", lost)
+                    else "replacement"
+                    if (method, seed) == ("none", 1)
+                    else "verified",
                     "undisturbed": 1000.0,
                     "worst_return": 1000.0 * kept,
                     "retention": kept,
@@ -229,6 +236,17 @@ def test_the_primary_endpoints_are_pending_until_the_worst_case_lands(
     _worst_case(copy, skip=1)
     section = _primary(build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS))
     assert "| pending (seed 1 not complete) |" in _line(section, "| Hopper-v5 | RARL (1 adv) |")
+
+
+def test_a_lost_agent_is_left_out_of_its_endpoint_and_named(tree: Path, tmp_path: Path) -> None:
+    copy = tmp_path / "docs" / "reproduction"
+    shutil.copytree(tree / "docs" / "reproduction", copy)
+    _worst_case(copy, lost=1)
+    section = _primary(build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS))
+    line = _line(section, "| Hopper-v5 | ROLAH-all |")
+    assert "| 0.500 (n=1); seed 1 lost |" in line  # seed 0's alone, not pending
+    assert line.endswith("| not tested (n < 2 on a side) |")
+    assert _line(section, "| Hopper-v5 | RARL (1 adv) |").endswith("significant |")
 
 
 def test_the_primary_endpoints_are_welch_with_holm_over_the_declared_family(

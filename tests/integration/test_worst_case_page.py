@@ -29,7 +29,7 @@ def test_the_committed_page_is_the_committed_results_page() -> None:
 def test_every_worst_case_is_at_most_every_herd_member_tried() -> None:
     _, doc = build_page(EXPORT, RESULTS)
     restored = json.loads((RESULTS / "restored.json").read_text())
-    for case in doc["agents"]:
+    for case in (c for c in doc["agents"] if c["agent_status"] != "lost"):
         crosses = json.loads(
             (RESULTS / "crosses" / case["env_id"] / f"{case['run']}.json").read_text()
         )
