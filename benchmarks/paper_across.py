@@ -240,7 +240,9 @@ PRIMARY_NOTE = (
     "difference's 95 % Welch interval, per test. The paper's gap is its Table 1's retention "
     "against its worst adversary (that row over its undisturbed row), ROLAH's minus the "
     "other's: scale-free, so beside ours without a normalization question, though its "
-    "adversary is not ours. Every other test on this page is exploratory."
+    "adversary is not ours. Every other test on this page is exploratory. Each agent's "
+    "worst case, what reached it and the full agent x herd matrices: "
+    "[reproduction/worst-case.md](reproduction/worst-case.md)."
 )
 
 
