@@ -240,8 +240,10 @@ PRIMARY_NOTE = (
     "difference's 95 % Welch interval, per test. The paper's gap is its Table 1's retention "
     "against its worst adversary (that row over its undisturbed row), ROLAH's minus the "
     "other's: scale-free, so beside ours without a normalization question, though its "
-    "adversary is not ours. Every other test on this page is exploratory. Each agent's "
-    "worst case, what reached it and the full agent x herd matrices: "
+    "adversary is not ours. Every other test on this page is exploratory."
+)
+WORST_CASE_LINK = (
+    " Each agent's worst case, what reached it and the full agent x herd matrices: "
     "[reproduction/worst-case.md](reproduction/worst-case.md)."
 )
 
@@ -262,6 +264,7 @@ def primary_section(
     source = f"docs/reproduction/{WORST_CASE.as_posix()}"
     source += "" if agents is not None else ", not there yet: every endpoint is pending"
     note = PRIMARY_NOTE.format(spec=spec_name, source=source, family=family, alpha=declared.alpha)
+    note += WORST_CASE_LINK if agents is not None else ""
     head = ["env", "ROLAH minus", "ROLAH", "other", "difference [95 % interval]"]
     head += ["paper's gap", "p", "p_adj", "verdict"]
     rows = [_endpoint_row(e, declared.reference, declared.alpha) for e in tests]
