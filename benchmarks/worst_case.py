@@ -7,6 +7,8 @@
                                                              baseline's agents, 5-80 N
     python benchmarks/worst_case.py herd-sweep [--envs ...]  the baseline's ten strongest
                                                              herd members at 1.25-80 N
+    python benchmarks/worst_case.py rescore [--envs ...]     each agent's three strongest
+                                                             members on held-out episodes
     python benchmarks/worst_case.py report                   the page, from the files
 
 The agents and herds are the study's final checkpoints restored from the history
@@ -228,7 +230,36 @@ def do_herd_sweep(runs: Runs, envs: list[str], out: Path) -> None:
         print(f"herd-sweep {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s")
 
 
+RESCORE_MEMBERS = 3
+RESCORE_SPEC: dict[str, Any] = {**BASE_SPEC, "seed": 1, "episodes": 10}
+"""Held-out episodes (seed 1, not the crosses' seed 0) for the strongest members: a minimum
+over many noisy means is biased low by the selection; a re-score on new episodes is not."""
+
+
+def do_rescore(runs: Runs, envs: list[str], out: Path) -> None:
+    from worker.rl.checkpoint import load_checkpoint
+    from worker.rl.worst_case import herd_sweep
+
+    labels = runs.labels()
+    paths = {v: k for k, v in labels.items()}
+    for agent, file in _units(runs, envs, out, "rescore"):
+        cross_file = out / "crosses" / agent["env_id"] / f"{agent['run']}.json"
+        if not cross_file.is_file() or not _claim(file):
+            continue
+        crosses = json.loads(cross_file.read_text())
+        starts = [(paths[s], m) for s, m in strongest_members(crosses, RESCORE_MEMBERS)]
+        config = load_checkpoint(runs.path(agent))["config"]
+        bound = config.max_force * config.adv_fraction
+        t = time.perf_counter()
+        data = herd_sweep(runs.path(agent), starts, [bound], RESCORE_SPEC)
+        data["wall_time_s"] = time.perf_counter() - t
+        data["agent_status"] = agent["status"]
+        _write(file, data, labels)
+        print(f"rescore {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s", flush=True)
+
+
 COMMANDS: dict[str, Callable[[Runs, list[str], Path], None]] = {
+    "rescore": do_rescore,
     "crosses": do_crosses,
     "herd-sweep": do_herd_sweep,
     "warm": do_warm,
