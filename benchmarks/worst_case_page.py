@@ -60,6 +60,7 @@ class Data:
         self.crosses = self._kind("crosses")
         self.warm = self._kind("warm")
         self.herd_sweep = self._kind("herd-sweep")
+        self.rescore = self._kind("rescore")
         self.sweep: dict[str, dict[str, dict[float, dict[str, Any]]]] = {}
         for file in sorted((results / "sweep").glob("*/*N.json")):
             run, force = file.stem.rsplit("-", 1)
@@ -85,13 +86,18 @@ class Data:
 
 def agent_worst_case(data: Data, env: str, run: str) -> dict[str, Any]:
     """The lowest return any adversary tried reached against the agent, and which."""
-    from worker.rl.worst_case import worst_case
+    from worker.rl.worst_case import held_out_worst_case, worst_case
 
     crosses = data.crosses[env][run]
     warm = data.warm.get(env, {}).get(run)
+    rescore = data.rescore.get(env, {}).get(run)
     undisturbed = float(crosses["none"]["mean"])
     labels = {h["source"]: _short(h["source"]) for h in crosses["herds"]}
-    w = worst_case(undisturbed, data.fresh(env, run), crosses, warm, labels)
+    fresh = data.fresh(env, run)
+    w = worst_case(undisturbed, fresh, crosses, warm, labels)
+    held = (
+        None if rescore is None else held_out_worst_case(undisturbed, fresh, rescore, warm, labels)
+    )
     method, seed = run.removesuffix(".replacement").rsplit("-seed", 1)
     herd_min = min(min(h["members"]) for h in crosses["herds"])
     return {
@@ -102,11 +108,13 @@ def agent_worst_case(data: Data, env: str, run: str) -> dict[str, Any]:
         "agent_status": crosses["agent_status"],
         "undisturbed": undisturbed,
         "worst_return": w["return"],
-        "retention": w["retention"],
-        "by": w["by"],
+        "selected_retention": w["retention"],
+        "selected_by": w["by"],
+        "retention": None if held is None else held["retention"],
+        "by": None if held is None else held["by"],
         "n_tried": w["n_tried"],
         "lowest_herd_return": herd_min,
-        "complete": warm is not None,
+        "complete": warm is not None and held is not None,
     }
 
 
@@ -155,8 +163,10 @@ def worst_case_table(data: Data, env: str, cases: list[dict[str, Any]]) -> list[
         "fresh attackers (Table 1)",
         "lowest herd member",
         "warm-started attackers",
-        "worst case",
+        "worst case (as found)",
         "reached by",
+        "worst case, held-out",
+        "reached by (held-out)",
         "warm: iterations, stop, fall over the last patience",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -176,7 +186,9 @@ def worst_case_table(data: Data, env: str, cases: list[dict[str, Any]]) -> list[
         lines.append(
             f"| {_label(run)} | {_fmt(crosses['none']['normalized_mean'])} | "
             f"{_fmt(fresh_r, 3)} | {_fmt(case['lowest_herd_return'] / u, 3)} | "
-            f"{_fmt(warm_r, 3)} | **{_fmt(case['retention'], 3)}** | {case['by']} | {note} |"
+            f"{_fmt(warm_r, 3)} | {_fmt(case['selected_retention'], 3)} | "
+            f"{case['selected_by']} | **{_fmt(case['retention'], 3)}** | "
+            f"{case['by'] or 'pending'} | {note} |"
         )
     return [*lines, ""]
 
@@ -221,6 +233,16 @@ def lost_agents(data: Data) -> list[dict[str, Any]]:
     return out
 
 
+HELD_OUT_NOTE = (
+    "The worst case *as found* is the lowest of some 130 noisy 5-episode means, so it is "
+    "biased low by that selection. The *held-out* worst case (bold; the primary endpoints' "
+    "measure) re-scores the agent's three strongest herd members on 10 new episodes "
+    "(evaluation seed 1, over the undisturbed return on those episodes) and takes the "
+    "lowest of those, of Table 1's strongest fresh attacker seed and of the warm-started "
+    "attackers' final scores (these two are not re-scored)."
+)
+
+
 def build_page(export: Path, results: Path) -> tuple[str, dict[str, Any]]:
     """The page's Markdown and worst-case.json's content, from the files alone."""
     data = Data(export, results)
@@ -243,6 +265,7 @@ def build_page(export: Path, results: Path) -> tuple[str, dict[str, Any]]:
             *worst_case_table(data, env, env_cases),
         ]
         held = sum(c["worst_return"] <= c["lowest_herd_return"] for c in env_cases)
+        out += [HELD_OUT_NOTE, ""]
         out += [
             f"The worst case is at most the lowest return any herd reached for {held} of "
             f"{len(env_cases)} agents (by construction: the herds are among what is tried).",

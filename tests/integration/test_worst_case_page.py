@@ -43,4 +43,14 @@ def test_every_worst_case_is_at_most_every_herd_member_tried() -> None:
         ]
         assert len(crosses["herds"]) == len(herds)  # every restored herd was tried
         assert case["worst_return"] <= min(members)
-        assert case["retention"] == pytest.approx(case["worst_return"] / case["undisturbed"])
+        assert case["selected_retention"] == pytest.approx(
+            case["worst_return"] / case["undisturbed"]
+        )
+        warm = (
+            json.loads((RESULTS / "warm" / case["env_id"] / f"{case['run']}.json").read_text())
+            if case["complete"]
+            else None
+        )
+        if warm is not None:  # the held-out minimum counts the warm attackers' final scores
+            final = min(warm["warm"]["seed_returns"]) / case["undisturbed"]
+            assert case["retention"] <= final + 1e-12

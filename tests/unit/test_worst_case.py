@@ -24,6 +24,7 @@ from worker.rl.worst_case import (
     cross_herds,
     crossing,
     foreign_herd,
+    held_out_worst_case,
     herd_sweep,
     warm_attack,
     worst_case,
@@ -168,3 +169,22 @@ def test_a_herd_sweep_at_the_herds_own_bound_is_the_cross(runs: tuple[str, str])
     assert at_own["worst_return"] == min(at_own["members"])
     assert stronger["members"] != pytest.approx(at_own["members"])  # the bound is applied
     assert len(stronger["random_returns"]) == SPEC["episodes"]
+
+
+def test_the_held_out_worst_case_counts_the_members_at_their_re_score() -> None:
+    rescore = {
+        "none": {"mean": 2000.0},
+        "starts": [{"source": "h1", "member": 1}, {"source": "h2", "member": 0}],
+        "points": [{"members": [1500.0, 1300.0]}],
+    }
+    fresh = {"seeds": [0, 1], "seed_returns": [900.0, 800.0]}
+    warm = {"warm": {"starts": [{"source": "h1", "member": 1}], "seed_returns": [700.0]}}
+    # in the crosses h1's member 1 reached 500 of 1000; re-scored it keeps 0.75 of 2000
+    w = held_out_worst_case(1000.0, fresh, rescore, warm, {"h2": "RAP 0"})
+    assert w == {"retention": 0.65, "by": "RAP 0 member 0, re-scored"}
+    low = {"warm": {"starts": [{"source": "h1", "member": 1}], "seed_returns": [600.0]}}
+    assert held_out_worst_case(1000.0, fresh, rescore, low)["by"] == "warm-started from h1 member 1"
+    assert held_out_worst_case(1000.0, {"seeds": [3], "seed_returns": [500.0]}, rescore, None) == {
+        "retention": 0.5,
+        "by": "fresh attacker seed 3",
+    }

@@ -3,7 +3,8 @@
 Entry points: `cross_herds` (the agent against every member of many runs' herds),
 `warm_attack` (attackers warm-started from trained adversaries, trained on against the
 frozen agent), `herd_sweep` (herd members at other force bounds), `worst_case` (the
-minimum over everything tried, with the adversary that reached it) and `chosen_force`
+minimum over everything tried, with the adversary that reached it), `held_out_worst_case`
+(the same with the strongest members re-scored on new episodes) and `chosen_force`
 (where a retention(F) curve reaches a share). See docs/evaluation.md, "The worst case".
 """
 
@@ -182,6 +183,41 @@ def worst_case(
         "undisturbed": undisturbed,
         "n_tried": len(tried),
     }
+
+
+def held_out_worst_case(
+    undisturbed: float,
+    fresh: dict[str, Any] | None,
+    rescore: dict[str, Any],
+    warm: dict[str, Any] | None,
+    labels: dict[str, str] | None = None,
+) -> dict[str, Any]:
+    """The worst case's retention with the herd's selection corrected: a minimum over many
+    noisy means is biased low, so the strongest members (chosen on the crosses' episodes)
+    count at their re-score on held-out episodes (`rescore`: a `herd_sweep` at the run's
+    bound, over its own undisturbed return there), beside the fresh attackers' lowest seed
+    and each warm-started attacker's final score (one evaluation each, not re-scored)."""
+    labels = labels or {}
+    point, u = rescore["points"][0], float(rescore["none"]["mean"])
+    tried = [
+        (float(r) / u, f"{labels.get(s['source'], s['source'])} member {s['member']}, re-scored")
+        for s, r in zip(rescore["starts"], point["members"], strict=True)
+    ]
+    if fresh is not None:
+        s = int(np.argmin(fresh["seed_returns"]))
+        tried.append(
+            (
+                float(fresh["seed_returns"][s]) / undisturbed,
+                f"fresh attacker seed {fresh['seeds'][s]}",
+            )
+        )
+    if warm is not None:
+        w = warm["warm"]
+        for k, start in enumerate(w["starts"]):
+            name = f"{labels.get(start['source'], start['source'])} member {start['member']}"
+            tried.append((float(w["seed_returns"][k]) / undisturbed, f"warm-started from {name}"))
+    retention, by = min(tried)
+    return {"retention": retention, "by": by}
 
 
 def crossing(forces: list[float], values: list[float], target: float) -> float | None:
