@@ -143,20 +143,37 @@ def _units(
             yield agent, out / kind / env / f"{agent['run']}.json"
 
 
-def do_crosses(runs: Runs, envs: list[str], out: Path) -> None:
-    from worker.rl.worst_case import cross_herds
+Compute = Callable[[dict[str, Any], dict[str, Any] | None], dict[str, Any]]
+"""One unit: (the agent's restored.json record, its crosses or None) -> the file's data."""
 
+
+def _run_units(
+    runs: Runs,
+    envs: list[str],
+    out: Path,
+    kind: str,
+    compute: Compute,
+    *,
+    needs_crosses: bool = True,
+    baseline_only: bool = False,
+) -> None:
+    """Every agent's unit of `kind` not done or claimed yet, one after another."""
     labels = runs.labels()
-    for agent, file in _units(runs, envs, out, "crosses"):
+    for agent, file in _units(runs, envs, out, kind):
+        cross_file = out / "crosses" / agent["env_id"] / f"{agent['run']}.json"
+        if baseline_only and not agent["run"].startswith("none-"):
+            continue
+        if needs_crosses and not cross_file.is_file():
+            continue
         if not _claim(file):
             continue
-        herds = [runs.path(h) for h in runs.herds(agent["env_id"])]
+        crosses = json.loads(cross_file.read_text()) if needs_crosses else None
         t = time.perf_counter()
-        data = cross_herds(runs.path(agent), herds, BASE_SPEC)
+        data = compute(agent, crosses)
         data["wall_time_s"] = time.perf_counter() - t
         data["agent_status"] = agent["status"]
         _write(file, data, labels)
-        print(f"crosses {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s", flush=True)
+        print(f"{kind} {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s", flush=True)
 
 
 def strongest_members(crosses: dict[str, Any], n: int) -> list[tuple[str, int]]:
@@ -165,23 +182,30 @@ def strongest_members(crosses: dict[str, Any], n: int) -> list[tuple[str, int]]:
     return [(src, i) for _, src, i in sorted(scored)[:n]]
 
 
+def _starts(runs: Runs, crosses: dict[str, Any] | None, n: int) -> list[tuple[str, int]]:
+    """The n strongest members, their herds named by checkpoint path again."""
+    assert crosses is not None
+    paths = {v: k for k, v in runs.labels().items()}
+    return [(paths[s], m) for s, m in strongest_members(crosses, n)]
+
+
+def do_crosses(runs: Runs, envs: list[str], out: Path) -> None:
+    from worker.rl.worst_case import cross_herds
+
+    def compute(agent: dict[str, Any], _: dict[str, Any] | None) -> dict[str, Any]:
+        herds = [runs.path(h) for h in runs.herds(agent["env_id"])]
+        return cross_herds(runs.path(agent), herds, BASE_SPEC)
+
+    _run_units(runs, envs, out, "crosses", compute, needs_crosses=False)
+
+
 def do_warm(runs: Runs, envs: list[str], out: Path) -> None:
     from worker.rl.worst_case import warm_attack
 
-    labels = runs.labels()
-    paths = {v: k for k, v in labels.items()}
-    for agent, file in _units(runs, envs, out, "warm"):
-        cross_file = out / "crosses" / agent["env_id"] / f"{agent['run']}.json"
-        if not cross_file.is_file() or not _claim(file):
-            continue
-        crosses = json.loads(cross_file.read_text())
-        starts = [(paths[s], m) for s, m in strongest_members(crosses, WARM_STARTS)]
-        t = time.perf_counter()
-        data = warm_attack(runs.path(agent), starts, WARM_SPEC)
-        data["wall_time_s"] = time.perf_counter() - t
-        data["agent_status"] = agent["status"]
-        _write(file, data, labels)
-        print(f"warm {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s", flush=True)
+    def compute(agent: dict[str, Any], crosses: dict[str, Any] | None) -> dict[str, Any]:
+        return warm_attack(runs.path(agent), _starts(runs, crosses, WARM_STARTS), WARM_SPEC)
+
+    _run_units(runs, envs, out, "warm", compute)
 
 
 def do_sweep(runs: Runs, envs: list[str], out: Path) -> None:
@@ -203,31 +227,17 @@ def do_sweep(runs: Runs, envs: list[str], out: Path) -> None:
                 data["wall_time_s"] = time.perf_counter() - t
                 data["agent_status"] = agent["status"]
                 _write(file, data, labels)
-                print(
-                    f"sweep {env} {agent['run']} {force:g} N: {time.perf_counter() - t:.0f} s",
-                    flush=True,
-                )
+                print(f"sweep {env} {agent['run']} {force:g} N: {data['wall_time_s']:.0f} s")
 
 
 def do_herd_sweep(runs: Runs, envs: list[str], out: Path) -> None:
     from worker.rl.worst_case import herd_sweep
 
-    labels = runs.labels()
-    paths = {v: k for k, v in labels.items()}
-    for agent, file in _units(runs, envs, out, "herd-sweep"):
-        cross_file = out / "crosses" / agent["env_id"] / f"{agent['run']}.json"
-        if not agent["run"].startswith("none-") or not cross_file.is_file():
-            continue
-        if not _claim(file):
-            continue
-        crosses = json.loads(cross_file.read_text())
-        starts = [(paths[s], m) for s, m in strongest_members(crosses, HERD_MEMBERS)]
-        t = time.perf_counter()
-        data = herd_sweep(runs.path(agent), starts, list(HERD_FORCES), BASE_SPEC)
-        data["wall_time_s"] = time.perf_counter() - t
-        data["agent_status"] = agent["status"]
-        _write(file, data, labels)
-        print(f"herd-sweep {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s")
+    def compute(agent: dict[str, Any], crosses: dict[str, Any] | None) -> dict[str, Any]:
+        starts = _starts(runs, crosses, HERD_MEMBERS)
+        return herd_sweep(runs.path(agent), starts, list(HERD_FORCES), BASE_SPEC)
+
+    _run_units(runs, envs, out, "herd-sweep", compute, baseline_only=True)
 
 
 RESCORE_MEMBERS = 3
@@ -240,22 +250,13 @@ def do_rescore(runs: Runs, envs: list[str], out: Path) -> None:
     from worker.rl.checkpoint import load_checkpoint
     from worker.rl.worst_case import herd_sweep
 
-    labels = runs.labels()
-    paths = {v: k for k, v in labels.items()}
-    for agent, file in _units(runs, envs, out, "rescore"):
-        cross_file = out / "crosses" / agent["env_id"] / f"{agent['run']}.json"
-        if not cross_file.is_file() or not _claim(file):
-            continue
-        crosses = json.loads(cross_file.read_text())
-        starts = [(paths[s], m) for s, m in strongest_members(crosses, RESCORE_MEMBERS)]
+    def compute(agent: dict[str, Any], crosses: dict[str, Any] | None) -> dict[str, Any]:
         config = load_checkpoint(runs.path(agent))["config"]
         bound = config.max_force * config.adv_fraction
-        t = time.perf_counter()
-        data = herd_sweep(runs.path(agent), starts, [bound], RESCORE_SPEC)
-        data["wall_time_s"] = time.perf_counter() - t
-        data["agent_status"] = agent["status"]
-        _write(file, data, labels)
-        print(f"rescore {agent['env_id']} {agent['run']}: {data['wall_time_s']:.0f} s", flush=True)
+        starts = _starts(runs, crosses, RESCORE_MEMBERS)
+        return herd_sweep(runs.path(agent), starts, [bound], RESCORE_SPEC)
+
+    _run_units(runs, envs, out, "rescore", compute)
 
 
 COMMANDS: dict[str, Callable[[Runs, list[str], Path], None]] = {
