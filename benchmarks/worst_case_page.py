@@ -143,17 +143,18 @@ def cross_matrix(data: Data, env: str) -> list[str]:
     return [*lines, ""]
 
 
-def _flatness(warm: dict[str, Any]) -> tuple[float, list[str]]:
-    """The largest relative fall of a warm attacker's smoothed curve over its last
-    `patience` iterations (0: flat at its stop), and each attacker's stop reason."""
+def _rise(warm: dict[str, Any]) -> tuple[float, list[str]]:
+    """The largest rise of a warm attacker's smoothed curve (the agent's return under it)
+    over its last `patience` iterations, as a share of the curve's start: about 0, flat at
+    its stop; positive, the attacker weakened as it trained on; and each stop reason."""
     w = warm["warm"]
     patience = int(w["stop_rule"]["patience"])
-    falls = []
+    rises = []
     for curve in w["smoothed_curves"]:
         c = np.asarray(curve)
         if c.size > patience:
-            falls.append(float((c[-1 - patience] - c[-1]) / max(abs(c[0]), 1e-9)))
-    return (max(falls) if falls else float("nan")), list(w["stopped"])
+            rises.append(float((c[-1] - c[-1 - patience]) / max(abs(c[0]), 1e-9)))
+    return (max(rises) if rises else float("nan")), list(w["stopped"])
 
 
 def worst_case_table(data: Data, env: str, cases: list[dict[str, Any]]) -> list[str]:
@@ -167,7 +168,7 @@ def worst_case_table(data: Data, env: str, cases: list[dict[str, Any]]) -> list[
         "reached by",
         "worst case, held-out",
         "reached by (held-out)",
-        "warm: iterations, stop, fall over the last patience",
+        "warm: iterations, stop, rise of its return over the last patience (+: it weakened)",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for case in cases:
@@ -180,9 +181,9 @@ def worst_case_table(data: Data, env: str, cases: list[dict[str, Any]]) -> list[
         warm_r, note = None, "pending"
         if warm is not None:
             warm_r = warm["warm"]["worst_return"] / u
-            fall, stops = _flatness(warm)
+            rise, stops = _rise(warm)
             its = "/".join(str(i) for i in warm["warm"]["iterations"])
-            note = f"{its}, {'/'.join(stops)}, {fall * 100:.1f} %"
+            note = f"{its}, {'/'.join(stops)}, {rise * 100:+.1f} %"
         lines.append(
             f"| {_label(run)} | {_fmt(crosses['none']['normalized_mean'])} | "
             f"{_fmt(fresh_r, 3)} | {_fmt(case['lowest_herd_return'] / u, 3)} | "
