@@ -143,9 +143,12 @@ def figures(
             PAPER_BASELINE_RETENTION[env], color="k", lw=0.8, ls=":", label="paper's baseline share"
         )
         ax.set_xscale("log")
+        ticks = sorted(curve) or [1.25, 5.0, 20.0, 80.0]
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.minorticks_off()
         ax.set_title(env)
-        ax.set_xlabel("force bound per axis (N)")
-        ax.set_ylim(0, 1.15)
+        ax.set_xlabel("force bound per axis (N, log scale)")
+        ax.set_ylim(-0.1, 1.15)
     axes[0].set_ylabel("retention (baseline)")
     axes[0].legend(fontsize=8)
     fig.tight_layout()

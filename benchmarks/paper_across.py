@@ -300,15 +300,13 @@ SHOWN_SEEDS = (3, 5, 10, 20)
 def power_section(study: Study, declared: PrimaryEndpoints, tests: list[Endpoint]) -> list[str]:
     """The simulated power of the primary rule (worker/rl/power.py, simulated_power) at the
     worst case's spreads, else at the stand-in spreads (said so), the paper's gaps true."""
-    measured = all(_sd(e.reference.values) and _sd(e.other.values) for e in tests)
-    sds = []
+    sds, standin = [], False
     for e in tests:
-        pair = (
-            (_sd(e.reference.values), _sd(e.other.values))
-            if measured
-            else (standin_sd(study, e.env, declared.reference), standin_sd(study, e.env, e.method))
-        )
-        sds.append(pair)
+        a, b = _sd(e.reference.values), _sd(e.other.values)
+        standin = standin or a is None or b is None
+        a = a if a is not None else standin_sd(study, e.env, declared.reference)
+        b = b if b is not None else standin_sd(study, e.env, e.method)
+        sds.append((a, b))
     out = ["### How many seeds the primary rule needs", ""]
     endpoints = [
         PowerEndpoint(e.env, e.method, paper_gap(e.env, declared.reference, e.method) or 0.0, a, b)
@@ -337,11 +335,11 @@ def power_section(study: Study, declared: PrimaryEndpoints, tests: list[Endpoint
             + [f"{v:.2f}" for v in at]
             + ["> 20" if first is None else str(first)]
         )
-    spreads = (
-        "the spreads over seeds of the worst-case retention above"
-        if measured
-        else "stand-in spreads, the worst case being pending: per env and method the largest "
-        "spread over seeds of any retention in Table 1 and the cross-validation below"
+    spreads = "the spreads over seeds of the worst-case retention above" + (
+        "; where an arm has fewer than 2 seeds there, a stand-in: per env and method the "
+        "largest spread over seeds of any retention in Table 1 and the cross-validation below"
+        if standin
+        else ""
     )
     note = POWER_NOTE.format(runs=SIM_RUNS, seed=SIM_SEED, spreads=spreads)
     return [*out, note, "", *md_table(head, rows), ""]
