@@ -279,11 +279,13 @@ def test_the_power_is_the_simulated_rule_at_the_worst_case_spreads(
     _worst_case(copy)
     page = build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS)
     section = _between(page, "### How many seeds the primary rule needs", "## Results per env")
-    # RAP and the other envs have no worst case here: the stand-in spreads, said so
-    assert "stand-in spreads, the worst case being pending" in section
+    # RAP and the other envs have no worst case here: the stand-in spreads there, said so
+    assert "where an arm has fewer than 2 seeds there, a stand-in" in section
     line = _line(section, "| Hopper-v5 | Baseline (0 adv) |")
     cols = [c.strip() for c in line.split("|")[1:-1]]
     assert cols[2] == "+0.35"
+    # measured where both arms have 2 seeds: ROLAH 0.90, 0.91; the baseline 0.5, 0.6
+    assert cols[3] == f"{np.std([0.9, 0.91], ddof=1):.3f}, {np.std([0.5, 0.6], ddof=1):.3f}"
     first = cols[-1]
     assert first == "> 20" or 2 <= int(first) <= 20
 
