@@ -38,8 +38,8 @@ FORMAT = "rolah-cost-probe"
 
 def probe_spec(spec: dict[str, Any], iterations: int, env: str, method: str) -> dict[str, Any]:
     """The study cut to one env, one method, seed 0 and `iterations` iterations,
-    checkpointing only at the end (no cross-validation and no herd-gap points: only its
-    train runs)."""
+    checkpointing only at the end (no cross-validation, no herd-gap points and no primary
+    endpoints: only its train runs)."""
     cut = json.loads(json.dumps(spec))
     cut["name"] = f"{spec['name']}-cost-probe-{env}-{method}"
     cut["envs"], cut["methods"], cut["seeds"] = [env], [method], [0]
@@ -47,6 +47,7 @@ def probe_spec(spec: dict[str, Any], iterations: int, env: str, method: str) -> 
     cut["train"]["checkpoint_interval"] = iterations
     cut.setdefault("cross_validation", {})["methods"] = []
     cut.pop("herd_gap_curve", None)
+    cut.get("report", {}).pop("primary", None)
     return cut
 
 
