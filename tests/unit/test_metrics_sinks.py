@@ -8,6 +8,7 @@ has each iteration once in the CSV and in the events.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -33,8 +34,21 @@ def jsonl(run: Path) -> list[dict]:
 
 
 def events(run: Path) -> dict[str, list[tuple[int, float]]]:
-    """Every scalar tag of the run dir's event files: (step, value) in file order."""
-    acc = EventAccumulator(str(run), size_guidance={"scalars": 0})
+    """Every scalar tag of the run dir's event files: (step, value) in file order.
+
+    The files are read in the order they were written: TensorBoard sorts them by name,
+    events.out.tfevents.<seconds>.<host>.<pid>.<writer number>, and in one process (this
+    suite) the writer number passes 9 -> 10 in the same second, which sorts ".10" first."""
+
+    def written(f: Path) -> tuple[int, int]:
+        parts = f.name.split(".")
+        return int(parts[3]), int(parts[-1])
+
+    ordered = run.parent / f"{run.name}-events-in-order"
+    ordered.mkdir(exist_ok=True)
+    for i, f in enumerate(sorted(run.glob("events.out.tfevents.*"), key=written)):
+        shutil.copy(f, ordered / f"events.out.tfevents.{i:06d}.x")
+    acc = EventAccumulator(str(ordered), size_guidance={"scalars": 0})
     acc.Reload()
     return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
 
