@@ -14,12 +14,19 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.paper_study import paper_retention
 from worker.rl.stats import Interval, mean_interval
 from worker.rl.worst_case import chosen_force
 
 ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
-PAPER_BASELINE_RETENTION = {"Hopper-v5": 0.54, "Walker2d-v5": 0.42, "HalfCheetah-v5": 0.21}
-"""The paper's Table 1: the baseline's worst-adversary return over its undisturbed one."""
+
+
+def paper_share(env: str) -> float:
+    """The paper's Table 1: the baseline's worst-adversary return over its undisturbed one."""
+    share = paper_retention(env, "worst_adversary", "none")
+    assert share is not None, env
+    return share
+
 
 Sweep = dict[str, dict[float, dict[str, Any]]]
 """run -> force -> an evaluation's results.json (fresh attackers and the random adversary)."""
@@ -98,7 +105,7 @@ def sweep_table(env: str, herd_sweep: dict[str, Any], sweep: Sweep) -> list[str]
             f"{np.mean(row['herd']):.3f} | {_fresh(row['fresh'])} | "
             f"{np.mean(row['random']):.3f} | " + ", ".join(f"{v:.3f}" for v in row["worst"]) + " |"
         )
-    target = PAPER_BASELINE_RETENTION[env]
+    target = paper_share(env)
     forces = list(curve)
     pick = chosen_force(forces, [curve[f]["interval"] for f in forces], target)
     if pick["lower"] is None:
@@ -139,9 +146,7 @@ def figures(
             if all(i.lower is not None for i in iv):
                 ax.fill_between(f, [i.lower for i in iv], [i.upper for i in iv], alpha=0.2)
             ax.plot(f, [np.mean(curve[x]["random"]) for x in f], "s--", label="random")
-        ax.axhline(
-            PAPER_BASELINE_RETENTION[env], color="k", lw=0.8, ls=":", label="paper's baseline share"
-        )
+        ax.axhline(paper_share(env), color="k", lw=0.8, ls=":", label="paper's baseline share")
         ax.set_xscale("log")
         ticks = sorted(curve) or [1.25, 5.0, 20.0, 80.0]
         ax.set_xticks(ticks, [f"{t:g}" for t in ticks])

@@ -56,6 +56,7 @@ from worker.rl.report import (
     METHOD_LABELS,
     build_retention_comparisons,
     column_label,
+    fmt_retention,
     herd_diagnostics_markdown,
     herd_gap_markdown,
 )
@@ -288,20 +289,11 @@ def result_table(
     return md_table(head, body)
 
 
-def fmt_retention(cell: dict[str, Any] | None) -> str:
-    kept = (cell or {}).get("retention")
-    if kept is None:
-        return "-"
-    if kept["lower"] is None:
-        return f"{kept['mean']:.3f} (n={kept['n']})"
-    return f"{kept['mean']:.3f} [{kept['lower']:.3f}, {kept['upper']:.3f}] (n={kept['n']})"
-
-
 def _retention_row(r: dict[str, Any], methods: tuple[str, ...], paper_env: str | None) -> list[str]:
     """A row's retention (its return over the run's undisturbed one), the paper's beside."""
     cells = [f"{r['label']}: retention"]
     for m in methods:
-        cells.append(fmt_retention(r["cells"].get(m)))
+        cells.append(fmt_retention(r["cells"].get(m), single=""))
         if paper_env:
             kept = paper_retention(paper_env, r["row"], m)
             cells.append("-" if kept is None else f"{kept:.2f}")
@@ -426,7 +418,10 @@ def cross_section(report: dict[str, Any], env: str) -> list[str]:
         cells = [fmt(r["cells"].get(c)) + retrained.get((source, c), "") for c in table["columns"]]
         body.append([herd, *cells])
         body.append(
-            [f"{herd}: retention", *(fmt_retention(r["cells"].get(c)) for c in table["columns"])]
+            [
+                f"{herd}: retention",
+                *(fmt_retention(r["cells"].get(c), single="") for c in table["columns"]),
+            ]
         )
     kept = build_retention_comparisons(table)
     return [

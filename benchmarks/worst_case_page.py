@@ -60,6 +60,7 @@ class Data:
         self.crosses = self._kind("crosses")
         self.warm = self._kind("warm")
         self.herd_sweep = self._kind("herd-sweep")
+        self._fresh: dict[tuple[str, str], dict[str, Any] | None] = {}
         self.rescore = self._kind("rescore")
         self.sweep: dict[str, dict[str, dict[float, dict[str, Any]]]] = {}
         for file in sorted((results / "sweep").glob("*/*N.json")):
@@ -77,8 +78,12 @@ class Data:
 
     def fresh(self, env: str, run: str) -> dict[str, Any] | None:
         """Table 1's fresh attackers against this agent (none for a retrained agent)."""
-        res = _load(self.export / "evaluations" / env / run / "results.json")
-        return None if res is None else res["disturbances"].get("worst_adversary")
+        if (env, run) not in self._fresh:
+            res = _load(self.export / "evaluations" / env / run / "results.json")
+            self._fresh[env, run] = (
+                None if res is None else res["disturbances"].get("worst_adversary")
+            )
+        return self._fresh[env, run]
 
     def agents(self, env: str) -> list[str]:
         return sorted(self.crosses.get(env, {}), key=_run_key)
@@ -244,9 +249,9 @@ HELD_OUT_NOTE = (
 )
 
 
-def build_page(export: Path, results: Path) -> tuple[str, dict[str, Any]]:
+def build_page(data: Data) -> tuple[str, dict[str, Any]]:
     """The page's Markdown and worst-case.json's content, from the files alone."""
-    data = Data(export, results)
+    results = data.results
     out = [INTRO, "## Restored checkpoints", "", *restored_table(data)]
     cases: list[dict[str, Any]] = []
     for env in ENVS:
@@ -285,10 +290,10 @@ def build_page(export: Path, results: Path) -> tuple[str, dict[str, Any]]:
 
 def write_page(export: Path, results: Path) -> Path:
     """docs/reproduction/worst-case.md (beside `results`), worst-case.json and the figures."""
-    text, doc = build_page(export, results)
+    data = Data(export, results)
+    text, doc = build_page(data)
     page = results.parent / "worst-case.md"
     page.write_text(text)
     (results / "worst-case.json").write_text(json.dumps(doc, indent=1) + "\n")
-    data = Data(export, results)
     figures(data.herd_sweep, data.sweep, data.warm, results)
     return page

@@ -143,6 +143,13 @@ def _end(proc: subprocess.Popen[bytes], marker: Path) -> None:
         proc.wait()
 
 
+def _given_back_then_succeeds(setup: Setup) -> None:
+    """The job is back in the queue, no crash counted, and another worker finishes it."""
+    job = setup.job()
+    assert (job.status, job.attempt, job.crash_count) == (JobStatus.queued, 1, 0), job.error
+    _runs_to_success(setup)
+
+
 def test_a_stop_inside_a_c_extensions_import_is_honoured_at_the_next_safe_point(
     setup: Setup,
 ) -> None:
@@ -155,9 +162,7 @@ def test_a_stop_inside_a_c_extensions_import_is_honoured_at_the_next_safe_point(
         assert f"job {setup.job_id}: back to the queue (worker stopping)" in log.read_text()
     finally:
         _end(proc, marker)
-    job = setup.job()
-    assert (job.status, job.attempt, job.crash_count) == (JobStatus.queued, 1, 0), job.error
-    _runs_to_success(setup)
+    _given_back_then_succeeds(setup)
 
 
 def test_a_job_that_reaches_no_safe_point_is_given_back_after_the_stop_grace(
@@ -171,9 +176,7 @@ def test_a_job_that_reaches_no_safe_point_is_given_back_after_the_stop_grace(
         assert f"job {setup.job_id} reached no safe point 2 s after the stop" in log.read_text()
     finally:
         _end(proc, marker)
-    job = setup.job()
-    assert (job.status, job.attempt, job.crash_count) == (JobStatus.queued, 1, 0), job.error
-    _runs_to_success(setup)
+    _given_back_then_succeeds(setup)
 
 
 def test_a_cancel_inside_a_c_extensions_import_ends_the_job_cancelled(setup: Setup) -> None:

@@ -216,6 +216,15 @@ def _worst_case(
     path.write_text(json.dumps({"format": "rolah-worst-case", "version": 1, "agents": agents}))
 
 
+def _page_with_worst_case(tree: Path, tmp_path: Path, **worst: Any) -> str:
+    """The fixture's page with a worst-case.json written beside its exports (`_worst_case`)."""
+    copy = tmp_path / "docs" / "reproduction"
+    if not copy.exists():
+        shutil.copytree(tree / "docs" / "reproduction", copy)
+    _worst_case(copy, **worst)
+    return build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS)
+
+
 def _primary(page: str) -> str:
     return _between(page, "## Primary endpoints", "## Results per env")
 
@@ -227,22 +236,15 @@ def test_the_primary_endpoints_are_pending_until_the_worst_case_lands(
     assert "worst-case.json, not there yet: every endpoint is pending" in section
     for method in ("Baseline (0 adv)", "RARL (1 adv)", "ROLAH-all"):
         assert _line(section, f"| Hopper-v5 | {method} |").endswith("| pending |")
-    copy = tmp_path / "docs" / "reproduction"
-    shutil.copytree(tree / "docs" / "reproduction", copy)
-    _worst_case(copy, complete=False)
-    section = _primary(build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS))
+    section = _primary(_page_with_worst_case(tree, tmp_path, complete=False))
     line = _line(section, "| Hopper-v5 | Baseline (0 adv) |")
     assert "pending (seeds 0, 1 not complete)" in line and line.endswith("| pending |")
-    _worst_case(copy, skip=1)
-    section = _primary(build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS))
+    section = _primary(_page_with_worst_case(tree, tmp_path, skip=1))
     assert "| pending (seed 1 not complete) |" in _line(section, "| Hopper-v5 | RARL (1 adv) |")
 
 
 def test_a_lost_agent_is_left_out_of_its_endpoint_and_named(tree: Path, tmp_path: Path) -> None:
-    copy = tmp_path / "docs" / "reproduction"
-    shutil.copytree(tree / "docs" / "reproduction", copy)
-    _worst_case(copy, lost=1)
-    section = _primary(build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS))
+    section = _primary(_page_with_worst_case(tree, tmp_path, lost=1))
     line = _line(section, "| Hopper-v5 | ROLAH-all |")
     assert "| 0.500 (n=1); seed 1 lost |" in line  # seed 0's alone, not pending
     assert line.endswith("| not tested (n < 2 on a side) |")
@@ -252,10 +254,7 @@ def test_a_lost_agent_is_left_out_of_its_endpoint_and_named(tree: Path, tmp_path
 def test_the_primary_endpoints_are_welch_with_holm_over_the_declared_family(
     tree: Path, tmp_path: Path
 ) -> None:
-    copy = tmp_path / "docs" / "reproduction"
-    shutil.copytree(tree / "docs" / "reproduction", copy)
-    _worst_case(copy)
-    section = _primary(build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS))
+    section = _primary(_page_with_worst_case(tree, tmp_path))
     assert "Holm over the study's 12 endpoints" in section
     rolah = [0.9, 0.91]
     tests = {m: welch_test(rolah, [0.5, 0.6]) for m in ("none", "rarl", "rolah-all")}
@@ -274,10 +273,7 @@ def test_the_primary_endpoints_are_welch_with_holm_over_the_declared_family(
 def test_the_power_is_the_simulated_rule_at_the_worst_case_spreads(
     tree: Path, tmp_path: Path
 ) -> None:
-    copy = tmp_path / "docs" / "reproduction"
-    shutil.copytree(tree / "docs" / "reproduction", copy)
-    _worst_case(copy)
-    page = build_page(copy, tmp_path / "docs" / "reproduction.md", SPECS)
+    page = _page_with_worst_case(tree, tmp_path)
     section = _between(page, "### How many seeds the primary rule needs", "## Results per env")
     # RAP and the other envs have no worst case here: the stand-in spreads there, said so
     assert "where an arm has fewer than 2 seeds there, a stand-in" in section

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.worst_case_page import build_page
+from benchmarks.worst_case_page import Data, build_page
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "docs" / "reproduction" / "paper-table1-worst-case"
@@ -21,13 +21,13 @@ pytestmark = pytest.mark.skipif(
 
 
 def test_the_committed_page_is_the_committed_results_page() -> None:
-    text, doc = build_page(EXPORT, RESULTS)
+    text, doc = build_page(Data(EXPORT, RESULTS))
     assert text == (RESULTS.parent / "worst-case.md").read_text()
     assert doc == json.loads((RESULTS / "worst-case.json").read_text())
 
 
 def test_every_worst_case_is_at_most_every_herd_member_tried() -> None:
-    _, doc = build_page(EXPORT, RESULTS)
+    _, doc = build_page(Data(EXPORT, RESULTS))
     restored = json.loads((RESULTS / "restored.json").read_text())
     for case in (c for c in doc["agents"] if c["agent_status"] != "lost"):
         crosses = json.loads(

@@ -48,6 +48,11 @@ def bin_width(horizon: int) -> int:
     return max(1, -(-horizon // N_BINS))
 
 
+def n_bins(horizon: int) -> int:
+    """How many age bins of `bin_width` cover ages 0 .. horizon - 1."""
+    return -(-horizon // bin_width(horizon))
+
+
 def step_ages(rollout: Rollout, envs: np.ndarray | None = None) -> np.ndarray:
     """(T, E') age of each step: steps its episode had taken before it (0: first step).
 
@@ -79,8 +84,7 @@ def hazard_counts(
     ages: np.ndarray, terminated: np.ndarray, horizon: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Steps at risk and terminations per age bin."""
-    width = bin_width(horizon)
-    bins = -(-horizon // width)
+    width, bins = bin_width(horizon), n_bins(horizon)
     b = np.minimum(ages // width, bins - 1).ravel()
     at_risk = np.bincount(b, minlength=bins).astype(np.float64)
     events = np.bincount(b[terminated.ravel()], minlength=bins).astype(np.float64)
@@ -127,7 +131,7 @@ class HazardPrior:
     events: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
-        bins = -(-self.horizon // bin_width(self.horizon))
+        bins = n_bins(self.horizon)
         self.at_risk = np.zeros(bins)
         self.events = np.zeros(bins)
 
@@ -315,7 +319,7 @@ class AgeRewardPrior:
     reward: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
-        bins = -(-self.horizon // bin_width(self.horizon))
+        bins = n_bins(self.horizon)
         self.steps, self.reward = np.zeros(bins), np.zeros(bins)
 
     def observe(self, ages: np.ndarray, rewards: np.ndarray) -> None:
@@ -340,8 +344,7 @@ class AgeRewardPrior:
 
 
 def _age_bins(ages: np.ndarray, horizon: int) -> np.ndarray:
-    width = bin_width(horizon)
-    return np.minimum(ages.ravel() // width, -(-horizon // width) - 1)
+    return np.minimum(ages.ravel() // bin_width(horizon), n_bins(horizon) - 1)
 
 
 def discounted_estimate(

@@ -339,12 +339,13 @@ def _fmt(cell: dict[str, Any] | None) -> str:
     return f"{cell['mean']:.3f} [{cell['lower']:.3f}, {cell['upper']:.3f}] (n={cell['n']}){raw}"
 
 
-def _fmt_retention(cell: dict[str, Any] | None) -> str:
+def fmt_retention(cell: dict[str, Any] | None, single: str = " †") -> str:
+    """A cell's retention over seeds with its interval; `single` marks a one-seed cell."""
     kept = (cell or {}).get("retention")
     if kept is None:
         return "-"
     if kept["lower"] is None:
-        return f"{kept['mean']:.3f} (n={kept['n']}) †"
+        return f"{kept['mean']:.3f} (n={kept['n']}){single}"
     return f"{kept['mean']:.3f} [{kept['lower']:.3f}, {kept['upper']:.3f}] (n={kept['n']})"
 
 
@@ -357,7 +358,7 @@ def table_markdown(table: dict[str, Any]) -> str:
         cells = " | ".join(_fmt(row["cells"][c]) for c in table["columns"])
         lines.append(f"| {env} ({row['label']}) | {cells} |")
         if any((c or {}).get("retention") for c in row["cells"].values()):
-            kept = " | ".join(_fmt_retention(row["cells"][c]) for c in table["columns"])
+            kept = " | ".join(fmt_retention(row["cells"][c]) for c in table["columns"])
             lines.append(f"| {env} ({row['label']}: retention) | {kept} |")
     return "\n".join(lines)
 

@@ -123,7 +123,7 @@ def herd_sweep(
         try:
             if none is None:
                 returns = ev.episodes(np.full(ev.spec.episodes, NO_ADVERSARY))
-                norm = make_normalization("nominal", "", float(returns.mean()))
+                norm = make_normalization("nominal", agent.config.env_id, float(returns.mean()))
                 none = summarize(returns, norm)
             scores = score_adversaries(
                 ev, ev.pack(policies), len(policies), mode=ev.spec.adversary_action

@@ -378,15 +378,8 @@ def _section(data: dict[str, Any], key: str) -> dict[str, Any]:
 def _names(data: dict[str, Any], key: str, choices: tuple[str, ...]) -> tuple[str, ...]:
     if key not in data:
         raise StudyError(key, "required")
-    value = data[key]
-    if not isinstance(value, list) or not value:
-        raise StudyError(key, f"must be a non-empty list, got {value!r}")
-    for i, item in enumerate(value):
-        if item not in choices:
-            raise StudyError(f"{key}[{i}]", f"unknown {key[:-1]} {item!r}; one of {list(choices)}")
-        if item in value[:i]:
-            raise StudyError(f"{key}[{i}]", f"{item!r} given twice")
-    return tuple(value)
+    _subset(data[key], list(choices), key, key[:-1])
+    return tuple(data[key])
 
 
 def _seeds(data: dict[str, Any]) -> tuple[int, ...]:
@@ -483,9 +476,9 @@ def _primary(
     if reference not in methods:
         raise StudyError("report.primary.reference", f"{reference!r} is not a study method")
     others = section.get("methods", [m for m in methods if m != reference])
-    _subset(others, [m for m in methods if m != reference], "report.primary.methods")
+    _subset(others, [m for m in methods if m != reference], "report.primary.methods", "method")
     chosen_envs = section.get("envs", list(envs))
-    _subset(chosen_envs, list(envs), "report.primary.envs")
+    _subset(chosen_envs, list(envs), "report.primary.envs", "env")
     alpha = section.get("alpha", 0.05)
     if isinstance(alpha, bool) or not isinstance(alpha, int | float) or not 0.0 < alpha < 1.0:
         raise StudyError("report.primary.alpha", f"a number in (0, 1), got {alpha!r}")
@@ -500,11 +493,12 @@ def _primary(
     )
 
 
-def _subset(value: Any, allowed: list[str], path: str) -> None:
+def _subset(value: Any, allowed: list[str], path: str, noun: str) -> None:
+    """A non-empty list of distinct names from `allowed`, or a StudyError naming the item."""
     if not isinstance(value, list) or not value:
         raise StudyError(path, f"must be a non-empty list, got {value!r}")
     for i, item in enumerate(value):
         if item not in allowed:
-            raise StudyError(f"{path}[{i}]", f"{item!r} is not one of {allowed}")
+            raise StudyError(f"{path}[{i}]", f"unknown {noun} {item!r}; one of {allowed}")
         if item in value[:i]:
             raise StudyError(f"{path}[{i}]", f"{item!r} given twice")
