@@ -19,9 +19,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import functools
-import importlib.abc
-import importlib.machinery
 import logging
 import multiprocessing
 import os
@@ -31,9 +28,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Mapping
-from pathlib import Path
-from types import FrameType, ModuleType
+from types import FrameType
 from typing import Any, NoReturn
 
 from sqlalchemy.exc import OperationalError
@@ -44,6 +39,7 @@ from server.models import JobStatus, WorkerState
 from server.settings import Settings, add_setting_flags, parse_command
 from worker.context import Cancelled, JobContext, Stopping, retry_while_busy
 from worker.jobs import run_job
+from worker.test_pause import install_test_pause
 
 log = logging.getLogger("rolah.worker")
 
@@ -361,54 +357,6 @@ class Runner:
             sys.stderr.flush()
             sys.stdout.flush()
         os._exit(0)
-
-
-# --- a test hook: pause inside an import --------------------------------------------------
-
-PAUSE_AT, PAUSE_FILE = "ROLAH_TEST_PAUSE_AT", "ROLAH_TEST_PAUSE_FILE"
-
-
-def install_test_pause(environ: Mapping[str, str] = os.environ) -> None:
-    """Tests only, and off unless ROLAH_TEST_PAUSE_AT names a module (matplotlib.ft2font):
-    pause inside that module's initialisation, at the first Python call it makes (for a C
-    extension, from inside its C code), having written ROLAH_TEST_PAUSE_FILE; go on once
-    the test removes that file. A test can signal the worker exactly there."""
-    name, marker = environ.get(PAUSE_AT), environ.get(PAUSE_FILE)
-    if name and marker:
-        sys.meta_path.insert(0, _PauseFinder(name, Path(marker)))
-
-
-class _PauseFinder(importlib.abc.MetaPathFinder):
-    def __init__(self, name: str, marker: Path) -> None:
-        self.name, self.marker = name, marker
-
-    def find_spec(self, fullname: str, path: Any = None, target: Any = None) -> Any:
-        if fullname != self.name:
-            return None
-        sys.meta_path.remove(self)
-        spec = importlib.machinery.PathFinder.find_spec(fullname, path)
-        if spec is None or spec.loader is None:
-            return spec
-        run, pause = spec.loader.exec_module, functools.partial(_pause_at_a_call, self.marker)
-
-        def exec_module(module: ModuleType) -> None:
-            sys.setprofile(pause)
-            try:
-                run(module)
-            finally:
-                sys.setprofile(None)
-
-        spec.loader.exec_module = exec_module  # type: ignore[method-assign]
-        return spec
-
-
-def _pause_at_a_call(marker: Path, frame: FrameType, event: str, _arg: Any) -> None:
-    if event != "call" or frame.f_code.co_filename.startswith("<frozen"):
-        return  # the import machinery's own frames
-    sys.setprofile(None)
-    marker.write_text(f"{os.getpid()}\n")
-    while marker.exists():
-        time.sleep(0.05)
 
 
 # --- command line -----------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """A stop or a cancel landing while a job is inside a C extension's initialisation: a real
-`rolah worker` process paused there by its test hook (ROLAH_TEST_PAUSE_AT, worker/runner.py)
+`rolah worker` process paused there by its test hook (ROLAH_TEST_PAUSE_AT, worker/test_pause.py)
 while an evaluation writes its plots (matplotlib.ft2font, imported by write_outputs).
 
 A stop is a request the job honours at its next safe point, or the worker gives the job
