@@ -31,6 +31,7 @@ import argparse
 import json
 import os
 import random
+import shutil
 import signal
 import statistics
 import subprocess
@@ -140,7 +141,8 @@ def job_kind(job: Job) -> str:
 
 def _submit(c: httpx.Client, body: dict[str, Any]) -> int:
     r = c.post("/api/v1/jobs", json=body)
-    r.raise_for_status()
+    if r.status_code != 201:
+        raise RuntimeError(f"submit {body}: {r.status_code} {r.text}")
     return int(r.json()["id"])
 
 
@@ -157,8 +159,8 @@ def feed(cp: Campaign) -> None:
             body: dict[str, Any] = {"kind": "evaluate", "tests": EVAL_TESTS}
             if kind == "train":
                 body = {"kind": "train", "config": TRAIN}
-            elif kind == "outside":
-                body["policy_id"] = cp.policy_id
+            elif kind == "outside":  # an outside policy has no herd of its own
+                body |= {"policy_id": cp.policy_id, "tests": {**EVAL_TESTS, "own_herd": False}}
             else:
                 body["checkpoint_id"] = cp.bases[0]
             if kind == "cross":
@@ -460,15 +462,25 @@ def _summary(
 
 
 def run_backend(
-    backend: str, trials: int, seed: int, keep: bool, only: dict[str, Any]
+    backend: str,
+    trials: int,
+    seed: int = 0,
+    keep: bool = False,
+    only: dict[str, Any] | None = None,
+    database_url: str | None = None,
 ) -> dict[str, Any]:
+    """`trials` stops on `backend`: on a throwaway PostgreSQL server of its own (restarted in
+    some trials), or on `database_url` when given (no restarts: a test's database)."""
     base = Path(tempfile.mkdtemp(prefix=f"rolah-faults-{backend}-"))
-    pg = postgres.start_server() if backend == "postgresql" else None
-    url = postgres.create_database(pg.admin_url, "faults") if pg else None
+    own = backend == "postgresql" and database_url is None
+    pg = postgres.start_server() if own else None
+    url = postgres.create_database(pg.admin_url, "faults") if pg else database_url
     service = start_service(
         base / "data", base / "serve.log", workers=0, flags=SERVE_FLAGS, database_url=url
     )
-    cp = Campaign(backend, service, Database(service.url), base, random.Random(seed), pg, **only)
+    cp = Campaign(
+        backend, service, Database(service.url), base, random.Random(seed), pg, **(only or {})
+    )
     started = time.time()
     try:
         prepare(cp)
@@ -488,6 +500,8 @@ def run_backend(
         stop_service(service)
         if pg is not None:
             postgres.stop_server(pg, remove=not keep)
+        if not keep:
+            shutil.rmtree(base, ignore_errors=True)
     out |= {"wall_s": time.time() - started, "seed": seed, "lease_s": LEASE_S}
     out |= {"stop_grace_s": STOP_GRACE_S, "data_dir": str(base) if keep else None}
     return out

@@ -9,7 +9,10 @@ tried, load held).
 The tests carry `@pytest.mark.promise(n, ...)`; `pytest --promise-report FILE` (see
 tests/conftest.py; scripts/test.sh passes it, one report per backend) records their
 outcomes and figures, and the backend it ran on (`--backend`); each backend gets a column.
-The load test's figures come from docs/promises/load.json (benchmarks/load_test.py --json).
+The load test's figures come from docs/promises/load.json (benchmarks/load_test.py --json),
+the fault campaign's from docs/promises/fault-campaign.json (benchmarks/fault_campaign.py
+--json), the suite's runs under a CPU burner from docs/promises/suite-under-load.json
+(scripts/under_load.sh --record).
 tests/unit/test_promise_table.py fails when a promise has no test or the table misses one.
 """
 
@@ -26,6 +29,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "promises.md"
 LOAD = ROOT / "docs" / "promises" / "load.json"
+FAULTS = ROOT / "docs" / "promises" / "fault-campaign.json"
+UNDER_LOAD = ROOT / "docs" / "promises" / "suite-under-load.json"
 DEFAULT_REPORT = ROOT / "runs" / "promise-report.json"
 PG_REPORT = ROOT / "runs" / "promise-report-postgresql.json"
 BACKENDS = {"sqlite": "SQLite", "postgresql": "PostgreSQL"}
@@ -153,6 +158,77 @@ def _load_lines() -> list[str]:
     return lines
 
 
+def _fault_lines() -> list[str]:
+    if not FAULTS.exists():
+        return [f"(no campaign stored yet: run benchmarks/fault_campaign.py --json {FAULTS})"]
+    f = json.loads(FAULTS.read_text())
+    lines = [
+        f"Measured {f['measured_at']} on {f['cpu_count']} cores: `{f['command']}`. Real",
+        "`rolah worker` processes, each stopped at a chosen moment of a job (its test hook,",
+        "worker/test_pause.py) by SIGTERM or SIGKILL; on PostgreSQL some trials restart the",
+        "server at that moment first. Lease 3 s; stop grace 5 s; goal 0 in every column from",
+        "*failed* to *fatal errors*.",
+        "",
+        "| backend | stops | PG restarts | jobs | failed | lost | run after success "
+        "| redone past a checkpoint | studies failed | crashes for a SIGTERM | fatal errors "
+        "| back in queue, median / max | running again, median / max |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for b in f["backends"]:
+        lines.append(_fault_row(b))
+    lines += ["", "Moments hit (trials per moment, both backends):"]
+    moments: dict[str, int] = {}
+    for b in f["backends"]:
+        for m, n in b["moments"].items():
+            moments[m] = moments.get(m, 0) + n
+    lines.append(", ".join(f"{m} {n}" for m, n in sorted(moments.items())) + ".")
+    return lines
+
+
+def _fault_row(b: dict[str, Any]) -> str:
+    def spread(d: dict[str, Any]) -> str:
+        return "; ".join(
+            f"{sig} {v['median']:.1f} / {v['max']:.1f} s" for sig, v in d.items() if v["n"]
+        )
+
+    stops = ", ".join(f"{n} {sig}" for sig, n in sorted(b["stops"].items()))
+    cells = [
+        BACKENDS.get(b["backend"], b["backend"]),
+        f"{b['trials']} ({stops})",
+        str(b["postgresql_restarts"]),
+        f"{b['jobs']} ({b['jobs_succeeded']} succeeded)",
+        str(len(b["jobs_failed"])),
+        str(len(b["jobs_lost"])),
+        str(len(b["jobs_run_after_success"])),
+        str(len(b["iterations_redone_past_a_checkpoint"])),
+        f"{len(b['studies_failed'])} of {b['studies']}",
+        str(len(b["crashes_counted_for_a_sigterm"])),
+        str(b["fatal_errors"]),
+        spread(b["requeue_s"]),
+        spread(b["resume_s"]),
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
+def _under_load_lines() -> list[str]:
+    if not UNDER_LOAD.exists():
+        return [f"(no run stored yet: scripts/under_load.sh --record {UNDER_LOAD} bash .ci/run)"]
+    runs = json.loads(UNDER_LOAD.read_text())
+    lines = [
+        f"`bash scripts/under_load.sh --record {UNDER_LOAD.relative_to(ROOT)} bash .ci/run`: the",
+        "whole suite (both backends, long tests included) while one busy loop per core runs.",
+        "",
+        "| started | command | burners / cores | minutes | exit status |",
+        "|---|---|---|---|---|",
+    ]
+    for r in runs:
+        lines.append(
+            f"| {r['started']} | `{r['command']}` | {r['burners']} / {r['cores']} "
+            f"| {r['seconds'] / 60:.0f} | {r['exit_status']} |"
+        )
+    return lines
+
+
 def _outcome_cell(ids: list[str], results: Results) -> str:
     """'3/4 passed, 1 skipped, 2 not run' over the tests `ids` in one backend's results."""
     ran = [results[t] for t in ids if t in results]
@@ -200,6 +276,8 @@ def markdown(tests: dict[str, list[int]], runs: dict[str, tuple[Results, str]]) 
         cells = " | ".join(_outcome_cell(ids, results) for results, _ in runs.values())
         parts.append(f"| {n} | {title} | {labels} | {cells} | {_figures_cell(ids, runs)} |")
     parts += ["", "## Load held (benchmarks/load_test.py)", "", *_load_lines(), ""]
+    parts += ["## Stops and faults (benchmarks/fault_campaign.py)", "", *_fault_lines(), ""]
+    parts += ["## The suite under load (scripts/under_load.sh)", "", *_under_load_lines(), ""]
     return "\n".join([*parts, *_every_test(tests, runs)]) + "\n"
 
 
