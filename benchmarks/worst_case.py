@@ -113,8 +113,11 @@ class Runs:
 
 def _claim(file: Path) -> bool:
     """True if this process may compute `file` (absent and not locked by another)."""
-    if file.is_file():
-        return False
+    return not file.is_file() and _lock(file)
+
+
+def _lock(file: Path) -> bool:
+    """True if this process now holds `file`'s lock (released by `_write`)."""
     file.parent.mkdir(parents=True, exist_ok=True)
     try:
         os.close(os.open(f"{file}.lock", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
@@ -197,6 +200,33 @@ def do_crosses(runs: Runs, envs: list[str], out: Path) -> None:
         return cross_herds(runs.path(agent), herds, BASE_SPEC)
 
     _run_units(runs, envs, out, "crosses", compute, needs_crosses=False)
+    extend_crosses(runs, envs, out)
+
+
+def extend_crosses(runs: Runs, envs: list[str], out: Path) -> None:
+    """Herds restored after an agent's crosses were written (a replacement trained in a
+    later sitting): only those are run, appended to its file and named in `added_later`.
+    A herd's record does not depend on the others listed with it (the evaluator seeds each
+    test alike; tests/unit/test_worst_case.py), so the file equals one run over all."""
+    from worker.rl.worst_case import cross_herds
+
+    labels = runs.labels()
+    for agent, file in _units(runs, envs, out, "crosses"):
+        if not file.is_file():
+            continue
+        data = json.loads(file.read_text())
+        have = {h["source"] for h in data["herds"]}
+        missing = [runs.path(h) for h in runs.herds(agent["env_id"])]
+        missing = [p for p in missing if labels[p] not in have]
+        if not missing or not _lock(file):
+            continue
+        t = time.perf_counter()
+        more = cross_herds(runs.path(agent), missing, BASE_SPEC)
+        data["herds"] += more["herds"]
+        data["added_later"] = sorted({*data.get("added_later", []), *(labels[p] for p in missing)})
+        data["wall_time_s"] += time.perf_counter() - t
+        _write(file, data, labels)
+        print(f"crosses {agent['env_id']} {agent['run']}: +{len(missing)} herds", flush=True)
 
 
 def do_warm(runs: Runs, envs: list[str], out: Path) -> None:

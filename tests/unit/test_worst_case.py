@@ -188,3 +188,15 @@ def test_the_held_out_worst_case_counts_the_members_at_their_re_score() -> None:
         "retention": 0.5,
         "by": "fresh attacker seed 3",
     }
+
+
+def test_a_herds_record_does_not_depend_on_the_herds_listed_with_it(
+    runs: tuple[str, str],
+) -> None:
+    """So a herd restored later can be appended to an agent's crosses file
+    (benchmarks/worst_case.py extend_crosses) and the file equals one run over all."""
+    a, b = runs
+    together = cross_herds(a, [a, b], SPEC)["herds"]
+    alone = cross_herds(a, [b], SPEC)["herds"]
+    assert alone[0]["members"] == together[1]["members"]
+    assert alone[0]["returns"] == together[1]["returns"]
