@@ -173,6 +173,7 @@ def _kill_when(
     raise AssertionError(f"no moment for a {mode!r} kill came")
 
 
+@pytest.mark.slow  # about 95 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(2, 9, 10)
 def test_sigkill_during_checkpoint_saves_loses_nothing_and_resumes_bit_exactly(
     tmp_path: Path, figures: Any
@@ -275,6 +276,7 @@ def _hard_stop(c: httpx.Client, service: Service) -> None:
     wait_for(lambda: not [p for p in pids if alive(p)], 30, "the workers to die")
 
 
+@pytest.mark.slow  # about 40 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(1, 2, 10)
 @pytest.mark.parametrize("stop", ["sigterm", "sigkill"])
 def test_restarting_the_service_while_jobs_run_loses_no_job(tmp_path: Path, stop: str) -> None:

@@ -17,6 +17,7 @@ from tests.helpers.configs import TINY_TRAIN
 from tests.helpers.service import start_service, stop_service
 
 
+@pytest.mark.slow  # about 15 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(8)
 def test_clients_and_workers_together_see_no_lock_error_and_no_5xx(figures, database_url):
     f = run_load(duration=20.0, clients=6, workers=3, database_url=database_url)

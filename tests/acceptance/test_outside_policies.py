@@ -135,6 +135,7 @@ def test_sb3_through_the_cli_and_an_evaluate_job_gives_the_same_numbers(
     assert by_job["method"] == "sb3" and by_job["optimizer"] == "outside"
 
 
+@pytest.mark.slow  # about 15 s; CI runs it (-m "slow or not slow")
 def test_onnx_through_the_cli_and_an_evaluate_job_gives_the_same_numbers(
     one_core_service: Service, files: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -145,6 +146,7 @@ def test_onnx_through_the_cli_and_an_evaluate_job_gives_the_same_numbers(
     assert by_job["policy"]["format"] == "onnx"
 
 
+@pytest.mark.slow  # about 10 s; CI runs it (-m "slow or not slow")
 def test_torchscript_through_the_cli_gives_the_sb3_zips_numbers(
     files: dict[str, Path], tmp_path: Path
 ) -> None:

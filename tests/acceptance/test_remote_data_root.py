@@ -40,6 +40,7 @@ def mounted(tmp_path: Path) -> Iterator[tuple[Path, Path]]:
         subprocess.run(["umount", str(mount)], check=False)
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_a_worker_with_its_own_mount_path_shares_the_data_root(mounted, tmp_path):
     root, mount = mounted
     url = postgres.fresh_database(tmp_path.name) or f"sqlite:///{root / 'rolah.db'}"

@@ -186,6 +186,7 @@ def live_port(service: Service, job_id: int) -> int:
         db.dispose()
 
 
+@pytest.mark.slow  # about 30 s; CI runs it (-m "slow or not slow")
 def test_a_worker_in_its_own_network_namespace_shows_its_live_view_through_the_api(
     remote: Remote, tmp_path: Path
 ) -> None:

@@ -82,6 +82,7 @@ def test_train_job_succeeds_and_the_documented_curl_downloads_a_loadable_checkpo
     assert load_checkpoint(saved)["iteration"] == 4
 
 
+@pytest.mark.slow  # about 20 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(1, 2, 4, 10)
 def test_a_killed_workers_job_is_requeued_and_resumes_from_its_checkpoint(
     service: Service,
@@ -168,6 +169,7 @@ def _stop_outside_a_write(pid: int, service: Service, tries: int = 20) -> None:
     raise AssertionError(f"worker {pid} held the write lock at each of {tries} stops")
 
 
+@pytest.mark.slow  # about 20 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(3)
 def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None:
     """SIGSTOP a worker past its lease, another claims the job, SIGCONT: its writes are refused."""

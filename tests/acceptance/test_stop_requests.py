@@ -150,6 +150,7 @@ def _given_back_then_succeeds(setup: Setup) -> None:
     _runs_to_success(setup)
 
 
+@pytest.mark.slow  # about 25 s; CI runs it (-m "slow or not slow")
 def test_a_stop_inside_a_c_extensions_import_is_honoured_at_the_next_safe_point(
     setup: Setup,
 ) -> None:
@@ -165,6 +166,7 @@ def test_a_stop_inside_a_c_extensions_import_is_honoured_at_the_next_safe_point(
     _given_back_then_succeeds(setup)
 
 
+@pytest.mark.slow  # about 25 s; CI runs it (-m "slow or not slow")
 def test_a_job_that_reaches_no_safe_point_is_given_back_after_the_stop_grace(
     setup: Setup,
 ) -> None:
@@ -179,6 +181,7 @@ def test_a_job_that_reaches_no_safe_point_is_given_back_after_the_stop_grace(
     _given_back_then_succeeds(setup)
 
 
+@pytest.mark.slow  # about 15 s; CI runs it (-m "slow or not slow")
 def test_a_cancel_inside_a_c_extensions_import_ends_the_job_cancelled(setup: Setup) -> None:
     proc, marker = _paused_worker(setup, {"ROLAH_CANCEL_GRACE_S": "2"})
     log = setup.tmp / "worker.log"

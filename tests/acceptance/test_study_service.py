@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 from tests.helpers.service import FAST_LEASES, Service, start_service, stop_service, wait_for
 from worker.rl.study.local import run_study
@@ -77,6 +78,7 @@ def _kill_a_busy_worker(c: httpx.Client, service: Service, study_id: int) -> tup
     raise AssertionError("every killed worker had finished its step first")
 
 
+@pytest.mark.slow  # about 50 s; CI runs it (-m "slow or not slow")
 def test_a_study_survives_a_killed_worker_and_a_restarted_server(tmp_path):
     data = tmp_path / "data"
     service = start_service(data, tmp_path / "serve.log", flags=FLAGS, extra_env=NO_LIVE)

@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from tests.helpers import postgres
 from tests.helpers.configs import TINY_TRAIN
 from tests.helpers.service import alive, start_service, stop_service, submit_train, wait_for
@@ -54,6 +56,7 @@ def _checkpoints(c: Any, job_id: int) -> list[dict[str, Any]]:
     return rows
 
 
+@pytest.mark.slow  # about 40 s; CI runs it (-m "slow or not slow")
 def test_a_dead_worker_host_loses_nothing_and_the_job_moves(tmp_path):
     data = tmp_path / "data"
     url = postgres.fresh_database(tmp_path.name) or f"sqlite:///{(data / 'rolah.db').resolve()}"

@@ -30,6 +30,7 @@ def _job(db: Database, job_id: int) -> Job:
     return job
 
 
+@pytest.mark.slow  # about 10 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(6)
 def test_a_cancel_the_iteration_ignores_is_forced_within_the_grace(
     tmp_path: Path, database_url: str | None

@@ -15,6 +15,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+import pytest
 
 from tests.helpers.browser import SCREENSHOTS
 from tests.helpers.service import Service, wait_for
@@ -98,6 +99,7 @@ def test_an_invalid_value_shows_the_servers_error_next_to_its_field(
         assert c.get("/api/v1/jobs").json()["count"] == 0
 
 
+@pytest.mark.slow  # about 45 s; CI runs it (-m "slow or not slow")
 def test_submit_watch_progress_and_the_live_view_then_cancel(page: Any, service: Service) -> None:
     open_dashboard(page, service)
     fill_train_form(page, FORM)
@@ -149,6 +151,7 @@ def check_live_view(live: Any, service: Service, href: str) -> None:
     live.screenshot(path=str(SCREENSHOTS / "live-view.png"))
 
 
+@pytest.mark.slow  # about 30 s; CI runs it (-m "slow or not slow")
 def test_a_finished_job_has_its_rollout_video_and_recording(page: Any, service: Service) -> None:
     config = {**TINY, "iterations": 3, "checkpoint_interval": 3}
     with service.client() as c:

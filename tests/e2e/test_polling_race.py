@@ -151,6 +151,7 @@ def start_page(page: Any, service: Service) -> None:
     page.wait_for_selector("#jobs tbody tr")
 
 
+@pytest.mark.slow  # about 15 s; CI runs it (-m "slow or not slow")
 def test_a_slow_answer_for_the_previous_job_reaches_nothing(
     page: Any, service: Service, jobs: dict[str, int]
 ) -> None:

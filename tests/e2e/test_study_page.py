@@ -346,6 +346,7 @@ def check_download(page: Any, service: Service, study_id: int, name: str) -> Non
     assert info.value.suggested_filename == f"study-{study_id}-{name}"
 
 
+@pytest.mark.slow  # about 85 s; CI runs it (-m "slow or not slow")
 def test_cancel_and_a_late_answer_never_paints_the_next_study(
     page: Any, service: Service, smoke_study: int
 ) -> None:

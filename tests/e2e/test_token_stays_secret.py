@@ -86,6 +86,7 @@ def files_with(root: Path, secret: str, skip: set[Path]) -> list[str]:
     ]
 
 
+@pytest.mark.slow  # about 60 s; CI runs it (-m "slow or not slow")
 def test_the_token_is_in_no_url_and_no_log(run: tuple[Service, Path]) -> None:
     from playwright.sync_api import sync_playwright
 

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from server import jobqueue
@@ -59,6 +60,7 @@ def assert_files_hold(
         assert got == {k: v for k, v in scalars(record).items() if k not in skip}
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_a_train_job_writes_csv_and_events_and_registers_them(db, settings, client):
     job_id = submit_train(client)["id"]
     Runner(settings, "w1").run(once=True)
@@ -74,6 +76,7 @@ def test_a_train_job_writes_csv_and_events_and_registers_them(db, settings, clie
     assert r.status_code == 200 and r.content == (folder / "metrics.csv").read_bytes()
 
 
+@pytest.mark.slow  # about 10 s; CI runs it (-m "slow or not slow")
 def test_a_reclaimed_job_has_each_iteration_once_in_its_files(db, settings, client):
     """Attempt 1 writes iterations 1-3 and checkpoints 2, then dies; attempt 2 resumes at 2."""
     job_id = submit_train(client)["id"]

@@ -118,6 +118,7 @@ def _num(x: float) -> str:
     return f"{x:.1f}" if abs(x) >= 10 else f"{x:.3g}"
 
 
+@pytest.mark.slow  # about 15 s; CI runs it (-m "slow or not slow")
 def test_the_page_regenerates_byte_for_byte_also_through_reproduce_py(tree: Path) -> None:
     doc = tree / "docs" / "reproduction.md"
     first = write_page(tree / "docs" / "reproduction", doc, SPECS)

@@ -159,6 +159,7 @@ def test_a_half_trained_replacement_is_carried_and_a_finished_one_is_not(
     assert carried == ["runs/Hopper-v5/rolah-seed0/checkpoints/iter-000001.pt"]
 
 
+@pytest.mark.slow  # about 10 s; CI runs it (-m "slow or not slow")
 def test_a_lost_checkpoint_is_trained_again_once_for_the_steps_that_need_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

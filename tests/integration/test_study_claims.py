@@ -24,6 +24,7 @@ def planned(step_id: str) -> Step:
     return next(s for s in topological_order(expand(SPEC)) if s.id == step_id)
 
 
+@pytest.mark.slow  # about 15 s; CI runs it (-m "slow or not slow")
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_a_step_another_runner_holds_stays_pending_with_what_needs_it(
     tmp_path: Path, jobs: int

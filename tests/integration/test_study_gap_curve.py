@@ -49,6 +49,7 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"out": out, "sd": sd, "trains": trains, "needed": needed, "rest": rest}
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_a_carry_keeps_no_checkpoint_of_a_finished_train(study: dict[str, Any]) -> None:
     """Every train finished, its evaluations and herd-gap points pending: a carry then would
     keep none of their checkpoints (they run in this sitting, or not from these)."""

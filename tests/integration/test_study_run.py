@@ -172,6 +172,7 @@ def _walk_strings(data: Any) -> list[str]:
     return [data] if isinstance(data, str) else []
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_an_export_is_path_free_grows_step_by_step_and_reports_the_same(tmp_path: Path) -> None:
     spec = {**FAST, "seeds": [0, 1], "train": {**FAST["train"], "iterations": 2}}
     out, results = tmp_path / "study", tmp_path / "results"
@@ -223,6 +224,7 @@ def test_reproduce_py_runs_a_study_exports_it_and_reports_from_the_export(
     assert "rolah study report committed/fast" in md and "## Table 1" in md
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_envs_and_seeds_run_a_part_and_the_rest_stays_pending(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -273,6 +275,7 @@ print(json.dumps({"reads": reads, "bad": bad[:3], "n_bad": len(bad)}))
 stop file appears; prints how many reads and which were not a whole study report."""
 
 
+@pytest.mark.slow  # about 10 s; CI runs it (-m "slow or not slow")
 def test_a_reader_never_sees_a_half_regenerated_report(tmp_path: Path) -> None:
     """The service serves DIR/report/ while workers regenerate it: report.json is always a
     whole study report (build_report's first version of it, without the study's sections,

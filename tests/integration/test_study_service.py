@@ -51,6 +51,7 @@ def claim_order(db: Database) -> list[tuple[str, float]]:
     return [(str(step), float(at)) for step, at in rows]
 
 
+@pytest.mark.slow  # about 50 s; CI runs it (-m "slow or not slow")
 def test_a_study_runs_through_a_worker_and_matches_the_local_runner(client, db, settings, tmp_path):
     spec = json.loads(SMOKE.read_text())
     r = client.post("/api/v1/studies", json=spec)
@@ -129,6 +130,7 @@ def submit_study(client: Any, spec: dict[str, Any]) -> dict[str, Any]:
     return body
 
 
+@pytest.mark.slow  # about 20 s; CI runs it (-m "slow or not slow")
 def test_herd_gap_points_run_through_a_worker_on_checkpoints_kept_past_pruning(
     client, db, settings, tmp_path
 ):
@@ -171,6 +173,7 @@ def test_herd_gap_points_run_through_a_worker_on_checkpoints_kept_past_pruning(
     assert curve == local["herd_gap_curve"]
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_a_cancelled_herd_gap_point_leaves_no_spared_checkpoint(client, db, settings):
     """A point cancelled while queued never reaches a worker; an idle worker's sweep drops
     the checkpoint its train kept for it all the same, row and file."""

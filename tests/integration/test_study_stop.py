@@ -45,6 +45,7 @@ def _lines(path: Path) -> int:
     return len(path.read_text().splitlines()) if path.is_file() else 0
 
 
+@pytest.mark.slow  # about 20 s; CI runs it (-m "slow or not slow")
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_sigterm_stops_a_train_at_its_iteration_and_the_rerun_is_the_same_run(
     tmp_path: Path, jobs: int

@@ -80,6 +80,7 @@ def test_train_job_runs_to_success_with_metrics_and_checkpoints(db, settings):
     assert load_checkpoint(root / rows[-1].path)["iteration"] == 4
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(2, 10)
 def test_requeued_job_resumes_from_its_last_checkpoint(db, settings):
     """Attempt 1 dies after iteration 3's metric, before its checkpoint; attempt 2 resumes at 2."""
@@ -186,6 +187,7 @@ def test_the_data_dir_quota_fails_the_job_and_keeps_what_is_stored(db, settings)
     assert jobqueue.registered_bytes(db) == 2**20 - 2048
 
 
+@pytest.mark.slow  # about 10 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(14)
 def test_retention_keeps_a_long_run_under_the_quota(db, settings):
     settings = settings.model_copy(update={"data_quota_mb": 1, "keep_checkpoints": 1})
@@ -218,6 +220,7 @@ def test_a_new_attempt_removes_what_a_killed_one_left(db, settings):
     assert [c.id for c in _checkpoints(db, job_id)] == [kept]
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(2)
 def test_an_idle_worker_reaps_a_lost_workers_job_without_the_api(db, settings):
     job_id = _enqueue_train(db, iterations=1)
@@ -331,6 +334,7 @@ def test_worker_writes_outlast_a_lock_held_past_the_busy_timeout(tmp_path):
     db.dispose()
 
 
+@pytest.mark.slow  # about 10 s; CI runs it (-m "slow or not slow")
 def test_a_job_uses_its_workers_share_of_the_cores(db, settings):
     """ROLAH_WORKER_CORES (rolah serve: cores / workers) sizes the job's rollout engine."""
     job_id = _enqueue_train(db, iterations=1)

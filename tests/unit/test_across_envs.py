@@ -68,6 +68,7 @@ def _draw(rng: np.random.Generator, shifts: list[float]) -> list[tuple[np.ndarra
     ]
 
 
+@pytest.mark.slow  # about 10 s; CI runs it (-m "slow or not slow")
 def test_monte_carlo_estimate_level_and_coverage() -> None:
     """Against the quantity it estimates: the mean over envs of the true differences.
     The estimate is unbiased, the interval covers the truth at least 95 % of the time and

@@ -322,6 +322,7 @@ def test_a_member_without_steps_gets_the_batchs_estimate_and_no_update() -> None
         assert torch.equal(t.herd[j].state_dict()["log_std"], before[j])
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_a_short_rap_run_learns() -> None:
     assert_learns(learning_config("rap", herd_size=3, envs_per_adversary=2))
 

@@ -59,6 +59,7 @@ def _two_collections(procs: int, w: HerdWeights, adversary: np.ndarray) -> tuple
         return first, second, engine.state_dict()
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_collections_are_deterministic_and_split_over_processes_alike() -> None:
     _, _, w = _weights()
     adversary = np.repeat(np.array([0, 1, 2, NO_ADVERSARY]), 2)

@@ -242,6 +242,7 @@ def _attack(n_seeds: int, num_procs: int) -> dict[str, Any]:
         ev.close()
 
 
+@pytest.mark.slow  # about 10 s; CI runs it (-m "slow or not slow")
 def test_the_first_seeds_of_a_larger_attack_are_the_smaller_attack() -> None:
     """A herd-gap point's last iteration cuts the run's 10-seed attack to its first n seeds
     (worker/rl/gap_curve.py): that is the n-seed attack itself, bit for bit, even where the
