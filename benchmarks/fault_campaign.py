@@ -16,7 +16,9 @@ or SIGKILL (on PostgreSQL some trials restart the server there first), lets it g
 waits for it to exit and starts the next one, which takes the job back. A moment the job
 never reaches is replaced by a stop at a random time.
 
-At the end two workers without a hook drain the queue, and the campaign counts: stops
+At the end two workers without a hook drain the queue and bring every study's report up
+to date (a stop between a step's finish and its report leaves it to them), and the
+campaign counts: stops
 injected; jobs that ended failed (goal 0), lost (never final; goal 0), run again after
 they succeeded or redone past a registered checkpoint (goal 0); studies failed (goal 0);
 crashes counted against a job for a SIGTERM (goal 0); stopped workers that did not exit
@@ -50,6 +52,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from server.db import Database  # noqa: E402
 from server.models import Artifact, Checkpoint, Job, JobDependency, JobEvent, Metric, Study  # noqa: E402
+from server.studies import stale_reports  # noqa: E402
 from tests.helpers import postgres  # noqa: E402
 from tests.helpers.configs import TINY_TRAIN  # noqa: E402
 from tests.helpers.service import Service, start_service, stop_service, wait_for  # noqa: E402
@@ -255,12 +258,9 @@ def drain(cp: Campaign, timeout: float) -> None:
     """Two workers without a hook run what is left, then stop."""
     procs = [start_worker(cp, None, cp.base / "none", cp.base / f"drain-{i}.log") for i in (0, 1)]
     try:
-
-        def settled() -> bool:
-            feedless = _open_jobs(cp)
-            return not feedless
-
-        wait_for(settled, timeout, "every job to end", every=1.0)
+        wait_for(lambda: not _open_jobs(cp), timeout, "every job to end", every=1.0)
+        # a stop between a study job's finish and its report: idle workers repair it
+        wait_for(lambda: not stale_reports(cp.db), 120, "every study report", every=1.0)
     finally:
         for p in procs:
             p.send_signal(signal.SIGTERM)
