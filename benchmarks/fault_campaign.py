@@ -18,9 +18,9 @@ never reaches is replaced by a stop at a random time.
 
 At the end two workers without a hook drain the queue and bring every study's report up
 to date (a stop between a step's finish and its report leaves it to them), and the
-campaign counts: stops
-injected; jobs that ended failed (goal 0), lost (never final; goal 0), run again after
-they succeeded or redone past a registered checkpoint (goal 0); studies failed (goal 0);
+campaign counts: stops injected; jobs that ended failed (goal 0), lost (never final;
+goal 0), run again after they succeeded or redone past a registered checkpoint (goal 0);
+studies failed (goal 0);
 crashes counted against a job for a SIGTERM (goal 0); stopped workers that did not exit
 cleanly (exit code, "Fatal Python error"); and the time from each stop to the job running
 again (its next attempt's start: the worker's exit, a new worker's start-up, for a SIGKILL
