@@ -13,7 +13,8 @@ latest checkpoint there, or from the one carried in the export
 
 `carry` copies each unfinished replacement's latest checkpoint, its config.json and
 metrics.jsonl into the export for the next sitting to commit (the older carried checkpoint
-goes); a finished one is copied there with its final checkpoint, which restore_checkpoints
+goes); a finished one is copied there with its final checkpoint slimmed to what an
+evaluation loads (6 MB of 24 for a herd of ten), which restore_checkpoints
 then finds in the history once committed (and which leaves the tree when its worst-case
 units are done, docs/studies.md "What the carry costs").
 """
@@ -99,8 +100,32 @@ def _trim(metrics: Path, iteration: int) -> None:
     metrics.write_text("".join(f"{ln}\n" for ln in kept))
 
 
+EVALUATION_KEYS = (
+    *("format", "version", "system", "config", "iteration", "env_steps", "agent_steps"),
+    *("elapsed_s", "agent", "normalizer", "herd"),
+)
+"""What an evaluation loads of a checkpoint (worker/rl/checkpoint.py load_agent, load_herd)."""
+
+
+def slim_checkpoint(src: Path, dst: Path) -> None:
+    """`src` with only EVALUATION_KEYS (and `slim`: it refuses to resume training)."""
+    import torch
+
+    from worker.rl.checkpoint import atomic_save
+
+    archive = torch.load(src, map_location="cpu", weights_only=True)
+    atomic_save(dst, {**{k: archive[k] for k in EVALUATION_KEYS}, "slim": True})
+
+
+def _iterations(run_dir: Path) -> int:
+    return int(json.loads((run_dir / "config.json").read_text())["iterations"])
+
+
 def carry(export: Path, work: Path, runs: list[str]) -> list[dict[str, Any]]:
-    """Copy each replacement's latest checkpoint and logs into the export."""
+    """Copy each replacement's latest checkpoint and logs into the export: an unfinished
+    one's whole (to resume), a finished one's final slimmed (to evaluate)."""
+    from worker.rl.run_dir import checkpoint_path
+
     out = []
     for run in runs:
         run_dir = work / f"{run}{SUFFIX}"
@@ -112,7 +137,11 @@ def carry(export: Path, work: Path, runs: list[str]) -> list[dict[str, Any]]:
         for old in (dest / "checkpoints").glob("iter-*.pt"):
             if old.name != latest.name:
                 old.unlink()
-        shutil.copy2(latest, dest / "checkpoints" / latest.name)
+        finished = latest == checkpoint_path(run_dir, _iterations(run_dir))
+        if finished:  # what the worst case reads of it: a quarter of the whole
+            slim_checkpoint(latest, dest / "checkpoints" / latest.name)
+        else:  # what a resume needs: all of it
+            shutil.copy2(latest, dest / "checkpoints" / latest.name)
         for name in ("config.json", "metrics.jsonl"):
             shutil.copy2(run_dir / name, dest / name)
         out.append({"run": run, "checkpoint": str(dest / "checkpoints" / latest.name)})
