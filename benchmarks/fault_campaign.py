@@ -6,8 +6,9 @@
 A real `rolah serve --workers 0` (the API; SQLite, or a database on a throwaway PostgreSQL
 server) takes a stream of jobs: tiny trains, evaluations with plots, crosses against
 another run's herd, evaluations of an outside policy (ONNX), and studies
-(studies/smoke.json: train, evaluate and cross steps, a report after each). The campaign
-is the workers' supervisor: one `rolah worker` process at a time, each started with a
+(studies/smoke.json: train, evaluate and cross steps, a report after each). The first half of
+the trials sees standalone jobs, the second half studies. The campaign is the workers'
+supervisor: one `rolah worker` process at a time, each started with a
 moment to stop at, chosen at random among those its next job can reach (claim, start-up,
 the import of torch or mujoco, collection, update, checkpoint write, the evaluator's
 episodes, plot write, results write, report write, finish; or a random delay). The
@@ -149,13 +150,19 @@ def _submit(c: httpx.Client, body: dict[str, Any]) -> int:
     return int(r.json()["id"])
 
 
-def feed(cp: Campaign) -> None:
-    """Keep two standalone jobs waiting (kinds in turn) and one study under way."""
+def feed(cp: Campaign, studies: bool) -> None:
+    """Keep two standalone jobs waiting (kinds in turn), or in the studies half one study
+    under way: the halves keep the queue's order (oldest first) what next_kind reads."""
     with cp.db.read() as s:
         jobs = s.query(Job).all()
-        studies = s.query(Study).all()
-    open_ = [j for j in jobs if j.study_id is None and j.status in ("queued", "running")]
+        known = s.query(Study).all()
     with cp.client() as c:
+        if studies:
+            if not any(_study_open(cp, st.id, jobs) for st in known):
+                r = c.post("/api/v1/studies", json=json.loads(SMOKE.read_text()))
+                r.raise_for_status()
+            return
+        open_ = [j for j in jobs if j.study_id is None and j.status in ("queued", "running")]
         for _ in range(max(0, 2 - len(open_))):
             kind = SUBMITTED[cp.fed % len(SUBMITTED)]
             cp.fed += 1
@@ -169,9 +176,6 @@ def feed(cp: Campaign) -> None:
             if kind == "cross":
                 body["cross_herd_checkpoint_id"] = cp.bases[1]
             _submit(c, body)
-        if not any(_study_open(cp, st.id, jobs) for st in studies):
-            r = c.post("/api/v1/studies", json=json.loads(SMOKE.read_text()))
-            r.raise_for_status()
 
 
 def _study_open(cp: Campaign, study_id: int, jobs: list[Job]) -> bool:
@@ -218,8 +222,8 @@ def held_job(cp: Campaign, pid: int) -> Job | None:
         )
 
 
-def run_trial(cp: Campaign, n: int) -> Trial:
-    feed(cp)
+def run_trial(cp: Campaign, n: int, studies: bool) -> Trial:
+    feed(cp, studies)
     kind = next_kind(cp)
     trial = Trial(
         moment=choose_moment(cp, kind),
@@ -485,7 +489,7 @@ def run_backend(
     try:
         prepare(cp)
         for n in range(trials):
-            trial = run_trial(cp, n)
+            trial = run_trial(cp, n, studies=n >= trials // 2)
             cp.trials.append(trial)
             print(
                 f"{backend} trial {n + 1}/{trials}: {trial.signal} at {trial.moment}"

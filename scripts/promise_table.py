@@ -167,7 +167,9 @@ def _fault_lines() -> list[str]:
         "`rolah worker` processes, each stopped at a chosen moment of a job (its test hook,",
         "worker/test_pause.py) by SIGTERM or SIGKILL; on PostgreSQL some trials restart the",
         "server at that moment first. Lease 3 s; stop grace 5 s; goal 0 in every column from",
-        "*failed* to *fatal errors*.",
+        "*failed* to *fatal errors*. *Back in queue*: from the stop to the job queued again",
+        "(given back, or its lease reaped); *running again*: to its next attempt's start (one",
+        "worker at a time: the next one starts up and may run an older job first).",
         "",
         "| backend | stops | PG restarts | jobs | failed | lost | run after success "
         "| redone past a checkpoint | studies failed | crashes for a SIGTERM | fatal errors "
@@ -176,12 +178,13 @@ def _fault_lines() -> list[str]:
     ]
     for b in f["backends"]:
         lines.append(_fault_row(b))
-    lines += ["", "Moments hit (trials per moment, both backends):"]
-    moments: dict[str, int] = {}
-    for b in f["backends"]:
-        for m, n in b["moments"].items():
-            moments[m] = moments.get(m, 0) + n
-    lines.append(", ".join(f"{m} {n}" for m, n in sorted(moments.items())) + ".")
+    for title, key in (("Moments", "moments"), ("Jobs held at the stop", "job_kinds_hit")):
+        counts: dict[str, int] = {}
+        for b in f["backends"]:
+            for m, n in b[key].items():
+                counts[m] = counts.get(m, 0) + n
+        lines += ["", f"{title} (trials, both backends): "]
+        lines[-1] += ", ".join(f"{m} {n}" for m, n in sorted(counts.items())) + "."
     return lines
 
 
