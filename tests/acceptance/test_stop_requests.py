@@ -151,6 +151,7 @@ def _given_back_then_succeeds(setup: Setup) -> None:
 
 
 @pytest.mark.slow  # about 25 s; CI runs it (-m "slow or not slow")
+@pytest.mark.promise(1, 5)
 def test_a_stop_inside_a_c_extensions_import_is_honoured_at_the_next_safe_point(
     setup: Setup,
 ) -> None:
@@ -167,6 +168,7 @@ def test_a_stop_inside_a_c_extensions_import_is_honoured_at_the_next_safe_point(
 
 
 @pytest.mark.slow  # about 25 s; CI runs it (-m "slow or not slow")
+@pytest.mark.promise(1, 5)
 def test_a_job_that_reaches_no_safe_point_is_given_back_after_the_stop_grace(
     setup: Setup,
 ) -> None:
@@ -182,6 +184,7 @@ def test_a_job_that_reaches_no_safe_point_is_given_back_after_the_stop_grace(
 
 
 @pytest.mark.slow  # about 15 s; CI runs it (-m "slow or not slow")
+@pytest.mark.promise(6)
 def test_a_cancel_inside_a_c_extensions_import_ends_the_job_cancelled(setup: Setup) -> None:
     proc, marker = _paused_worker(setup, {"ROLAH_CANCEL_GRACE_S": "2"})
     log = setup.tmp / "worker.log"
