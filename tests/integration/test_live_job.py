@@ -57,6 +57,7 @@ def test_no_live_view_when_it_is_off(ctx: JobContext) -> None:
         assert isinstance(live, NoLiveView) and live.finish(Path("."), None) == []
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_the_child_process_serves_streams_saves_and_stops(ctx: JobContext, tmp_path: Path) -> None:
     options = LiveOptions(render_every=1, steps=10, fps=100.0)
     with HerdTrainer(TINY) as trainer:

@@ -200,6 +200,7 @@ def test_without_the_token_the_tunnel_and_the_relayed_page_refuse(
     assert refused(live, {"Cookie": "rolah_token=wrong"}) == 403
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_only_the_running_attempt_attaches_and_a_new_one_replaces_it(
     api: Api, db: Database, lease: jobqueue.Lease, viser_view: Viser, tunnels: Any
 ) -> None:

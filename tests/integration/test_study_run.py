@@ -63,6 +63,7 @@ def check_finished_study(out: Path, steps: int) -> None:
     assert "## Table 1" in md and "## Cross-validation" in md
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_fast_study_runs_and_a_second_run_redoes_nothing(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -107,6 +108,7 @@ def test_a_train_from_scratch_drops_the_log_of_a_run_whose_checkpoints_were_lost
     ]
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_an_interrupted_study_resumes(tmp_path: Path) -> None:
     spec_dict = {
         **FAST,

@@ -131,6 +131,7 @@ def test_sha_mismatch_fails_the_resume_with_a_clear_error(db, settings):
     assert "sha256" in (job.error or "") and "iteration 2" in (job.error or "")
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_evaluate_job_registers_its_outputs_as_artifacts(db, settings, client):
     train = client.post(
         "/api/v1/jobs", json={"kind": "train", "config": {**TINY_TRAIN, "iterations": 1}}
@@ -348,6 +349,7 @@ def test_a_job_uses_its_workers_share_of_the_cores(db, settings):
     assert result is not None and result["num_procs"] == 1
 
 
+@pytest.mark.slow  # about 5 s; CI runs it (-m "slow or not slow")
 def test_a_database_away_past_the_retries_gives_the_job_back_not_failed(db, settings, monkeypatch):
     """A transient database error reaching the runner (an outage longer than the retries)
     is not the job's fault: the job goes back to the queue uncounted, never `failed`."""
