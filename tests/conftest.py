@@ -66,6 +66,11 @@ def pytest_configure(config: pytest.Config) -> None:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     backend = config.getoption("--backend")
+    if backend != "sqlite":  # a test that touches no database runs once, on SQLite's pass
+        dropped = [i for i in items if i.get_closest_marker("no_database")]
+        if dropped:
+            config.hook.pytest_deselected(items=dropped)
+            items[:] = [i for i in items if not i.get_closest_marker("no_database")]
     for item in items:
         for other in BACKENDS:
             if other != backend and item.get_closest_marker(f"{other}_only"):

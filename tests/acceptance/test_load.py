@@ -34,6 +34,7 @@ def test_clients_and_workers_together_see_no_lock_error_and_no_5xx(figures, data
     figures.record("submit_p99_ms", round(f["http"]["submit"]["p99_ms"], 1))
 
 
+@pytest.mark.slow  # about 5-10 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(7)
 def test_fifty_concurrent_identical_posts_over_http_create_one_job(tmp_path, figures):
     """50 clients POST the same body with the same Idempotency-Key at once to a real server:

@@ -203,6 +203,7 @@ def test_a_worker_stopped_past_its_lease_is_fenced_out(service: Service) -> None
     ]
 
 
+@pytest.mark.slow  # about 5-10 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(6)
 def test_cancel_queued_at_once_and_running_within_an_iteration(service: Service) -> None:
     with service.client() as c:
@@ -261,6 +262,7 @@ def test_token_generated_stored_and_never_printed(service: Service) -> None:
     assert (service.data_dir / "token").stat().st_mode & 0o077 == 0
 
 
+@pytest.mark.slow  # about 5-10 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(1)
 def test_sigterm_stops_the_api_and_every_worker_and_gives_jobs_back(service: Service) -> None:
     with service.client() as c:

@@ -124,5 +124,6 @@ def seeded() -> None:
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
 )
+@pytest.mark.slow  # about 5-10 s; CI runs it (-m "slow or not slow")
 def test_every_operation_conforms_to_its_schema(case: Any) -> None:
     case.call_and_validate(headers=AUTH, checks=CHECKS)

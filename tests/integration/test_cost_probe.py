@@ -12,6 +12,8 @@ import pytest
 from benchmarks.cost_probe import main, probe_spec, summarize
 from worker.rl.study.spec import StudySpec
 
+pytestmark = pytest.mark.no_database  # files and processes only: one pass
+
 ROOT = Path(__file__).resolve().parent.parent.parent
 
 

@@ -23,6 +23,8 @@ from worker.live.view import LiveOptions, LiveView
 from worker.rl.envs import build_model
 from worker.rl.trainer import HerdTrainer
 
+pytestmark = pytest.mark.no_database  # files and processes only: one pass
+
 TINY = tiny_config(herd_size=3, iterations=3, checkpoint_interval=10)
 
 

@@ -32,6 +32,8 @@ from worker.rl.study.export import export_study
 from worker.rl.study.local import run_study, write_study_report
 from worker.rl.study.spec import StudySpec
 
+pytestmark = pytest.mark.no_database  # files and processes only: one pass
+
 ROOT = Path(__file__).resolve().parents[2]
 QUICK: dict[str, Any] = {
     **FAST,

@@ -161,6 +161,7 @@ class QueueMachine(RuleBasedStateMachine):
         assert all(count == 1 for _, _, count in rows)
 
 
+@pytest.mark.slow  # about 5-10 s; CI runs it (-m "slow or not slow")
 @pytest.mark.promise(1, 2, 3, 4, 5, 6)
 def test_queue_state_machine() -> None:
     settings = hsettings(max_examples=25, stateful_step_count=30, deadline=None)

@@ -7,10 +7,13 @@ import json
 import shutil
 from pathlib import Path
 
+import pytest
 import torch
 
 from benchmarks.retrain_lost import carry, lost_runs, retrain
 from tests.helpers.configs import tiny_config
+
+pytestmark = pytest.mark.no_database  # files and processes only: one pass
 
 RUN = "Hopper-v5/rolah-all-seed1"
 

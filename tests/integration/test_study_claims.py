@@ -15,6 +15,8 @@ from worker.rl.study.local import StudyDir, execute_step, run_study
 from worker.rl.study.spec import StudySpec
 from worker.rl.study.steps import Step, expand, topological_order
 
+pytestmark = pytest.mark.no_database  # files and processes only: one pass
+
 SPEC = StudySpec.from_dict({**FAST, "seeds": [0]})
 RARL_TRAIN = "train/Hopper-v5/rarl/seed0"
 ROLAH_TRAIN = "train/Hopper-v5/rolah/seed0"

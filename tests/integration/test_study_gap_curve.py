@@ -21,6 +21,8 @@ from worker.rl.study.export import export_study
 from worker.rl.study.local import StudyDir, run_study
 from worker.rl.study.spec import StudySpec
 
+pytestmark = pytest.mark.no_database  # files and processes only: one pass
+
 ROOT = Path(__file__).resolve().parents[2]
 SMOKE = json.loads((ROOT / "studies" / "smoke.json").read_text())
 GAPS: dict[str, Any] = {

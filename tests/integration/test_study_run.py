@@ -13,6 +13,8 @@ from worker.rl.cli_study import main as study_main
 from worker.rl.study.local import StepError, StudyDir, run_study, write_study_report
 from worker.rl.study.spec import StudySpec
 
+pytestmark = pytest.mark.no_database  # files and processes only: one pass
+
 ROOT = Path(__file__).resolve().parents[2]
 SMOKE = json.loads((ROOT / "studies" / "smoke.json").read_text())
 FAST: dict[str, Any] = {

@@ -21,6 +21,8 @@ from worker.rl.study.local import StudyDir, run_study
 from worker.rl.study.spec import StudySpec
 from worker.rl.study.stopping import STOPPED_RC
 
+pytestmark = pytest.mark.no_database  # files and processes only: one pass
+
 ROOT = Path(__file__).resolve().parents[2]
 ITERATIONS = 30
 SPEC: dict[str, Any] = {

@@ -15,9 +15,12 @@ ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "docs" / "reproduction" / "paper-table1-worst-case"
 EXPORT = ROOT / "docs" / "reproduction" / "paper-table1"
 
-pytestmark = pytest.mark.skipif(
-    not (RESULTS / "restored.json").is_file(), reason="no worst-case results committed"
-)
+pytestmark = [
+    pytest.mark.no_database,  # files only: one pass
+    pytest.mark.skipif(
+        not (RESULTS / "restored.json").is_file(), reason="no worst-case results committed"
+    ),
+]
 
 
 def test_the_committed_page_is_the_committed_results_page() -> None:
