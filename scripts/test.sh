@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Set up (scripts/setup.sh), run the static checks (scripts/check.sh: ruff, mypy) and the
-# test suite on SQLite; then the integration and acceptance tests (every promise test that
-# touches a database) again on PostgreSQL: a temp server on a free 127.0.0.1 port
-# (tests/helpers/postgres.py: initdb, pg_ctl), stopped by the trap below whatever the tests do.
+# test suite on SQLite; then the integration and acceptance tests that touch a database
+# (every promise test that does; a test marked no_database is left out) again on
+# PostgreSQL: a temp server on a free 127.0.0.1 port (tests/helpers/postgres.py: initdb,
+# pg_ctl), stopped by the trap below whatever the tests do.
 # Extra arguments go to pytest, in both passes; test paths given as arguments limit the
 # PostgreSQL pass to those under tests/integration or tests/acceptance (none: no second pass).
 # ROLAH_TEST_BACKENDS=sqlite skips the PostgreSQL pass.
