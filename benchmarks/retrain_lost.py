@@ -57,7 +57,7 @@ def _latest(run_dir: Path) -> Path | None:
 def retrain(export: Path, work: Path, run: str) -> int:
     """Train `run` (ENV/RUN) into work/ENV/RUN.replacement to its last iteration; returns
     the iteration it started from."""
-    from worker.rl.cli_train import train_loop
+    from worker.rl.cli_train import train_loop, trim_metrics
     from worker.rl.config import TrainConfig
     from worker.rl.run_dir import checkpoint_path
     from worker.rl.trainer import HerdTrainer
@@ -79,7 +79,7 @@ def retrain(export: Path, work: Path, run: str) -> int:
     latest = _latest(run_dir)
     if latest is not None:
         trainer = HerdTrainer.from_checkpoint(str(latest), num_procs=1)
-        _trim(run_dir / "metrics.jsonl", trainer.iteration)
+        trim_metrics(run_dir / "metrics.jsonl", trainer.iteration)
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
         trainer = HerdTrainer(config.validate())
@@ -89,15 +89,6 @@ def retrain(export: Path, work: Path, run: str) -> int:
     with trainer:
         train_loop(trainer, run_dir, progress=False)
     return start
-
-
-def _trim(metrics: Path, iteration: int) -> None:
-    """Drop the log's lines past `iteration` (a stop after the last checkpoint)."""
-    if not metrics.is_file():
-        return
-    lines = [ln for ln in metrics.read_text().splitlines() if ln.strip()]
-    kept = [ln for ln in lines if json.loads(ln)["iteration"] <= iteration]
-    metrics.write_text("".join(f"{ln}\n" for ln in kept))
 
 
 EVALUATION_KEYS = (

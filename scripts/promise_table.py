@@ -134,10 +134,18 @@ def _figures_text(figures: dict[str, Any]) -> str:
     return ", ".join(f"{k} = {v}" for k, v in figures.items()) or "-"
 
 
+def _stored(path: Path) -> Any:
+    """The figures a benchmark stored in `path` (JSON), or None before its first run."""
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _missing(command: str, path: Path) -> list[str]:
+    return [f"(none stored yet: `{command} {path.relative_to(ROOT)}`)"]
+
+
 def _load_lines() -> list[str]:
-    if not LOAD.exists():
-        return ["(no load run stored yet: run benchmarks/load_test.py --json " + str(LOAD) + ")"]
-    f = json.loads(LOAD.read_text())
+    if (f := _stored(LOAD)) is None:
+        return _missing("benchmarks/load_test.py --json", LOAD)
     lines = [
         f"Measured {f['measured_at']} on {f['cpu_count']} cores: {f['duration_s']:.0f} s, "
         f"{f['clients']} API clients submitting and polling, {f['workers']} worker processes "
@@ -159,9 +167,8 @@ def _load_lines() -> list[str]:
 
 
 def _fault_lines() -> list[str]:
-    if not FAULTS.exists():
-        return [f"(no campaign stored yet: run benchmarks/fault_campaign.py --json {FAULTS})"]
-    f = json.loads(FAULTS.read_text())
+    if (f := _stored(FAULTS)) is None:
+        return _missing("benchmarks/fault_campaign.py --json", FAULTS)
     lines = [
         f"Measured {f['measured_at']} on {f['cpu_count']} cores: `{f['command']}`. Real",
         "`rolah worker` processes, each stopped at a chosen moment of a job (its test hook,",
@@ -214,9 +221,11 @@ def _fault_row(b: dict[str, Any]) -> str:
 
 
 def _under_load_lines() -> list[str]:
-    if not UNDER_LOAD.exists():
-        return [f"(no run stored yet: scripts/under_load.sh --record {UNDER_LOAD} bash .ci/run)"]
-    runs = json.loads(UNDER_LOAD.read_text())
+    if (runs := _stored(UNDER_LOAD)) is None:
+        return [
+            f"(none stored yet: `bash scripts/under_load.sh --record "
+            f"{UNDER_LOAD.relative_to(ROOT)} bash .ci/run`)"
+        ]
     lines = [
         f"`bash scripts/under_load.sh --record {UNDER_LOAD.relative_to(ROOT)} bash .ci/run`: the",
         "whole suite (both backends, long tests included) while one busy loop per core runs.",
