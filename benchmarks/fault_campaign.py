@@ -362,15 +362,12 @@ def figures(cp: Campaign) -> dict[str, Any]:
         redone = redone_past_checkpoint(s, starts)
         studies = [(st.id, _study_status(jobs, st.id)) for st in s.query(Study)]
         results = Counter(a.job_id for a in s.query(Artifact) if a.name == "results.json")
+    succeeded_at = {e.job_id: e.at for e in reversed(events) if e.to_status == "succeeded"}
     ran_after_success = sorted(
-        {e.job_id for e in events if e.to_status == "running"}
-        & {
+        {
             e.job_id
             for e in events
-            if e.to_status == "succeeded"
-            and any(
-                x.job_id == e.job_id and x.to_status == "running" and x.at > e.at for x in events
-            )
+            if e.to_status == "running" and e.at > succeeded_at.get(e.job_id, e.at)
         }
     )
     for t in cp.trials:
